@@ -1,0 +1,3 @@
+"""vggt-ft: fine-tuning VGGT for downstream tasks."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,138 @@
+"""VGGT: aggregator + camera, depth, point and track heads, checkpoint-compatible with ``facebook/VGGT-1B``."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from .aggregator import Aggregator
+from .config import VGGTConfig
+from .heads.camera import CameraHead
+from .heads.dpt import DPTHead
+from .heads.track import TrackHead
+from .inputs import check_images, check_query_points
+from .weights import load_into, read_state_dict, resolve_weights
+
+HEADS = ("camera", "depth", "point", "track")
+
+
+class VGGT(nn.Module):
+    """Visual Geometry Grounded Transformer (Wang et al., CVPR 2025).
+
+    ``forward(images [B, S, 3, H, W] or [S, 3, H, W] in [0, 1], query_points [B, N, 2] pixels of frame 0)``
+    returns the reference's keys (see :meth:`forward`). Heads can be left out with ``enable_*=False``; the
+    aggregator then keeps only the layers the remaining heads read.
+    """
+
+    def __init__(self, config: VGGTConfig | dict | str | Path | None = None, *, enable_camera: bool = True,
+                 enable_depth: bool = True, enable_point: bool = True, enable_track: bool = True,
+                 frames_chunk_size: int | None = 8) -> None:
+        super().__init__()
+        self.config = c = VGGTConfig.resolve(config)
+        dim = 2 * c.embed_dim
+        dense = dict(patch_size=c.patch_size, features=c.dense_head.features, out_channels=c.dense_head.out_channels,
+                     intermediate_layer_idx=c.dense_head.intermediate_layer_idx, frames_chunk_size=frames_chunk_size)
+        self.aggregator = Aggregator(c)
+        self.camera_head = CameraHead(dim, c.camera_head) if enable_camera else None
+        self.point_head = DPTHead(dim, output_dim=4, activation="inv_log", conf_activation="expp1", **dense) if enable_point else None
+        self.depth_head = DPTHead(dim, output_dim=2, activation="exp", conf_activation="expp1", **dense) if enable_depth else None
+        self.track_head = TrackHead(dim, c.patch_size, c.track_head, c.dense_head.out_channels,
+                                    c.dense_head.intermediate_layer_idx, frames_chunk_size) if enable_track else None
+
+    # ------------------------------------------------------------------------------------------------
+    # timm-style contract
+    def set_grad_checkpointing(self, enable: bool = True) -> None:
+        self.aggregator.set_grad_checkpointing(enable)
+
+    def no_weight_decay(self) -> set[str]:
+        names = {f"aggregator.{n}" for n in self.aggregator.no_weight_decay()}
+        if self.camera_head is not None:
+            names |= {f"camera_head.{n}" for n in self.camera_head.no_weight_decay()}
+        if self.track_head is not None:
+            names.add("track_head.tracker.query_ref_token")
+            names.add("track_head.tracker.updateformer.virual_tracks")
+        return names
+
+    def set_frames_chunk_size(self, size: int | None) -> None:
+        """Frames per DPT chunk (``None``: all at once); bounds head memory in the number of frames."""
+        for head in (self.depth_head, self.point_head, self.track_head and self.track_head.feature_extractor):
+            if head is not None:
+                head.frames_chunk_size = size
+
+    def required_layers(self, with_track: bool = True) -> list[int]:
+        """Aggregated layers the enabled heads read (the camera head reads the last one)."""
+        layers: set[int] = set()
+        if self.camera_head is not None:
+            layers.add(self.config.num_layers - 1)
+        if self.depth_head is not None or self.point_head is not None or (with_track and self.track_head is not None):
+            layers |= set(self.config.dense_head.intermediate_layer_idx)
+        return sorted(layers)
+
+    # ------------------------------------------------------------------------------------------------
+    def forward(self, images: Tensor, query_points: Tensor | None = None, *,
+                extra_layers: Iterable[int] = ()) -> dict:
+        """Predict cameras, depth, points and (with queries) tracks.
+
+        Returns a dict with
+        ``pose_enc`` [B, S, 9] (last iteration) and ``pose_enc_list`` (every iteration): translation,
+        quaternion xyzw and FoV (h, w) of OpenCV camera-from-world cameras in frame 0's coordinates;
+        ``depth`` [B, S, H, W, 1], ``depth_conf`` [B, S, H, W]; ``world_points`` [B, S, H, W, 3],
+        ``world_points_conf`` [B, S, H, W]; with ``query_points``: ``track`` [B, S, N, 2] pixels (x, y),
+        ``vis`` and ``conf`` [B, S, N] in (0, 1); ``aggregated_tokens`` {layer: [B, S, P, 2C]} when
+        ``extra_layers`` asks for layers; and in eval mode ``images`` (the input), as the reference does.
+        """
+        images = check_images(images, self.config.patch_size)
+        if query_points is not None:
+            if query_points.dim() == 2:
+                query_points = query_points[None]
+            check_query_points(query_points, images)
+        H, W = images.shape[-2:]
+        extra = sorted(set(extra_layers))
+        layers = set(self.required_layers(with_track=query_points is not None)) | set(extra)
+        tokens, patch_start_idx = self.aggregator(images, layers=layers)
+
+        out: dict = {}
+        # Like the reference, the camera and dense heads run in float32 even under autocast.
+        with torch.autocast(device_type=images.device.type, enabled=False):
+            fp32 = {k: v.float() for k, v in tokens.items()}
+            if self.camera_head is not None:
+                pose_enc_list = self.camera_head(fp32[self.config.num_layers - 1])
+                out["pose_enc"] = pose_enc_list[-1]
+                out["pose_enc_list"] = pose_enc_list
+            if self.depth_head is not None:
+                out["depth"], out["depth_conf"] = self.depth_head(fp32, (H, W), patch_start_idx)
+            if self.point_head is not None:
+                out["world_points"], out["world_points_conf"] = self.point_head(fp32, (H, W), patch_start_idx)
+        if self.track_head is not None and query_points is not None:
+            track_list, out["vis"], out["conf"] = self.track_head(tokens, (H, W), patch_start_idx, query_points)
+            out["track"] = track_list[-1]
+        if extra:
+            out["aggregated_tokens"] = {i: tokens[i] for i in extra}
+        if not self.training:
+            out["images"] = images
+        return out
+
+    # ------------------------------------------------------------------------------------------------
+    @classmethod
+    def from_pretrained(cls, source: str | Path, config: VGGTConfig | dict | str | Path | None = None,
+                        *, dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu",
+                        **kwargs) -> "VGGT":
+        """Build ``config`` (default VGGT-1B) and load weights from a local file / folder or a Hub repo id.
+
+        The model is built on the meta device and the checkpoint tensors are assigned, cast to ``dtype``,
+        so a 5 GB checkpoint is never held twice nor randomly initialised first. Heads switched off with
+        ``enable_*=False`` have their checkpoint tensors dropped; any other mismatch is an error.
+        """
+        path = resolve_weights(source)
+        state_dict = read_state_dict(path)
+        with torch.device("meta"):
+            model = cls(config, **kwargs)
+        disabled = tuple(f"{h}_head." for h in HEADS if getattr(model, f"{h}_head") is None)
+        if disabled:
+            state_dict = {k: v for k, v in state_dict.items() if not k.startswith(disabled)}
+        state_dict = {k: v.to(device) for k, v in state_dict.items()}
+        load_into(model, state_dict, source=str(path), assign=True, dtype=dtype)
+        return model

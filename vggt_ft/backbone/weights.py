@@ -1,0 +1,108 @@
+"""Reading VGGT checkpoints: local ``.safetensors`` / ``.pt`` / ``.pth`` files or Hugging Face Hub repos.
+
+Checkpoints that do not fit the model are errors that list every missing, unexpected and mis-shaped key;
+stored dtypes (float16, bfloat16, float32) are cast to the model's on load.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+WEIGHT_FILES = ("model.safetensors", "model.pt", "model.pth")
+
+
+class CheckpointMismatchError(ValueError):
+    """A state dict whose keys or shapes do not fit the model."""
+
+
+def read_state_dict(path: str | Path) -> dict[str, Tensor]:
+    """Tensors of a ``.safetensors`` file, or of a torch file (loaded with ``weights_only=True``).
+
+    Torch files may wrap the state dict as ``{"model": ...}`` or ``{"state_dict": ...}`` (training checkpoints).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint file not found: {path}")
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        return load_file(str(path))
+    if path.suffix not in (".pt", ".pth", ".bin", ".ckpt"):
+        raise ValueError(f"{path}: unsupported checkpoint format {path.suffix!r}; use .safetensors, .pt or .pth")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # pickle errors carry no file name
+        raise ValueError(f"{path}: cannot be read as a torch checkpoint with weights_only=True: {err}") from err
+    for key in ("model", "state_dict"):
+        if isinstance(obj, dict) and isinstance(obj.get(key), dict):
+            obj = obj[key]
+    if not isinstance(obj, dict) or not all(isinstance(v, Tensor) for v in obj.values()):
+        raise ValueError(f"{path}: expected a dict of tensors (a state dict), got {type(obj).__name__}")
+    return obj
+
+
+def resolve_weights(source: str | Path) -> Path:
+    """A local file, a folder holding one of :data:`WEIGHT_FILES`, or a Hub repo id such as ``facebook/VGGT-1B``."""
+    path = Path(source).expanduser()
+    if path.is_file():
+        return path
+    if path.is_dir():
+        for name in WEIGHT_FILES:
+            if (path / name).is_file():
+                return path / name
+        raise FileNotFoundError(f"{path} holds none of {list(WEIGHT_FILES)}")
+    text = str(source)
+    if path.suffix in (".safetensors", ".pt", ".pth") or text.startswith((".", "/", "~")) or text.count("/") != 1:
+        raise FileNotFoundError(f"checkpoint not found: {source} (neither a local file nor a Hub repo id 'owner/name')")
+    return _download_from_hub(text)
+
+
+def _download_from_hub(repo_id: str) -> Path:
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.errors import EntryNotFoundError, RepositoryNotFoundError
+
+    last_err: Exception | None = None
+    for name in WEIGHT_FILES[:2]:
+        try:
+            return Path(hf_hub_download(repo_id, name))
+        except (EntryNotFoundError, RepositoryNotFoundError) as err:
+            last_err = err
+        except Exception as err:  # offline, proxy or HTTP errors: explain how to get the file by hand
+            raise FileNotFoundError(
+                f"could not fetch '{name}' of '{repo_id}' from the Hugging Face Hub ({type(err).__name__}: {err}).\n"
+                f"Download https://huggingface.co/{repo_id}/resolve/main/{name} on a machine with internet access and "
+                f"pass its local path instead of '{repo_id}' (e.g. VGGT.from_pretrained('/data/{repo_id.split('/')[-1]}/"
+                f"{name}')), or fill the Hub cache with `huggingface-cli download {repo_id} {name}`."
+            ) from err
+    raise FileNotFoundError(f"Hub repo '{repo_id}' has none of {list(WEIGHT_FILES[:2])}: {last_err}")
+
+
+def load_into(model: nn.Module, state_dict: dict[str, Tensor], *, source: str = "checkpoint",
+              assign: bool = False, dtype: torch.dtype | None = None) -> None:
+    """Strictly load ``state_dict`` into ``model``, casting floating tensors to ``dtype`` (default: the
+    dtype of the model's own tensor).
+
+    ``assign=True`` replaces the model's tensors instead of copying into them (for meta-device models).
+    """
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state_dict))
+    unexpected = sorted(set(state_dict) - set(expected))
+    mis_shaped = sorted(f"{k}: checkpoint {tuple(state_dict[k].shape)} vs model {tuple(expected[k].shape)}"
+                        for k in set(expected) & set(state_dict) if state_dict[k].shape != expected[k].shape)
+    if missing or unexpected or mis_shaped:
+        lines = [f"{source} does not fit the model:"]
+        for title, items in (("missing keys", missing), ("unexpected keys", unexpected), ("wrong shapes", mis_shaped)):
+            if items:
+                shown = ", ".join(items[:20]) + (f", ... ({len(items) - 20} more)" if len(items) > 20 else "")
+                lines.append(f"  {len(items)} {title}: {shown}")
+        raise CheckpointMismatchError("\n".join(lines))
+    cast = {}
+    for k, v in state_dict.items():
+        ref = expected[k]
+        if v.is_floating_point() and ref.is_floating_point():
+            v = v.to(dtype or ref.dtype)
+        cast[k] = v if assign else v.to(ref.device)
+    model.load_state_dict(cast, strict=True, assign=assign)
