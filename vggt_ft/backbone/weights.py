@@ -62,22 +62,28 @@ def resolve_weights(source: str | Path) -> Path:
 
 def _download_from_hub(repo_id: str) -> Path:
     from huggingface_hub import hf_hub_download
-    from huggingface_hub.errors import EntryNotFoundError, RepositoryNotFoundError
+    from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError, RepositoryNotFoundError
 
     last_err: Exception | None = None
     for name in WEIGHT_FILES[:2]:
         try:
             return Path(hf_hub_download(repo_id, name))
         except (EntryNotFoundError, RepositoryNotFoundError) as err:
+            if isinstance(err, LocalEntryNotFoundError):  # offline and not cached
+                raise _offline_error(repo_id, name, err) from err
             last_err = err
-        except Exception as err:  # offline, proxy or HTTP errors: explain how to get the file by hand
-            raise FileNotFoundError(
-                f"could not fetch '{name}' of '{repo_id}' from the Hugging Face Hub ({type(err).__name__}: {err}).\n"
-                f"Download https://huggingface.co/{repo_id}/resolve/main/{name} on a machine with internet access and "
-                f"pass its local path instead of '{repo_id}' (e.g. VGGT.from_pretrained('/data/{repo_id.split('/')[-1]}/"
-                f"{name}')), or fill the Hub cache with `huggingface-cli download {repo_id} {name}`."
-            ) from err
+        except Exception as err:  # proxy, TLS or HTTP errors: explain how to get the file by hand
+            raise _offline_error(repo_id, name, err) from err
     raise FileNotFoundError(f"Hub repo '{repo_id}' has none of {list(WEIGHT_FILES[:2])}: {last_err}")
+
+
+def _offline_error(repo_id: str, name: str, err: Exception) -> FileNotFoundError:
+    return FileNotFoundError(
+        f"could not fetch '{name}' of '{repo_id}' from the Hugging Face Hub ({type(err).__name__}: {err}).\n"
+        f"Download https://huggingface.co/{repo_id}/resolve/main/{name} on a machine with internet access and "
+        f"pass its local path instead of '{repo_id}' (e.g. VGGT.from_pretrained('/data/{repo_id.split('/')[-1]}/"
+        f"{name}')), or fill the Hub cache with `huggingface-cli download {repo_id} {name}`."
+    )
 
 
 def load_into(model: nn.Module, state_dict: dict[str, Tensor], *, source: str = "checkpoint",

@@ -1,0 +1,311 @@
+"""The backbone's contracts beyond parity: manifest, configs, weights sources, inputs, efficiency switches."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import save_file
+
+from conftest import REFERENCE, REPO
+from vggt_ft.backbone import VGGT, CheckpointMismatchError, VGGTConfig, available_presets
+
+MANIFEST = json.loads((REFERENCE / "vggt-1b-state-dict.json").read_text())
+
+
+def tiny_model(**kwargs) -> VGGT:
+    torch.manual_seed(0)
+    return VGGT("tiny", **kwargs).eval()
+
+
+def frames(B=1, S=2, H=42, W=56) -> torch.Tensor:
+    return torch.rand(B, S, 3, H, W, generator=torch.Generator().manual_seed(1))
+
+
+# ---------------------------------------------------------------------------------------------- manifest
+def test_vggt_1b_state_dict_matches_the_release_manifest():
+    with torch.device("meta"):
+        model = VGGT("vggt-1b")
+    ours = {k: list(v.shape) for k, v in model.state_dict().items()}
+    assert set(ours) == set(MANIFEST), (sorted(set(MANIFEST) - set(ours))[:10], sorted(set(ours) - set(MANIFEST))[:10])
+    assert ours == MANIFEST
+    assert len(ours) == 1797
+    assert sum(p.numel() for p in model.state_dict().values()) == 1_256_537_516
+
+
+def test_vggt_1b_preset_equals_the_reference_config():
+    ref = json.loads((REFERENCE / "vggt-1b-config.json").read_text())
+    assert VGGTConfig.from_preset("vggt-1b").to_dict() == VGGTConfig.from_dict(ref).to_dict()
+    assert VGGTConfig.from_preset("vggt-1b") == VGGTConfig()  # the dataclass defaults are VGGT-1B
+
+
+# ---------------------------------------------------------------------------------------------- config
+@pytest.mark.parametrize("preset", available_presets())
+def test_every_preset_builds_on_meta(preset):
+    with torch.device("meta"):
+        VGGT(preset)
+
+
+def test_config_yaml_and_json_agree(tmp_path):
+    cfg = VGGTConfig.from_preset("tiny")
+    (tmp_path / "c.json").write_text(json.dumps(cfg.to_dict()))
+    assert VGGTConfig.from_file(tmp_path / "c.json") == cfg
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"embed_dimm": 64}, "unknown field(s) ['embed_dimm']"),
+    ({"patch_embed": {"kind": "vit"}}, "config.patch_embed.kind: expected one of"),
+    ({"depth": "4"}, "config.depth: expected int"),
+    ({"dense_head": {"intermediate_layer_idx": [0, 1, 2, 30]}}, "must lie in [0, 24)"),
+    ({"embed_dim": 64}, "patch_embed.embed_dim (1024) must equal embed_dim (64)"),
+    ({"aa_order": ["frame", "frame"]}, "aa_order"),
+])
+def test_bad_config_fields_name_the_field(bad, message):
+    with pytest.raises(ValueError) as err:
+        VGGTConfig.from_dict(bad)
+    assert message in str(err.value)
+
+
+def test_unknown_preset_lists_the_available_ones():
+    with pytest.raises(ValueError, match="available: .*tiny"):
+        VGGTConfig.from_preset("huge")
+
+
+# ---------------------------------------------------------------------------------------------- weights
+@pytest.fixture(scope="module")
+def saved_tiny(tmp_path_factory):
+    model = tiny_model()
+    d = tmp_path_factory.mktemp("weights")
+    sd = {k: v.contiguous() for k, v in model.state_dict().items()}
+    save_file(sd, str(d / "model.safetensors"))
+    torch.save(sd, d / "model.pt")
+    torch.save({"model": sd}, d / "train.pth")
+    save_file({k: v.half() for k, v in sd.items()}, str(d / "half.safetensors"))
+    save_file({k: v.bfloat16() for k, v in sd.items()}, str(d / "bf16.safetensors"))
+    return model, d
+
+
+@pytest.mark.parametrize("name", ["model.safetensors", "model.pt", "train.pth", "."])
+def test_from_pretrained_local_sources(saved_tiny, name):
+    model, d = saved_tiny
+    loaded = VGGT.from_pretrained(d / name, config="tiny").eval()
+    x = frames()
+    with torch.no_grad():
+        a, b = model(x), loaded(x)
+    assert torch.equal(a["depth"], b["depth"]) and torch.equal(a["pose_enc"], b["pose_enc"])
+    assert not any(t.is_meta for t in loaded.state_dict().values())
+    assert not loaded.aggregator.patch_embed.mask_token.requires_grad
+
+
+@pytest.mark.parametrize("name, stored, dtype", [("half.safetensors", torch.float16, torch.float32),
+                                                 ("bf16.safetensors", torch.bfloat16, torch.float32),
+                                                 ("model.safetensors", torch.float32, torch.bfloat16)])
+def test_weights_are_cast_on_load(saved_tiny, name, stored, dtype):
+    model, d = saved_tiny
+    loaded = VGGT.from_pretrained(d / name, config="tiny", dtype=dtype)
+    assert all(p.dtype == dtype for p in loaded.parameters())
+    ref = model.camera_head.embed_pose.weight
+    assert torch.equal(loaded.camera_head.embed_pose.weight, ref.to(stored).to(dtype))
+
+
+def test_disabled_heads_drop_their_checkpoint_tensors(saved_tiny):
+    _, d = saved_tiny
+    model = VGGT.from_pretrained(d / "model.safetensors", config="tiny", enable_track=False, enable_point=False)
+    assert model.track_head is None and model.point_head is None
+
+
+def test_mismatched_checkpoint_lists_the_offending_keys(saved_tiny, tmp_path):
+    model, _ = saved_tiny
+    sd = {k: v.contiguous() for k, v in model.state_dict().items()}
+    del sd["camera_head.empty_pose_tokens"]
+    sd["extra.weight"] = torch.zeros(1)
+    sd["aggregator.camera_token"] = torch.zeros(1, 2, 1, 7)
+    save_file(sd, str(tmp_path / "bad.safetensors"))
+    with pytest.raises(CheckpointMismatchError) as err:
+        VGGT.from_pretrained(tmp_path / "bad.safetensors", config="tiny")
+    text = str(err.value)
+    assert "1 missing keys: camera_head.empty_pose_tokens" in text
+    assert "1 unexpected keys: extra.weight" in text
+    assert "aggregator.camera_token: checkpoint (1, 2, 1, 7) vs model (1, 2, 1, 64)" in text
+
+
+def test_tiny_weights_do_not_fit_the_1b_model(saved_tiny):
+    _, d = saved_tiny
+    with pytest.raises(CheckpointMismatchError, match="wrong shapes"):
+        VGGT.from_pretrained(d / "model.safetensors")  # default config: VGGT-1B
+
+
+def test_hub_id_offline_says_what_to_download():
+    with pytest.raises(FileNotFoundError) as err:
+        VGGT.from_pretrained("facebook/VGGT-1B")
+    text = str(err.value)
+    assert "https://huggingface.co/facebook/VGGT-1B/resolve/main/model.safetensors" in text
+    assert "local path" in text
+
+
+def test_hub_id_goes_through_huggingface_hub(saved_tiny, monkeypatch):
+    _, d = saved_tiny
+    calls = []
+
+    def fake_download(repo_id, filename):
+        calls.append((repo_id, filename))
+        return str(d / filename)
+
+    monkeypatch.setattr("huggingface_hub.hf_hub_download", fake_download)
+    VGGT.from_pretrained("someone/vggt-tiny", config="tiny")
+    assert calls == [("someone/vggt-tiny", "model.safetensors")]
+
+
+def test_missing_local_file_is_an_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="checkpoint not found"):
+        VGGT.from_pretrained(tmp_path / "nope.safetensors", config="tiny")
+
+
+# ---------------------------------------------------------------------------------------------- inputs
+@pytest.mark.parametrize("images, message", [
+    (torch.rand(3, 42, 42), r"\[S, 3, H, W\] or \[B, S, 3, H, W\]"),
+    (torch.rand(1, 2, 4, 42, 42), "3 \\(RGB\\) channels"),
+    (torch.rand(1, 2, 3, 40, 42), "40x42 .* not a multiple of the patch size 14: resize or crop to e.g. 42x42"),
+    (torch.full((1, 2, 3, 42, 42), float("nan")), "NaN or infinite"),
+    (torch.rand(1, 0, 3, 42, 42), "at least one frame"),
+    (torch.zeros(1, 2, 3, 42, 42, dtype=torch.uint8), "floating point"),
+])
+def test_bad_images_are_value_errors(images, message):
+    with pytest.raises(ValueError, match=message):
+        tiny_model()(images)
+
+
+@pytest.mark.parametrize("queries, message", [
+    (torch.tensor([[[60.0, 3.0]]]), r"outside the 56x42 \(WxH\) image"),
+    (torch.tensor([[[1.0, 2.0, 3.0]]]), r"\[B=1, N, 2\]"),
+    (torch.tensor([[[float("inf"), 3.0]]]), "NaN or infinite"),
+])
+def test_bad_query_points_are_value_errors(queries, message):
+    with pytest.raises(ValueError, match=message):
+        tiny_model()(frames(), queries)
+
+
+def test_unbatched_inputs_are_accepted():
+    model, x = tiny_model(), frames()
+    q = torch.tensor([[10.0, 20.0], [30.0, 5.0]])
+    with torch.no_grad():
+        a = model(x[0], q)
+        b = model(x, q[None])
+    assert a["track"].shape == (1, 2, 2, 2) and torch.equal(a["track"], b["track"])
+
+
+# ---------------------------------------------------------------------------------------------- outputs and heads
+def test_output_shapes_and_keys():
+    model, x = tiny_model(), frames(B=2, S=3)
+    with torch.no_grad():
+        out = model(x, torch.rand(2, 5, 2) * 40)
+    assert out["pose_enc"].shape == (2, 3, 9) and len(out["pose_enc_list"]) == 4
+    assert out["depth"].shape == (2, 3, 42, 56, 1) and out["depth_conf"].shape == (2, 3, 42, 56)
+    assert out["world_points"].shape == (2, 3, 42, 56, 3) and out["world_points_conf"].shape == (2, 3, 42, 56)
+    assert out["track"].shape == (2, 3, 5, 2) and out["vis"].shape == out["conf"].shape == (2, 3, 5)
+    assert (out["depth"] > 0).all() and (out["depth_conf"] > 1).all()
+    assert torch.equal(out["images"], x)
+
+
+@pytest.mark.parametrize("head", ["camera", "depth", "point", "track"])
+def test_each_head_can_be_switched_off(head):
+    model = tiny_model(**{f"enable_{head}": False})
+    assert getattr(model, f"{head}_head") is None
+    assert not any(k.startswith(f"{head}_head.") for k in model.state_dict())
+    with torch.no_grad():
+        out = model(frames(), torch.tensor([[[5.0, 5.0]]]))
+    gone = {"camera": "pose_enc", "depth": "depth", "point": "world_points", "track": "track"}[head]
+    assert gone not in out
+
+
+def test_required_layers_follow_the_enabled_heads():
+    cfg = VGGTConfig.from_preset("vggt-1b")
+    with torch.device("meta"):
+        assert VGGT(cfg).required_layers() == [4, 11, 17, 23]
+        assert VGGT(cfg, enable_depth=False, enable_point=False, enable_track=False).required_layers() == [23]
+        assert VGGT(cfg, enable_camera=False).required_layers() == [4, 11, 17, 23]
+
+
+# ---------------------------------------------------------------------------------------------- efficiency
+def test_keeping_only_needed_layers_changes_nothing():
+    model, x = tiny_model(), frames()
+    with torch.no_grad():
+        kept, _ = model.aggregator(x, layers=[1, 3])
+        every, _ = model.aggregator(x)
+    assert sorted(kept) == [1, 3] and sorted(every) == [0, 1, 2, 3]
+    assert all(torch.equal(kept[i], every[i]) for i in kept)
+
+
+def test_unknown_layer_is_an_error():
+    with pytest.raises(ValueError, match="layers \\[7\\] do not exist"):
+        tiny_model().aggregator(frames(), layers=[7])
+
+
+@pytest.mark.parametrize("chunk", [None, 1, 3, 8])
+def test_dpt_frame_chunking_is_exact(chunk):
+    model, x = tiny_model(), frames(S=10)
+    with torch.no_grad():
+        ref = model(x)
+        model.set_frames_chunk_size(chunk)
+        out = model(x)
+    for key in ("depth", "depth_conf", "world_points", "world_points_conf"):
+        torch.testing.assert_close(out[key], ref[key], rtol=1e-5, atol=1e-6)
+
+
+def test_batch_elements_are_independent():
+    model, x = tiny_model(), frames(B=2, S=3)
+    with torch.no_grad():
+        both = model(x)
+        one = model(x[1:])
+    torch.testing.assert_close(both["depth"][1:], one["depth"], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(both["pose_enc"][1:], one["pose_enc"], rtol=1e-5, atol=1e-6)
+
+
+def test_gradient_checkpointing_gives_the_same_gradients():
+    x = frames()
+    grads = []
+    for enable in (False, True):
+        model = tiny_model(enable_track=False).train()
+        model.set_grad_checkpointing(enable)
+        out = model(x)
+        (out["depth"].mean() + out["pose_enc"].pow(2).mean()).backward()
+        grads.append({n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
+    assert grads[0].keys() == grads[1].keys() and len(grads[0]) > 100
+    for name in grads[0]:
+        torch.testing.assert_close(grads[1][name], grads[0][name], rtol=1e-4, atol=1e-7, msg=name)
+
+
+def test_bf16_autocast_runs_and_stays_close():
+    model, x = tiny_model(), frames()
+    with torch.no_grad():
+        ref = model(x, torch.tensor([[[10.0, 10.0]]]))
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            out = model(x, torch.tensor([[[10.0, 10.0]]]))
+    assert out["depth"].dtype == torch.float32  # dense heads run in float32, as in the reference
+    torch.testing.assert_close(out["depth"], ref["depth"], rtol=0.05, atol=0.05)
+
+
+def test_embed_then_forward_tokens_equals_forward():
+    model, x = tiny_model(), frames()
+    with torch.no_grad():
+        direct, _ = model.aggregator(x)
+        tokens = model.aggregator.embed_images(x)
+        split, start = model.aggregator.forward_tokens(tokens, (3, 4))
+    assert start == 5 and all(torch.equal(direct[i], split[i]) for i in direct)
+    with pytest.raises(ValueError, match="grid_hw=\\(4, 4\\) needs 16"):
+        model.aggregator.forward_tokens(tokens, (4, 4))
+
+
+def test_no_weight_decay_names_exist():
+    model = tiny_model()
+    names = dict(model.named_parameters())
+    assert model.no_weight_decay() and all(n in names for n in model.no_weight_decay())
+
+
+def test_readme_example_runs(capsys):
+    readme = (REPO / "README.md").read_text()
+    code = readme.split("```python\n", 1)[1].split("```", 1)[0]
+    exec(compile(code, "README.md", "exec"), {"__name__": "__readme__"})
+    assert "depth" in capsys.readouterr().out

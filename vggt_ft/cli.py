@@ -1,0 +1,90 @@
+"""The ``vggt-ft`` command.
+
+``vggt-ft infer IMAGES --out preds.npz``: run a VGGT on a folder (or list) of images and save its
+predictions. The fine-tuning commands (``fit``, ``validate``, ``test``, ``predict`` on recipes) build on the
+same backbone and come with the training framework.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def save_npz_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Write ``arrays`` to ``path`` through a temporary file in the same folder, so no partial file is left."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def infer(args: argparse.Namespace) -> int:
+    from vggt_ft.backbone import VGGT, load_and_preprocess_images, pose_encoding_to_extri_intri
+
+    paths = args.images[0] if len(args.images) == 1 else args.images
+    images = load_and_preprocess_images(paths, mode=args.mode, target_size=args.size)
+    if args.weights:
+        model = VGGT.from_pretrained(args.weights, config=args.config, enable_track=False)
+    else:
+        print("vggt-ft: no --weights given: the model has random weights (a smoke test, not predictions)",
+              file=sys.stderr)
+        model = VGGT(args.config, enable_track=False)
+    model = model.to(args.device).eval()
+    with torch.no_grad():
+        out = model(images.to(args.device))
+    extrinsics, intrinsics = pose_encoding_to_extri_intri(out["pose_enc"], images.shape[-2:])
+    arrays = {
+        "images": images.numpy(),
+        "extrinsics": extrinsics[0].cpu().numpy(),
+        "intrinsics": intrinsics[0].cpu().numpy(),
+        "pose_enc": out["pose_enc"][0].cpu().numpy(),
+        "depth": out["depth"][0].cpu().numpy(),
+        "depth_conf": out["depth_conf"][0].cpu().numpy(),
+        "world_points": out["world_points"][0].cpu().numpy(),
+        "world_points_conf": out["world_points_conf"][0].cpu().numpy(),
+    }
+    save_npz_atomic(Path(args.out), arrays)
+    for name, value in arrays.items():
+        print(f"{name:18s} {tuple(value.shape)}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="vggt-ft", description="Fine-tune and run VGGT.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("infer", help="predict cameras, depth and points for a set of images")
+    p.add_argument("images", nargs="+", help="a folder of images, or image files")
+    p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument("--config", default="vggt-1b", help="backbone preset (vggt-1b, small, tiny) or config file")
+    p.add_argument("--weights", default=None, help="checkpoint file / folder, or a Hub id such as facebook/VGGT-1B")
+    p.add_argument("--mode", default="crop", choices=["crop", "pad"], help="image preprocessing")
+    p.add_argument("--size", type=int, default=518, help="target width (crop) or longest side (pad), multiple of 14")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.set_defaults(func=infer)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"vggt-ft {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
