@@ -1,0 +1,276 @@
+"""Tests of the procedural synthetic scene generator."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from vggt_ft.backbone.geometry import project_points, world_to_camera
+from vggt_ft.data import SceneConfig, SyntheticScenes, project_fisheye, render_scene, unproject_fisheye
+
+SMALL = dict(num_frames=3, height=56, width=70, num_objects=4, num_tracks=64)
+
+EXPECTED = {  # key: (shape as a function of S, H, W, N, dtype)
+    "images": (lambda S, H, W, N: (S, 3, H, W), torch.float32),
+    "depth": (lambda S, H, W, N: (S, H, W), torch.float32),
+    "ray_depth": (lambda S, H, W, N: (S, H, W), torch.float32),
+    "world_points": (lambda S, H, W, N: (S, H, W, 3), torch.float32),
+    "cam_points": (lambda S, H, W, N: (S, H, W, 3), torch.float32),
+    "valid": (lambda S, H, W, N: (S, H, W), torch.bool),
+    "extrinsics": (lambda S, H, W, N: (S, 3, 4), torch.float32),
+    "intrinsics": (lambda S, H, W, N: (S, 3, 3), torch.float32),
+    "distortion": (lambda S, H, W, N: (S, 4), torch.float32),
+    "tracks": (lambda S, H, W, N: (S, N, 2), torch.float32),
+    "track_visibility": (lambda S, H, W, N: (S, N), torch.bool),
+    "track_points_world": (lambda S, H, W, N: (S, N, 3), torch.float32),
+}
+
+
+def _cfg(**kw) -> SceneConfig:
+    return SceneConfig(**{**SMALL, **kw})
+
+
+def _pixel_grid(H: int, W: int) -> torch.Tensor:
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    return torch.stack([xs, ys], dim=-1)
+
+
+@pytest.mark.parametrize("camera", ["pinhole", "fisheye"])
+@pytest.mark.parametrize("motion", ["static", "rigid", "deform"])
+def test_determinism(camera, motion):
+    cfg = _cfg(camera=camera, motion=motion, seed=5)
+    a, b = render_scene(cfg), render_scene(cfg)
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+    c = render_scene(dataclasses.replace(cfg, seed=6))
+    assert not torch.equal(a["images"], c["images"])
+
+
+def test_does_not_touch_global_rng():
+    torch.manual_seed(123)
+    expected = torch.rand(3)
+    torch.manual_seed(123)
+    render_scene(_cfg())
+    assert torch.equal(torch.rand(3), expected)
+
+
+@pytest.mark.parametrize("camera", ["pinhole", "fisheye"])
+@pytest.mark.parametrize("background", ["room", "white"])
+def test_shapes_dtypes_ranges(camera, background):
+    cfg = _cfg(camera=camera, background=background, motion="deform")
+    out = render_scene(cfg)
+    S, H, W, N = cfg.num_frames, cfg.height, cfg.width, cfg.num_tracks
+    assert set(out) == set(EXPECTED)
+    for key, (shape, dtype) in EXPECTED.items():
+        assert tuple(out[key].shape) == shape(S, H, W, N), key
+        assert out[key].dtype == dtype, key
+        if dtype.is_floating_point:
+            assert torch.isfinite(out[key]).all(), key
+    assert out["images"].min() >= 0 and out["images"].max() <= 1
+    assert (out["depth"][~out["valid"]] == 0).all() and (out["depth"][out["valid"]] > 0).all()
+    if camera == "pinhole":
+        assert (out["distortion"] == 0).all()
+    else:
+        assert (out["distortion"] != 0).any()
+    if background == "room":
+        assert out["valid"].all()  # every ray hits the room
+
+
+@pytest.mark.parametrize("field", ["height", "width"])
+def test_size_validation_names_field(field):
+    with pytest.raises(ValueError, match=field):
+        SceneConfig(**{field: 100})
+
+
+@pytest.mark.parametrize(
+    "kw, field",
+    [({"motion": "wobble"}, "motion"), ({"camera": "ortho"}, "camera"), ({"background": "sky"}, "background"),
+     ({"num_frames": 0}, "num_frames"), ({"fov_deg": 0.0}, "fov_deg")],
+)
+def test_other_validation(kw, field):
+    with pytest.raises(ValueError, match=field):
+        SceneConfig(**kw)
+
+
+@pytest.mark.parametrize("motion", ["static", "rigid", "deform"])
+@pytest.mark.parametrize("background", ["room", "white"])
+def test_pinhole_geometry(motion, background):
+    out = render_scene(_cfg(motion=motion, background=background, seed=2))
+    valid = out["valid"]
+    S, H, W = valid.shape
+    assert valid.any()
+    points = out["world_points"].reshape(S, H * W, 3)
+    pixels, z = project_points(points, out["extrinsics"], out["intrinsics"])
+    grid = _pixel_grid(H, W).reshape(1, H * W, 2).expand(S, -1, -1)
+    mask = valid.reshape(S, H * W)
+    assert (pixels[mask] - grid[mask]).abs().max() < 1e-3
+    depth = out["depth"].reshape(S, H * W)
+    torch.testing.assert_close(z[mask], depth[mask], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(out["cam_points"][..., 2], out["depth"])
+    cam = world_to_camera(out["world_points"], out["extrinsics"])
+    torch.testing.assert_close(cam[valid], out["cam_points"][valid], rtol=1e-5, atol=1e-4)
+    assert (out["ray_depth"] >= out["depth"] - 1e-5).all()
+    torch.testing.assert_close(out["cam_points"].norm(dim=-1), out["ray_depth"], rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("motion", ["static", "deform"])
+@pytest.mark.parametrize("background", ["room", "white"])
+def test_fisheye_geometry(motion, background):
+    out = render_scene(_cfg(camera="fisheye", motion=motion, background=background, seed=2))
+    valid = out["valid"]
+    S, H, W = valid.shape
+    K = out["intrinsics"]
+    dist = out["distortion"]
+    pixels = project_fisheye(out["cam_points"], K, dist)
+    grid = _pixel_grid(H, W).expand(S, H, W, 2)
+    assert (pixels[valid] - grid[valid]).abs().max() < 1e-3
+    cam = world_to_camera(out["world_points"], out["extrinsics"])
+    pixels_world = project_fisheye(cam, K, dist)
+    assert (pixels_world[valid] - grid[valid]).abs().max() < 1e-3
+    assert (out["ray_depth"] >= out["depth"] - 1e-5).all()
+    torch.testing.assert_close(out["cam_points"][..., 2], out["depth"])
+
+
+def test_fisheye_round_trip():
+    gen = torch.Generator().manual_seed(0)
+    K = torch.tensor([[80.0, 0.0, 56.0], [0.0, 82.0, 50.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    dist = torch.tensor([0.04, -0.015, 0.004, -0.001], dtype=torch.float64)
+    directions = torch.randn(500, 3, generator=gen, dtype=torch.float64)
+    directions[:, 2] = directions[:, 2].abs() + 0.3  # within ~75 degrees of the optical axis
+    directions[0] = torch.tensor([0.0, 0.0, 2.0], dtype=torch.float64)  # on the axis
+    points = directions * (1 + 4 * torch.rand(500, 1, generator=gen, dtype=torch.float64))
+    back = unproject_fisheye(project_fisheye(points, K, dist), K, dist)
+    torch.testing.assert_close(back, points / points.norm(dim=-1, keepdim=True), rtol=0, atol=1e-9)
+    # With zero distortion the model is the equidistant fisheye: r = f * theta.
+    pix = project_fisheye(torch.tensor([[1.0, 0.0, 1.0]], dtype=torch.float64), K, torch.zeros(4, dtype=torch.float64))
+    torch.testing.assert_close(pix, torch.tensor([[56.0 + 80.0 * torch.pi / 4, 50.0]], dtype=torch.float64))
+    # Batched cameras line up with the points' leading dims.
+    many = project_fisheye(points.reshape(2, 250, 3), K.expand(2, 3, 3), dist.expand(2, 4))
+    torch.testing.assert_close(many.reshape(500, 2), project_fisheye(points, K, dist))
+
+
+@pytest.mark.parametrize("camera", ["pinhole", "fisheye"])
+@pytest.mark.parametrize("motion", ["static", "rigid", "deform"])
+def test_track_visibility_depth_test(camera, motion):
+    out = render_scene(_cfg(camera=camera, motion=motion, num_tracks=128, seed=4))
+    vis = out["track_visibility"]
+    assert vis.any()
+    S, N = vis.shape
+    H, W = out["depth"].shape[1:]
+    world = out["track_points_world"]
+    cam = world_to_camera(world, out["extrinsics"])
+    if camera == "pinhole":
+        pixels, _ = project_points(world, out["extrinsics"], out["intrinsics"])
+    else:
+        pixels = project_fisheye(cam, out["intrinsics"], out["distortion"])
+    torch.testing.assert_close(pixels, out["tracks"], rtol=1e-5, atol=1e-3)
+    x, y = out["tracks"][vis].unbind(-1)
+    assert (x > -0.5).all() and (x < W - 0.5).all() and (y > -0.5).all() and (y < H - 0.5).all()
+    frame = torch.arange(S)[:, None].expand(S, N)[vis]
+    sampled = out["depth"][frame, y.round().long(), x.round().long()]
+    z = cam[..., 2][vis]
+    assert (z > 0).all()
+    assert ((sampled - z).abs() <= 0.03 * z).all()
+
+
+@pytest.mark.parametrize("background", ["room", "white"])
+def test_track_motion(background):
+    base = _cfg(background=background, seed=1)
+    static = render_scene(base)["track_points_world"]
+    torch.testing.assert_close(static, static[:1].expand_as(static), rtol=0, atol=0)
+    for motion in ("rigid", "deform"):
+        moving = render_scene(dataclasses.replace(base, motion=motion))["track_points_world"]
+        # Every object-attached track moves; in the room a share of the tracks sits on the static walls.
+        displacement = (moving[-1] - moving[0]).norm(dim=-1)
+        assert (displacement > 1e-3).float().mean() > 0.5, motion
+        if background == "white":
+            assert (displacement > 1e-3).all(), motion
+
+
+@pytest.mark.parametrize("motion", ["static", "rigid", "deform"])
+def test_tracks_stay_on_the_surface(motion):
+    """Tracks move and deform with their surface: a good share of the in-view ones pass the depth test in every frame
+    (points off the surface would essentially never match the rendered depth)."""
+    out = render_scene(_cfg(motion=motion, background="white", num_objects=3, num_tracks=256, seed=8))
+    H, W = out["depth"].shape[1:]
+    x, y = out["tracks"].unbind(-1)
+    z = world_to_camera(out["track_points_world"], out["extrinsics"])[..., 2]
+    inside = (x > -0.5) & (x < W - 0.5) & (y > -0.5) & (y < H - 0.5) & (z > 0)
+    share = out["track_visibility"].sum(dim=1) / inside.sum(dim=1)
+    assert (share > 0.15).all(), share
+
+
+@pytest.mark.parametrize("fov_deg", [120.0, 160.0])
+def test_wide_fisheye_stays_in_front(fov_deg):
+    out = render_scene(_cfg(camera="fisheye", fov_deg=fov_deg, num_frames=1))
+    assert out["valid"].all() and (out["depth"] > 0).all()
+
+
+def test_dynamic_scene_has_occluded_and_leaving_tracks():
+    out = render_scene(_cfg(motion="rigid", num_objects=6, num_tracks=128, num_frames=4, seed=0))
+    vis = out["track_visibility"]
+    S, N = vis.shape
+    H, W = out["depth"].shape[1:]
+    x, y = out["tracks"].unbind(-1)
+    z = world_to_camera(out["track_points_world"], out["extrinsics"])[..., 2]
+    inside = (x > -0.5) & (x < W - 0.5) & (y > -0.5) & (y < H - 0.5) & (z > 0)
+    assert vis.any()
+    assert (~inside).any()  # some tracks are outside the view
+    assert (inside & ~vis).any()  # some tracks are in view but occluded
+    assert (vis.any(dim=0) & ~vis.all(dim=0)).any()  # some track changes visibility over time
+
+
+def test_white_background():
+    out = render_scene(_cfg(background="white", motion="rigid", seed=3))
+    valid = out["valid"]
+    assert valid.any() and (~valid).any()
+    background = ~valid[:, None].expand_as(out["images"])
+    assert (out["images"][background] == 1.0).all()
+    for key in ("depth", "ray_depth"):
+        assert (out[key][~valid] == 0).all()
+    assert (out["world_points"][~valid] == 0).all()
+    # Cameras on a sphere looking at the origin: the origin projects to the principal point.
+    origin = torch.zeros(out["extrinsics"].shape[0], 1, 3)
+    pixels, z = project_points(origin, out["extrinsics"], out["intrinsics"])
+    torch.testing.assert_close(pixels[:, 0], out["intrinsics"][:, :2, 2], rtol=0, atol=1e-3)
+    assert (z > 0).all()
+    centres = -(out["extrinsics"][:, :, :3].transpose(1, 2) @ out["extrinsics"][:, :, 3:]).squeeze(-1)
+    radii = centres.norm(dim=-1)
+    torch.testing.assert_close(radii, radii[:1].expand_as(radii))
+
+
+def test_camera_trajectory_is_smooth():
+    out = render_scene(_cfg(num_frames=6, seed=9))
+    ext = out["extrinsics"]
+    centres = -(ext[:, :, :3].transpose(1, 2) @ ext[:, :, 3:]).squeeze(-1)
+    steps = (centres[1:] - centres[:-1]).norm(dim=-1)
+    assert (steps > 0).all() and (steps < 1.0).all()
+    rotations = ext[:, :, :3]
+    torch.testing.assert_close(rotations @ rotations.transpose(1, 2), torch.eye(3).expand(6, 3, 3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(rotations), torch.ones(6), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("camera", ["pinhole", "fisheye"])
+def test_default_size_renders(camera):
+    out = render_scene(SceneConfig(num_frames=4, height=112, width=112, camera=camera))
+    assert out["images"].shape == (4, 3, 112, 112)
+
+
+def test_dataset():
+    template = _cfg(num_frames=2, motion="rigid")
+    data = SyntheticScenes(3, template, seed=10)
+    assert len(data) == 3
+    item = data[1]
+    expected = render_scene(dataclasses.replace(template, seed=11))
+    for key in expected:
+        assert torch.equal(item[key], expected[key]), key
+    assert torch.equal(data[-1]["images"], data[2]["images"])
+    assert not torch.equal(data[0]["images"], data[1]["images"])
+    with pytest.raises(IndexError):
+        data[3]
+    loader = torch.utils.data.DataLoader(data, batch_size=3)
+    batch = next(iter(loader))
+    assert batch["images"].shape == (3, 2, 3, 56, 70)

@@ -1,0 +1,518 @@
+"""Procedural synthetic scenes: textured spheres/ellipsoids and boxes ray-cast analytically in torch.
+
+The embedded default data of vggt-ft (no downloads). Every scene is deterministic by its seed (a private
+``torch.Generator``; the global RNG is never touched) and comes with exact ground truth: depth, ray depth,
+point maps, cameras, fisheye distortion and 2D tracks with visibility.
+
+World frame: z is up. Cameras follow the toolkit's conventions (OpenCV camera-from-world ``[R | t]``,
+pixels ``(x, y)`` with integer values at pixel centres, principal point ``(W / 2, H / 2)`` as
+:func:`vggt_ft.backbone.geometry.pose_encoding_to_extri_intri` builds it).
+
+Rendering runs in float64 and returns float32 tensors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import torch
+from torch.utils.data import Dataset
+
+from vggt_ft.backbone.geometry import closed_form_inverse_se3, project_points, world_to_camera
+
+__all__ = ["SceneConfig", "SyntheticScenes", "project_fisheye", "render_scene", "unproject_fisheye"]
+
+_MOTIONS = ("static", "rigid", "deform")
+_CAMERAS = ("pinhole", "fisheye")
+_BACKGROUNDS = ("room", "white")
+_EPS = 1e-9
+_LIGHT = (0.35, 0.25, 1.0)  # fixed world-frame light direction (from above)
+_ROOM_CENTER = (0.0, 0.0, 1.0)
+_ROOM_HALF = (5.0, 5.0, 2.5)
+_TRACK_DEPTH_TOL = 0.02  # relative tolerance of the occlusion depth test
+_FISHEYE_MAX_THETA = math.radians(85.0)  # widest ray angle a fisheye pixel may have
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """What one synthetic scene looks like.
+
+    Attributes:
+        num_frames: ``S`` frames (>= 1).
+        height, width: image size in pixels, multiples of 14.
+        num_objects: primitives (spheres/ellipsoids and boxes) in the scene (>= 1).
+        motion: ``"static"`` (only the camera moves), ``"rigid"`` (objects translate and rotate) or
+            ``"deform"`` (rigid motion plus time-varying anisotropic radii / box extents).
+        camera: ``"pinhole"`` or ``"fisheye"`` (Kannala-Brandt, k1..k4 drawn per scene; the fov is narrowed
+            where needed so that every pixel's ray stays within 85 degrees of the optical axis).
+        background: ``"room"`` (a textured box around the scene: every ray hits something) or ``"white"``
+            (objects on white, cameras on a sphere looking at the origin).
+        num_tracks: ``N`` surface points tracked over the frames (>= 0).
+        fov_deg: horizontal field of view in degrees, in (0, 170).
+        seed: seed of the scene's private generator.
+    """
+
+    num_frames: int = 4
+    height: int = 112
+    width: int = 112
+    num_objects: int = 4
+    motion: str = "static"
+    camera: str = "pinhole"
+    background: str = "room"
+    num_tracks: int = 64
+    fov_deg: float = 60.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("height", "width"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value <= 0 or value % 14:
+                raise ValueError(f"{name} must be a positive multiple of 14, got {value!r}")
+        if self.num_frames < 1:
+            raise ValueError(f"num_frames must be >= 1, got {self.num_frames}")
+        if self.num_objects < 1:
+            raise ValueError(f"num_objects must be >= 1, got {self.num_objects}")
+        if self.num_tracks < 0:
+            raise ValueError(f"num_tracks must be >= 0, got {self.num_tracks}")
+        if self.motion not in _MOTIONS:
+            raise ValueError(f"motion must be one of {_MOTIONS}, got {self.motion!r}")
+        if self.camera not in _CAMERAS:
+            raise ValueError(f"camera must be one of {_CAMERAS}, got {self.camera!r}")
+        if self.background not in _BACKGROUNDS:
+            raise ValueError(f"background must be one of {_BACKGROUNDS}, got {self.background!r}")
+        if not 0.0 < float(self.fov_deg) < 170.0:
+            raise ValueError(f"fov_deg must be in (0, 170), got {self.fov_deg}")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Kannala-Brandt fisheye (OpenCV's fisheye model). kornia 0.9 has no Kannala-Brandt camera model, hence these.
+# --------------------------------------------------------------------------------------------------------------
+
+
+def _align(name: str, matrix: torch.Tensor, points: torch.Tensor, tail: int) -> torch.Tensor:
+    """View ``matrix [*C, *tail_dims]`` as ``[*C, 1, ..., 1, *tail_dims]`` lined up with the points' leading dims."""
+    extra = points.ndim - 1 - (matrix.ndim - tail)
+    if extra < 0:
+        raise ValueError(f"{name} has more batch dims than the points {list(points.shape[:-1])}")
+    return matrix.reshape(*matrix.shape[: matrix.ndim - tail], *([1] * extra), *matrix.shape[matrix.ndim - tail :])
+
+
+def _kb_theta_d(theta: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
+    t2 = theta * theta
+    k1, k2, k3, k4 = dist.unbind(-1)
+    return theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+
+
+def project_fisheye(points_cam: torch.Tensor, K: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
+    """Project camera-frame points with the Kannala-Brandt model.
+
+    ``theta = atan2(sqrt(X^2 + Y^2), Z)``, ``theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 +
+    k4 theta^8)``, pixel ``= (fx theta_d X / r + cx, fy theta_d Y / r + cy)`` with ``r = sqrt(X^2 + Y^2)``.
+
+    Args:
+        points_cam: ``[..., 3]`` camera-frame points (OpenCV axes).
+        K: ``[*C, 3, 3]`` intrinsics in pixels; ``C`` lines up with the points' leading dims (e.g. ``[S, 3, 3]``
+            against ``[S, H, W, 3]``).
+        dist: ``[*C, 4]`` coefficients k1..k4, lined up likewise.
+
+    Returns:
+        ``[..., 2]`` pixels ``(x, y)``.
+    """
+    K = _align("K", K, points_cam, 2)
+    dist = _align("dist", dist, points_cam, 1)
+    x, y, z = points_cam.unbind(-1)
+    rho = torch.sqrt(x * x + y * y)
+    theta = torch.atan2(rho, z)
+    scale = _kb_theta_d(theta, dist) / rho.clamp_min(1e-12)
+    u = K[..., 0, 0] * scale * x + K[..., 0, 2]
+    v = K[..., 1, 1] * scale * y + K[..., 1, 2]
+    return torch.stack([u, v], dim=-1)
+
+
+def unproject_fisheye(pixels: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, iters: int = 20) -> torch.Tensor:
+    """Unit ray directions ``[..., 3]`` (camera frame) of pixels ``[..., 2]`` under the Kannala-Brandt model.
+
+    Inverts ``theta_d(theta)`` with vectorised Newton iterations started at ``theta = theta_d``. ``K [*C, 3, 3]`` and
+    ``dist [*C, 4]`` line up with the pixels' leading dims as in :func:`project_fisheye`.
+    """
+    K = _align("K", K, pixels, 2)
+    dist = _align("dist", dist, pixels, 1)
+    a = (pixels[..., 0] - K[..., 0, 2]) / K[..., 0, 0]
+    b = (pixels[..., 1] - K[..., 1, 2]) / K[..., 1, 1]
+    theta_d = torch.sqrt(a * a + b * b)
+    k1, k2, k3, k4 = dist.unbind(-1)
+    theta = theta_d.clone()
+    for _ in range(iters):
+        t2 = theta * theta
+        f = _kb_theta_d(theta, dist) - theta_d
+        df = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+        theta = (theta - f / df).clamp(0.0, math.pi)
+    s = torch.sin(theta) / theta_d.clamp_min(1e-12)
+    return torch.stack([s * a, s * b, torch.cos(theta)], dim=-1)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Scene sampling
+# --------------------------------------------------------------------------------------------------------------
+
+
+def _uniform(gen: torch.Generator, shape, low: float, high: float) -> torch.Tensor:
+    return low + (high - low) * torch.rand(shape, generator=gen, dtype=torch.float64)
+
+
+def _unit(gen: torch.Generator, shape) -> torch.Tensor:
+    v = torch.randn(*shape, 3, generator=gen, dtype=torch.float64)
+    return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def _rodrigues(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices ``[..., 3, 3]`` of unit ``axis [..., 3]`` by ``angle [...]`` radians."""
+    x, y, z = axis.unbind(-1)
+    zero = torch.zeros_like(x)
+    skew = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).unflatten(-1, (3, 3))
+    s, c = torch.sin(angle)[..., None, None], torch.cos(angle)[..., None, None]
+    eye = torch.eye(3, dtype=axis.dtype).expand_as(skew)
+    return eye + s * skew + (1 - c) * (skew @ skew)
+
+
+def _look_at(position: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """OpenCV camera-from-world ``[S, 3, 4]`` for cameras at ``position [S, 3]`` looking at ``target [S, 3]`` (z up)."""
+    forward = target - position
+    forward = forward / forward.norm(dim=-1, keepdim=True)
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=position.dtype).expand_as(forward)
+    right = torch.linalg.cross(forward, up)
+    right = right / right.norm(dim=-1, keepdim=True)
+    down = torch.linalg.cross(forward, right)
+    world_from_cam = torch.cat([torch.stack([right, down, forward], dim=-1), position[..., None]], dim=-1)
+    return closed_form_inverse_se3(world_from_cam)
+
+
+def _sample_cameras(cfg: SceneConfig, gen: torch.Generator, times: torch.Tensor) -> torch.Tensor:
+    """Smooth orbit/arc trajectory looking at the scene centre: extrinsics ``[S, 3, 4]``."""
+    S = times.shape[0]
+    radius = _uniform(gen, (), 3.0, 3.6)
+    az0 = _uniform(gen, (), 0.0, 2 * math.pi)
+    sign = 1.0 if torch.rand((), generator=gen).item() < 0.5 else -1.0
+    if cfg.background == "room":
+        arc = sign * _uniform(gen, (), 0.35, 0.8)
+        height = _uniform(gen, (), 0.3, 1.2)
+        az = az0 + arc * times
+        position = torch.stack([radius * torch.cos(az), radius * torch.sin(az), height.expand(S)], dim=-1)
+        position = position + 0.02 * torch.randn(S, 3, generator=gen, dtype=torch.float64)
+        target = 0.05 * torch.randn(3, generator=gen, dtype=torch.float64) * torch.tensor([1.0, 1.0, 0.5])
+        target = target + 0.01 * torch.randn(S, 3, generator=gen, dtype=torch.float64)
+    else:  # cameras on a sphere looking at the origin
+        arc = sign * _uniform(gen, (), 0.6, 1.5)
+        el0, el1 = _uniform(gen, (2,), 0.15, 0.8).unbind()
+        az = az0 + arc * times
+        el = el0 + (el1 - el0) * times
+        position = radius * torch.stack(
+            [torch.cos(el) * torch.cos(az), torch.cos(el) * torch.sin(az), torch.sin(el)], dim=-1
+        )
+        target = torch.zeros(S, 3, dtype=torch.float64)
+    return _look_at(position, target.expand(S, 3))
+
+
+def _sample_intrinsics(cfg: SceneConfig, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Intrinsics ``[3, 3]`` (square pixels, principal point ``(W / 2, H / 2)``) and k1..k4 ``[4]``."""
+    half_fov = math.radians(cfg.fov_deg) / 2
+    # Drawn for both camera kinds so a seed gives the same scene through either camera.
+    # The ranges keep theta_d(theta) increasing up to 85 degrees.
+    dist = torch.cat([_uniform(gen, (1,), -0.05, 0.05), _uniform(gen, (1,), -0.01, 0.01),
+                      _uniform(gen, (1,), -0.002, 0.002), _uniform(gen, (1,), -0.0005, 0.0005)])
+    if cfg.camera == "fisheye":
+        focal = (cfg.width / 2) / _kb_theta_d(torch.tensor(half_fov, dtype=torch.float64), dist)
+        # Keep every pixel's ray within _FISHEYE_MAX_THETA of the axis (z > 0): a narrower fov where needed.
+        corner = math.hypot(cfg.width / 2 + 0.5, cfg.height / 2 + 0.5)
+        max_theta = torch.tensor(_FISHEYE_MAX_THETA, dtype=torch.float64)
+        focal = torch.maximum(focal, corner / _kb_theta_d(max_theta, dist))
+    else:
+        dist = torch.zeros(4, dtype=torch.float64)
+        focal = torch.tensor((cfg.width / 2) / math.tan(half_fov), dtype=torch.float64)
+    K = torch.zeros(3, 3, dtype=torch.float64)
+    K[0, 0] = K[1, 1] = focal
+    K[0, 2], K[1, 2], K[2, 2] = cfg.width / 2, cfg.height / 2, 1.0
+    return K, dist
+
+
+@dataclass
+class _Entities:
+    """Per-frame poses of E entities (objects, then the room if any): world-from-object ``R [S, E, 3, 3]``,
+    centre ``c [S, E, 3]``, half-size / radii ``scale [S, E, 3]``; ``is_box [E]``; ``is_room [E]``; textures."""
+
+    R: torch.Tensor
+    c: torch.Tensor
+    scale: torch.Tensor
+    is_box: torch.Tensor
+    is_room: torch.Tensor
+    tex: dict
+
+
+def _sample_entities(cfg: SceneConfig, gen: torch.Generator, times: torch.Tensor) -> _Entities:
+    S, M = times.shape[0], cfg.num_objects
+    spread = 1.0 if cfg.background == "room" else 0.7
+    r_xy = spread * torch.sqrt(torch.rand(M, generator=gen, dtype=torch.float64))
+    ang = _uniform(gen, (M,), 0.0, 2 * math.pi)
+    centre0 = torch.stack([r_xy * torch.cos(ang), r_xy * torch.sin(ang), _uniform(gen, (M,), -0.4, 0.4)], dim=-1)
+    is_box = torch.rand(M, generator=gen) < 0.5
+    sphere_size = _uniform(gen, (M, 1), 0.3, 0.55) * _uniform(gen, (M, 3), 0.85, 1.15)
+    box_size = _uniform(gen, (M, 3), 0.2, 0.45)
+    size0 = torch.where(is_box[:, None], box_size, sphere_size)
+    R0 = _rodrigues(_unit(gen, (M,)), _uniform(gen, (M,), 0.0, 2 * math.pi))
+
+    # Motion parameters are always drawn so that the static scene of a seed is the same scene, frozen.
+    velocity = _unit(gen, (M,)) * _uniform(gen, (M, 1), 0.15, 0.4)
+    spin_axis = _unit(gen, (M,))
+    spin = _uniform(gen, (M,), 0.3, 1.2) * torch.where(torch.rand(M, generator=gen) < 0.5, -1.0, 1.0)
+    amp = _uniform(gen, (M, 3), 0.1, 0.3)
+    freq = _uniform(gen, (M, 3), 0.5, 1.5)
+    phase = _uniform(gen, (M, 3), 0.0, 2 * math.pi)
+
+    t = times[:, None]  # [S, 1]
+    if cfg.motion == "static":
+        centre = centre0.expand(S, M, 3)
+        R = R0.expand(S, M, 3, 3)
+    else:
+        centre = centre0 + velocity * t[..., None]
+        R = R0 @ _rodrigues(spin_axis.expand(S, M, 3), spin * t)
+    if cfg.motion == "deform":
+        size = size0 * (1 + amp * torch.sin(2 * math.pi * freq * t[..., None] + phase))
+    else:
+        size = size0.expand(S, M, 3)
+
+    is_room = torch.zeros(M, dtype=torch.bool)
+    if cfg.background == "room":
+        eye = torch.eye(3, dtype=torch.float64).expand(S, 1, 3, 3)
+        R = torch.cat([R, eye], dim=1)
+        centre = torch.cat([centre, torch.tensor(_ROOM_CENTER, dtype=torch.float64).expand(S, 1, 3)], dim=1)
+        size = torch.cat([size, torch.tensor(_ROOM_HALF, dtype=torch.float64).expand(S, 1, 3)], dim=1)
+        is_box = torch.cat([is_box, torch.tensor([True])])
+        is_room = torch.cat([is_room, torch.tensor([True])])
+    E = is_box.shape[0]
+
+    # Textures, a function of the entity's canonical (object-frame, size-normalised) surface coordinates.
+    K = 4
+    tex_freq = torch.where(is_room, _uniform(gen, (E,), 4.0, 7.0), _uniform(gen, (E,), 1.5, 3.5))
+    tex = {
+        "kind": torch.randint(0, 3, (E,), generator=gen),  # 0 checker, 1 stripes, 2 sinusoid mixture
+        "freq": tex_freq,
+        "offset": _uniform(gen, (E, 3), 0.0, 1.0),
+        "c0": _uniform(gen, (E, 3), 0.05, 0.95),
+        "c1": _uniform(gen, (E, 3), 0.05, 0.95),
+        "dir": _unit(gen, (E,)),
+        "phase": _uniform(gen, (E,), 0.0, 2 * math.pi),
+        "waves": _unit(gen, (E, K)) * (math.pi * tex_freq[:, None, None] * _uniform(gen, (E, K, 1), 0.5, 1.5)),
+        "wave_phase": _uniform(gen, (E, K), 0.0, 2 * math.pi),
+    }
+    return _Entities(R=R.contiguous(), c=centre.contiguous(), scale=size.contiguous(), is_box=is_box,
+                     is_room=is_room, tex=tex)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Ray casting and shading
+# --------------------------------------------------------------------------------------------------------------
+
+
+def _cast(origin: torch.Tensor, dirs: torch.Tensor, R: torch.Tensor, c: torch.Tensor, scale: torch.Tensor,
+          is_box: torch.Tensor, is_room: torch.Tensor):
+    """Intersect ``P`` rays (``origin [3]``, unit ``dirs [P, 3]``, world) with ``E`` entities of one frame.
+
+    Returns hit distance ``t [P]`` (inf on a miss), entity index ``idx [P]`` (-1 on a miss), canonical surface
+    coordinates ``q [P, 3]`` and unit world normals ``n [P, 3]`` facing the ray.
+    """
+    P, E = dirs.shape[0], c.shape[0]
+    o_obj = ((origin - c)[:, None, :] @ R).squeeze(1)  # [E, 3] = R^T (o - c)
+    d_obj = dirs[None] @ R  # [E, P, 3]
+    on = o_obj / scale  # canonical (unit sphere / unit cube) coordinates
+    dn = d_obj / scale[:, None, :]
+    # Ellipsoids: |on + t dn|^2 = 1.
+    a = (dn * dn).sum(-1)
+    b = (on[:, None, :] * dn).sum(-1)
+    cc = (on * on).sum(-1)[:, None] - 1
+    disc = b * b - a * cc
+    t_sphere = (-b - torch.sqrt(disc.clamp_min(0))) / a
+    hit_sphere = (disc > 0) & (t_sphere > _EPS)
+    # Boxes: slabs of the unit cube; the room is seen from inside (exit distance).
+    dn_safe = torch.where(dn.abs() < 1e-12, torch.full_like(dn, 1e-12), dn)
+    t1 = (-1 - on[:, None, :]) / dn_safe
+    t2 = (1 - on[:, None, :]) / dn_safe
+    t_near = torch.minimum(t1, t2).amax(-1)
+    t_far = torch.maximum(t1, t2).amin(-1)
+    hit_box = (t_near <= t_far) & (t_near > _EPS)
+    hit_room = t_far > _EPS
+    room, box = is_room[:, None], is_box[:, None]
+    t_all = torch.where(room, t_far, torch.where(box, t_near, t_sphere))
+    hit = torch.where(room, hit_room, torch.where(box, hit_box, hit_sphere))
+    t_all = torch.where(hit, t_all, torch.full_like(t_all, math.inf))
+    t, idx = t_all.min(dim=0)  # [P]
+    miss = ~torch.isfinite(t)
+    idx = torch.where(miss, torch.full_like(idx, -1), idx)
+
+    sel = idx.clamp_min(0)
+    pix = torch.arange(P)
+    t_safe = torch.where(miss, torch.zeros_like(t), t)
+    q = on[sel] + t_safe[:, None] * dn[sel, pix]
+    # Canonical-space gradient: q for ellipsoids, the face's axis for boxes; object-frame normal = grad / scale.
+    axis = q.abs().argmax(-1)
+    face = torch.nn.functional.one_hot(axis, 3).to(q.dtype) * torch.sign(q)
+    grad = torch.where(is_box[sel][:, None], face, q)
+    n = (R[sel] @ (grad / scale[sel])[..., None]).squeeze(-1)
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    n = torch.where(is_room[sel][:, None], -n, n)  # the room's surfaces face inwards
+    return t, idx, q, n
+
+
+def _texture(q: torch.Tensor, idx: torch.Tensor, tex: dict) -> torch.Tensor:
+    """Albedo ``[P, 3]`` at canonical coordinates ``q [P, 3]`` of entities ``idx [P]`` (>= 0)."""
+    g = {k: v[idx] for k, v in tex.items()}
+    checker = torch.remainder(torch.floor(q * g["freq"][:, None] + g["offset"]).sum(-1), 2.0)
+    stripes = 0.5 + 0.5 * torch.sin(math.pi * g["freq"] * (q * g["dir"]).sum(-1) + g["phase"])
+    waves = torch.sin((g["waves"] @ q[..., None]).squeeze(-1) + g["wave_phase"]).mean(-1)
+    mixture = (0.5 + 0.8 * waves).clamp(0.0, 1.0)
+    kind = g["kind"]
+    pattern = torch.where(kind == 0, checker, torch.where(kind == 1, stripes, mixture))
+    return g["c0"] + (g["c1"] - g["c0"]) * pattern[:, None]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Public entry points
+# --------------------------------------------------------------------------------------------------------------
+
+
+def render_scene(cfg: SceneConfig) -> dict[str, torch.Tensor]:
+    """Render one scene.
+
+    Returns a dict of float32 tensors (``S`` frames, ``N`` tracks) unless noted:
+
+    - ``images [S, 3, H, W]`` in [0, 1] (Lambertian shading of procedural textures; exactly 1.0 on white background);
+    - ``depth [S, H, W]`` camera z, ``ray_depth [S, H, W]`` distance along the ray (both 0 where invalid);
+    - ``world_points [S, H, W, 3]``, ``cam_points [S, H, W, 3]`` (0 where invalid);
+    - ``valid [S, H, W]`` bool: the pixel's ray hit a surface;
+    - ``extrinsics [S, 3, 4]`` OpenCV camera-from-world, ``intrinsics [S, 3, 3]`` pixels,
+      ``distortion [S, 4]`` Kannala-Brandt k1..k4 (zeros for pinhole);
+    - ``tracks [S, N, 2]`` pixels ``(x, y)`` of surface points attached to objects / the room (meaningless where the
+      point is behind the camera), ``track_visibility [S, N]`` bool (in the image, in front of the camera and
+      passing a depth test against the rendered depth at the nearest pixel, 2 % relative tolerance),
+      ``track_points_world [S, N, 3]``.
+    """
+    gen = torch.Generator().manual_seed(int(cfg.seed))
+    S, H, W, N = cfg.num_frames, cfg.height, cfg.width, cfg.num_tracks
+    f64 = torch.float64
+    times = torch.linspace(0.0, 1.0, S, dtype=f64) if S > 1 else torch.zeros(1, dtype=f64)
+    K, dist = _sample_intrinsics(cfg, gen)
+    extrinsics = _sample_cameras(cfg, gen, times)
+    ent = _sample_entities(cfg, gen, times)
+    E = ent.is_box.shape[0]
+
+    # Tracks: an owner entity and canonical surface coordinates (unit sphere / unit cube surface).
+    if cfg.background == "room":
+        owner = torch.where(torch.rand(N, generator=gen) < 0.3, torch.full((N,), E - 1),
+                            torch.randint(0, cfg.num_objects, (N,), generator=gen))
+    else:
+        owner = torch.randint(0, cfg.num_objects, (N,), generator=gen)
+    on_sphere = _unit(gen, (N,))
+    on_cube = _uniform(gen, (N, 3), -1.0, 1.0)
+    face_axis = torch.randint(0, 3, (N,), generator=gen)
+    face_sign = torch.where(torch.rand(N, generator=gen) < 0.5, -1.0, 1.0).to(f64)
+    on_cube = torch.where(torch.nn.functional.one_hot(face_axis, 3).bool(), face_sign[:, None], on_cube)
+    canon = torch.where(ent.is_box[owner][:, None], on_cube, on_sphere)
+    local = ent.scale[:, owner] * canon  # [S, N, 3]
+    track_world = ent.c[:, owner] + (ent.R[:, owner] @ local[..., None]).squeeze(-1)
+
+    # Per-pixel camera-frame unit rays (the same intrinsics for every frame).
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=f64), torch.arange(W, dtype=f64), indexing="ij")
+    pixels = torch.stack([xs, ys], dim=-1).reshape(-1, 2)
+    if cfg.camera == "fisheye":
+        rays_cam = unproject_fisheye(pixels, K, dist)
+    else:
+        rays_cam = torch.stack([(pixels[:, 0] - K[0, 2]) / K[0, 0], (pixels[:, 1] - K[1, 2]) / K[1, 1],
+                                torch.ones(H * W, dtype=f64)], dim=-1)
+        rays_cam = rays_cam / rays_cam.norm(dim=-1, keepdim=True)
+
+    cam_from_world = extrinsics
+    world_from_cam = closed_form_inverse_se3(extrinsics)
+    light = torch.tensor(_LIGHT, dtype=f64)
+    light = light / light.norm()
+    images, ray_depths, valids = [], [], []
+    for s in range(S):
+        origin = world_from_cam[s, :, 3]
+        dirs = rays_cam @ world_from_cam[s, :, :3].T
+        t, idx, q, n = _cast(origin, dirs, ent.R[s], ent.c[s], ent.scale[s], ent.is_box, ent.is_room)
+        valid = idx >= 0
+        albedo = _texture(q, idx.clamp_min(0), ent.tex)
+        ambient = torch.where(ent.is_room[idx.clamp_min(0)], 0.55, 0.35)[:, None]
+        shade = ambient + (1 - ambient) * (n @ light).clamp_min(0)[:, None]
+        rgb = torch.where(valid[:, None], (albedo * shade).clamp(0.0, 1.0), torch.ones_like(albedo))
+        images.append(rgb.T.reshape(3, H, W))
+        ray_depths.append(torch.where(valid, t, torch.zeros_like(t)).reshape(H, W))
+        valids.append(valid.reshape(H, W))
+    images = torch.stack(images)
+    ray_depth = torch.stack(ray_depths)
+    valid = torch.stack(valids)
+    cam_points = ray_depth[..., None] * rays_cam.reshape(H, W, 3)
+    depth = cam_points[..., 2]
+    # Row vectors times R apply R^T: world = R^T (p_cam - t).
+    world_points = (cam_points - cam_from_world[:, None, None, :, 3]) @ cam_from_world[:, None, :, :3]
+    world_points = torch.where(valid[..., None], world_points, torch.zeros_like(world_points))
+
+    intrinsics = K.expand(S, 3, 3)
+    distortion = dist.expand(S, 4)
+    if cfg.camera == "fisheye":
+        track_z = world_to_camera(track_world, extrinsics)
+        tracks = project_fisheye(track_z, intrinsics, distortion)
+        track_z = track_z[..., 2]
+    else:
+        tracks, track_z = project_points(track_world, extrinsics, intrinsics)
+    x, y = tracks.unbind(-1)
+    inside = (x > -0.5) & (x < W - 0.5) & (y > -0.5) & (y < H - 0.5) & (track_z > _EPS)
+    xi = torch.round(x).clamp(0, W - 1).long()
+    yi = torch.round(y).clamp(0, H - 1).long()
+    frame = torch.arange(S)[:, None].expand_as(xi)
+    sampled = depth[frame, yi, xi]
+    visible = inside & valid[frame, yi, xi] & ((sampled - track_z).abs() <= _TRACK_DEPTH_TOL * track_z.abs())
+
+    f32 = torch.float32
+    return {
+        "images": images.to(f32).contiguous(),
+        "depth": depth.to(f32).contiguous(),
+        "ray_depth": ray_depth.to(f32).contiguous(),
+        "world_points": world_points.to(f32).contiguous(),
+        "cam_points": cam_points.to(f32).contiguous(),
+        "valid": valid.contiguous(),
+        "extrinsics": extrinsics.to(f32).contiguous(),
+        "intrinsics": intrinsics.to(f32).contiguous(),
+        "distortion": distortion.to(f32).contiguous(),
+        "tracks": tracks.to(f32).contiguous(),
+        "track_visibility": visible.contiguous(),
+        "track_points_world": track_world.to(f32).contiguous(),
+    }
+
+
+class SyntheticScenes(Dataset):
+    """``num_scenes`` procedural scenes; scene ``i`` is ``render_scene(replace(cfg_template, seed=seed + i))``.
+
+    Items are rendered on demand, so any worker can re-create any scene deterministically.
+    """
+
+    def __init__(self, num_scenes: int, cfg_template: SceneConfig | None = None, seed: int = 0) -> None:
+        if num_scenes < 0:
+            raise ValueError(f"num_scenes must be >= 0, got {num_scenes}")
+        self.num_scenes = int(num_scenes)
+        self.cfg_template = cfg_template if cfg_template is not None else SceneConfig()
+        self.seed = int(seed)
+
+    def __len__(self) -> int:
+        return self.num_scenes
+
+    def config(self, index: int) -> SceneConfig:
+        """The :class:`SceneConfig` of scene ``index`` (negative indices count from the end)."""
+        if index < 0:
+            index += self.num_scenes
+        if not 0 <= index < self.num_scenes:
+            raise IndexError(f"scene index {index} out of range for {self.num_scenes} scenes")
+        return dataclasses.replace(self.cfg_template, seed=self.seed + index)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        return render_scene(self.config(index))
