@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch.utils.data import Dataset
 
 from vggt_ft.backbone.geometry import closed_form_inverse_se3, project_points, world_to_camera
@@ -169,12 +170,8 @@ def _unit(gen: torch.Generator, shape) -> torch.Tensor:
 
 def _rodrigues(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     """Rotation matrices ``[..., 3, 3]`` of unit ``axis [..., 3]`` by ``angle [...]`` radians."""
-    x, y, z = axis.unbind(-1)
-    zero = torch.zeros_like(x)
-    skew = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).unflatten(-1, (3, 3))
-    s, c = torch.sin(angle)[..., None, None], torch.cos(angle)[..., None, None]
-    eye = torch.eye(3, dtype=axis.dtype).expand_as(skew)
-    return eye + s * skew + (1 - c) * (skew @ skew)
+    axis_angle = (axis * angle[..., None]).reshape(-1, 3)
+    return axis_angle_to_rotation_matrix(axis_angle).reshape(*axis.shape[:-1], 3, 3)
 
 
 def _look_at(position: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
