@@ -22,6 +22,7 @@ from kornia.geometry.conversions import quaternion_to_rotation_matrix, rotation_
 from kornia.geometry.depth import depth_to_3d_v2
 
 __all__ = [
+    "align_to_points",
     "camera_to_world",
     "closed_form_inverse_se3",
     "depth_to_camera_points",
@@ -58,18 +59,18 @@ def _image_hw(image_size_hw: Sequence[int]) -> tuple[int, int]:
     return int(image_size_hw[0]), int(image_size_hw[1])
 
 
-def _per_camera(name: str, matrix: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """View ``matrix [*C, r, c]`` as ``[*C, 1, ..., 1, r, c]`` so ``C`` lines up with the leading dims of ``points``.
+def align_to_points(name: str, matrix: torch.Tensor, points: torch.Tensor, tail: int = 2) -> torch.Tensor:
+    """View ``matrix [*C, *T]`` (``T`` its last ``tail`` dims) as ``[*C, 1, ..., 1, *T]`` so ``C`` lines up with
+    the leading dims of ``points [..., D]``.
 
     This lets one camera serve a whole grid of points, e.g. ``[B, S, 3, 4]`` against ``[B, S, H, W, 3]``.
     """
-    extra = points.ndim - 1 - (matrix.ndim - 2)
+    batch, trailing = matrix.shape[: matrix.ndim - tail], matrix.shape[matrix.ndim - tail :]
+    extra = points.ndim - 1 - len(batch)
     if extra < 0:
-        raise ValueError(
-            f"{name} has more batch dims {list(matrix.shape[:-2])} than the points {list(points.shape[:-1])}"
-        )
-    aligned = matrix.reshape(*matrix.shape[:-2], *([1] * extra), *matrix.shape[-2:])
-    _broadcast(name, aligned.shape[:-2], "points", points.shape[:-1])
+        raise ValueError(f"{name} has more batch dims {list(batch)} than the points {list(points.shape[:-1])}")
+    aligned = matrix.reshape(*batch, *([1] * extra), *trailing)
+    _broadcast(name, aligned.shape[: aligned.ndim - tail], "points", points.shape[:-1])
     return aligned
 
 
@@ -192,7 +193,7 @@ def camera_to_world(points_cam: torch.Tensor, extrinsics: torch.Tensor) -> torch
     """
     _check_shape("points_cam", points_cam, "[..., 3]", 3)
     _check_shape("extrinsics", extrinsics, "[..., 3, 4]", 3, 4)
-    return _cam_to_world(points_cam, _per_camera("extrinsics", extrinsics, points_cam))
+    return _cam_to_world(points_cam, align_to_points("extrinsics", extrinsics, points_cam))
 
 
 def world_to_camera(points_world: torch.Tensor, extrinsics: torch.Tensor) -> torch.Tensor:
@@ -203,7 +204,7 @@ def world_to_camera(points_world: torch.Tensor, extrinsics: torch.Tensor) -> tor
     """
     _check_shape("points_world", points_world, "[..., 3]", 3)
     _check_shape("extrinsics", extrinsics, "[..., 3, 4]", 3, 4)
-    return _world_to_cam(points_world, _per_camera("extrinsics", extrinsics, points_world))
+    return _world_to_cam(points_world, align_to_points("extrinsics", extrinsics, points_world))
 
 
 def depth_to_world_points(depth: torch.Tensor, extrinsics: torch.Tensor, intrinsics: torch.Tensor) -> torch.Tensor:
@@ -242,7 +243,7 @@ def project_points(
     _check_shape("extrinsics", extrinsics, "[..., 3, 4]", 3, 4)
     _check_shape("intrinsics", intrinsics, "[..., 3, 3]", 3, 3)
     points_cam = world_to_camera(points_world, extrinsics)
-    pixels = _kornia_project_points(points_cam, _per_camera("intrinsics", intrinsics, points_cam))
+    pixels = _kornia_project_points(points_cam, align_to_points("intrinsics", intrinsics, points_cam))
     return pixels, points_cam[..., 2]
 
 

@@ -21,7 +21,7 @@ import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch.utils.data import Dataset
 
-from vggt_ft.backbone.geometry import closed_form_inverse_se3, project_points, world_to_camera
+from vggt_ft.backbone.geometry import align_to_points, closed_form_inverse_se3, project_points, world_to_camera
 
 __all__ = ["SceneConfig", "SyntheticScenes", "project_fisheye", "render_scene", "unproject_fisheye"]
 
@@ -92,14 +92,6 @@ class SceneConfig:
 # --------------------------------------------------------------------------------------------------------------
 
 
-def _align(name: str, matrix: torch.Tensor, points: torch.Tensor, tail: int) -> torch.Tensor:
-    """View ``matrix [*C, *tail_dims]`` as ``[*C, 1, ..., 1, *tail_dims]`` lined up with the points' leading dims."""
-    extra = points.ndim - 1 - (matrix.ndim - tail)
-    if extra < 0:
-        raise ValueError(f"{name} has more batch dims than the points {list(points.shape[:-1])}")
-    return matrix.reshape(*matrix.shape[: matrix.ndim - tail], *([1] * extra), *matrix.shape[matrix.ndim - tail :])
-
-
 def _kb_theta_d(theta: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
     t2 = theta * theta
     k1, k2, k3, k4 = dist.unbind(-1)
@@ -121,8 +113,8 @@ def project_fisheye(points_cam: torch.Tensor, K: torch.Tensor, dist: torch.Tenso
     Returns:
         ``[..., 2]`` pixels ``(x, y)``.
     """
-    K = _align("K", K, points_cam, 2)
-    dist = _align("dist", dist, points_cam, 1)
+    K = align_to_points("K", K, points_cam, 2)
+    dist = align_to_points("dist", dist, points_cam, 1)
     x, y, z = points_cam.unbind(-1)
     rho = torch.sqrt(x * x + y * y)
     theta = torch.atan2(rho, z)
@@ -138,8 +130,8 @@ def unproject_fisheye(pixels: torch.Tensor, K: torch.Tensor, dist: torch.Tensor,
     Inverts ``theta_d(theta)`` with vectorised Newton iterations started at ``theta = theta_d``. ``K [*C, 3, 3]`` and
     ``dist [*C, 4]`` line up with the pixels' leading dims as in :func:`project_fisheye`.
     """
-    K = _align("K", K, pixels, 2)
-    dist = _align("dist", dist, pixels, 1)
+    K = align_to_points("K", K, pixels, 2)
+    dist = align_to_points("dist", dist, pixels, 1)
     a = (pixels[..., 0] - K[..., 0, 2]) / K[..., 0, 0]
     b = (pixels[..., 1] - K[..., 1, 2]) / K[..., 1, 1]
     theta_d = torch.sqrt(a * a + b * b)
