@@ -68,9 +68,9 @@ def _download_from_hub(repo_id: str) -> Path:
     for name in WEIGHT_FILES[:2]:
         try:
             return Path(hf_hub_download(repo_id, name))
+        except LocalEntryNotFoundError as err:  # offline and not cached (a subclass of EntryNotFoundError)
+            raise _offline_error(repo_id, name, err) from err
         except (EntryNotFoundError, RepositoryNotFoundError) as err:
-            if isinstance(err, LocalEntryNotFoundError):  # offline and not cached
-                raise _offline_error(repo_id, name, err) from err
             last_err = err
         except Exception as err:  # proxy, TLS or HTTP errors: explain how to get the file by hand
             raise _offline_error(repo_id, name, err) from err
