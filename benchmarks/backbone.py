@@ -29,15 +29,15 @@ def parse_shape(text: str) -> tuple[int, int, int]:
     return s, h, w
 
 
-def build(config: str, device: str, dtype: torch.dtype, aggregator_only: bool):
+def build(config: str, device: str, aggregator_only: bool):
+    """Float32 weights; bfloat16 runs under autocast, as training with bf16-mixed does."""
     from vggt_ft.backbone import VGGT
 
     kwargs = dict(enable_camera=True, enable_depth=not aggregator_only, enable_point=not aggregator_only,
                   enable_track=False)
     torch.manual_seed(0)
     with torch.device(device):
-        model = VGGT(config, **kwargs)
-    return model.to(dtype=torch.float32 if dtype == torch.bfloat16 else dtype)
+        return VGGT(config, **kwargs)
 
 
 def run_once(model, images: torch.Tensor, mode: str, train: bool, dtype: torch.dtype) -> None:
@@ -69,7 +69,7 @@ def measure(args, shape, mode: str) -> dict:
         cmd += ["--aggregator-only"] if args.aggregator_only else []
         return json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
     dtype = getattr(torch, args.dtype)
-    model = build(args.config, args.device, dtype, args.aggregator_only)
+    model = build(args.config, args.device, args.aggregator_only)
     S, H, W = shape
     images = torch.rand(1, S, 3, H, W, device=args.device)
     if args.device == "cuda":

@@ -21,7 +21,7 @@ import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch.utils.data import Dataset
 
-from vggt_ft.backbone.geometry import align_to_points, closed_form_inverse_se3, project_points, world_to_camera
+from vggt_ft.backbone.geometry import align_to_points, camera_to_world, closed_form_inverse_se3, project_points, world_to_camera
 
 __all__ = ["SceneConfig", "SyntheticScenes", "project_fisheye", "render_scene", "unproject_fisheye"]
 
@@ -420,7 +420,6 @@ def render_scene(cfg: SceneConfig) -> dict[str, torch.Tensor]:
                                 torch.ones(H * W, dtype=f64)], dim=-1)
         rays_cam = rays_cam / rays_cam.norm(dim=-1, keepdim=True)
 
-    cam_from_world = extrinsics
     world_from_cam = closed_form_inverse_se3(extrinsics)
     light = torch.tensor(_LIGHT, dtype=f64)
     light = light / light.norm()
@@ -442,8 +441,7 @@ def render_scene(cfg: SceneConfig) -> dict[str, torch.Tensor]:
     valid = torch.stack(valids)
     cam_points = ray_depth[..., None] * rays_cam.reshape(H, W, 3)
     depth = cam_points[..., 2]
-    # Row vectors times R apply R^T: world = R^T (p_cam - t).
-    world_points = (cam_points - cam_from_world[:, None, None, :, 3]) @ cam_from_world[:, None, :, :3]
+    world_points = camera_to_world(cam_points, extrinsics)
     world_points = torch.where(valid[..., None], world_points, torch.zeros_like(world_points))
 
     intrinsics = K.expand(S, 3, 3)
