@@ -1,0 +1,462 @@
+"""COLMAP reconstructions as geometry fine-tuning scenes.
+
+A scene folder holds ``images/`` (files named as in the model), a sparse model in ``sparse/`` or ``sparse/0/``
+(``cameras``, ``images``, ``points3D`` as ``.bin`` or ``.txt``; binary is preferred when both exist) and optionally
+MVS depth maps ``stereo/depth_maps/<image name>.geometric.bin`` -- the layout of a COLMAP dense workspace.
+
+Facts about COLMAP used here (from its documentation):
+
+- image poses are ``qw qx qy qz tx ty tz`` world-to-camera, i.e. OpenCV camera-from-world ``[R | t]``;
+- COLMAP places the centre of the top-left pixel at ``(0.5, 0.5)``, so principal points (and 2D observations)
+  are shifted by -0.5 into vggt-ft's integer-at-pixel-centre convention;
+- depth maps are an ASCII header ``width&height&channels&`` followed by float32 values in column-major
+  ``(width, height, channels)`` order, i.e. row-major ``[channels, height, width]``.
+
+Camera models: SIMPLE_PINHOLE and PINHOLE are used as they are. SIMPLE_RADIAL, RADIAL and OPENCV (whose radial and
+tangential terms are OpenCV's) are undistorted with OpenCV onto a pinhole camera with the same focal lengths and
+principal point (images bilinearly, MVS depth nearest-neighbour). Other models raise ``ValueError`` naming the model.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from ..backbone.geometry import quat_to_mat
+from ..backbone.images import _read_rgb
+from .transforms import reference_target_hw, resize_nearest, sample_frames, scene_item, views_to_scene
+
+__all__ = [
+    "CAMERA_MODELS", "ColmapCamera", "ColmapImage", "ColmapModel", "ColmapScenes", "camera_intrinsics",
+    "find_sparse_dir", "image_extrinsics", "read_cameras", "read_depth_map", "read_images", "read_model",
+    "read_points3d",
+]
+
+# COLMAP model id -> (name, number of parameters).
+CAMERA_MODELS = {
+    0: ("SIMPLE_PINHOLE", 3), 1: ("PINHOLE", 4), 2: ("SIMPLE_RADIAL", 4), 3: ("RADIAL", 5), 4: ("OPENCV", 8),
+    5: ("OPENCV_FISHEYE", 8), 6: ("FULL_OPENCV", 12), 7: ("FOV", 5), 8: ("SIMPLE_RADIAL_FISHEYE", 4),
+    9: ("RADIAL_FISHEYE", 5), 10: ("THIN_PRISM_FISHEYE", 12),
+}
+_MODEL_PARAMS = {name: count for name, count in CAMERA_MODELS.values()}
+SUPPORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+
+
+@dataclass
+class ColmapCamera:
+    """One COLMAP camera: ``params`` in COLMAP's order for ``model``, in COLMAP's pixel convention."""
+
+    id: int
+    model: str
+    width: int
+    height: int
+    params: np.ndarray
+
+
+@dataclass
+class ColmapImage:
+    """One registered image: ``qvec`` (w, x, y, z) and ``tvec`` world-to-camera; ``xys [N, 2]`` observations in
+    COLMAP pixels and ``point3d_ids [N]`` (-1 where unmatched)."""
+
+    id: int
+    qvec: np.ndarray
+    tvec: np.ndarray
+    camera_id: int
+    name: str
+    xys: np.ndarray
+    point3d_ids: np.ndarray
+
+
+@dataclass
+class ColmapModel:
+    """A sparse model; ``points3d`` (``ids [P]`` int64, ``xyz [P, 3]`` float64) is read on first use."""
+
+    path: Path
+    cameras: dict[int, ColmapCamera]
+    images: dict[int, ColmapImage]
+    _points3d: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def points3d(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._points3d is None:
+            self._points3d = read_points3d(_model_file(self.path, "points3D"))
+        return self._points3d
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Reading
+# --------------------------------------------------------------------------------------------------------------
+
+
+class _Bytes:
+    """Little-endian reads from a whole binary file, with errors naming the file when it ends early."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.data, self.offset = path, path.read_bytes(), 0
+
+    def read(self, fmt: str, what: str) -> tuple:
+        size = struct.calcsize("<" + fmt)
+        if self.offset + size > len(self.data):
+            raise ValueError(
+                f"{self.path}: truncated file: needs {size} more bytes for {what} at byte {self.offset}, "
+                f"file has {len(self.data)} bytes"
+            )
+        values = struct.unpack_from("<" + fmt, self.data, self.offset)
+        self.offset += size
+        return values
+
+    def array(self, dtype: str, count: int, what: str) -> np.ndarray:
+        raw = self.read(f"{count * np.dtype(dtype).itemsize}s", what)[0]
+        return np.frombuffer(raw, dtype=np.dtype(dtype).newbyteorder("<")).copy()
+
+    def string(self, what: str) -> str:
+        end = self.data.find(b"\0", self.offset)
+        if end < 0:
+            raise ValueError(f"{self.path}: truncated file: unterminated {what} at byte {self.offset}")
+        text = self.data[self.offset : end].decode("utf-8")
+        self.offset = end + 1
+        return text
+
+    def finish(self) -> None:
+        if self.offset != len(self.data):
+            raise ValueError(f"{self.path}: {len(self.data) - self.offset} unexpected trailing bytes")
+
+
+def _text_lines(path: Path) -> list[tuple[int, str]]:
+    """Numbered lines with comments removed; blank lines are kept (an image's observation line may be empty)."""
+    lines = path.read_text().splitlines()
+    return [(number, line.strip()) for number, line in enumerate(lines, 1) if not line.lstrip().startswith("#")]
+
+
+def _parse_error(path: Path, number: int, expected: str, line: str) -> ValueError:
+    return ValueError(f"{path}:{number}: expected {expected}, got {line!r}")
+
+
+def _check_camera(path: Path, camera_id: int, model: str, params: np.ndarray) -> None:
+    if model not in _MODEL_PARAMS:
+        raise ValueError(f"{path}: camera {camera_id} has unknown camera model {model!r}")
+    if len(params) != _MODEL_PARAMS[model]:
+        raise ValueError(
+            f"{path}: camera {camera_id} ({model}) needs {_MODEL_PARAMS[model]} parameters, got {len(params)}"
+        )
+
+
+def read_cameras(path: str | os.PathLike) -> dict[int, ColmapCamera]:
+    """Read ``cameras.bin`` or ``cameras.txt`` (by suffix)."""
+    path = Path(path)
+    cameras = {}
+    if path.suffix == ".bin":
+        data = _Bytes(path)
+        for _ in range(data.read("Q", "the camera count")[0]):
+            camera_id, model_id, width, height = data.read("iiQQ", "a camera header")
+            if model_id not in CAMERA_MODELS:
+                raise ValueError(f"{path}: camera {camera_id} has unknown camera model id {model_id}")
+            model, count = CAMERA_MODELS[model_id]
+            params = data.array("f8", count, f"camera {camera_id}'s parameters")
+            cameras[camera_id] = ColmapCamera(camera_id, model, int(width), int(height), params)
+        data.finish()
+        return cameras
+    for number, line in _text_lines(path):
+        if not line:
+            continue
+        fields = line.split()
+        try:
+            camera_id, model, width, height = int(fields[0]), fields[1], int(fields[2]), int(fields[3])
+            params = np.array([float(v) for v in fields[4:]], dtype=np.float64)
+        except (IndexError, ValueError):
+            raise _parse_error(path, number, "CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]", line) from None
+        _check_camera(path, camera_id, model, params)
+        cameras[camera_id] = ColmapCamera(camera_id, model, width, height, params)
+    return cameras
+
+
+def read_images(path: str | os.PathLike) -> dict[int, ColmapImage]:
+    """Read ``images.bin`` or ``images.txt`` (by suffix)."""
+    path = Path(path)
+    images = {}
+    if path.suffix == ".bin":
+        data = _Bytes(path)
+        for _ in range(data.read("Q", "the image count")[0]):
+            image_id, qw, qx, qy, qz, tx, ty, tz, camera_id = data.read("idddddddi", "an image header")
+            name = data.string(f"image {image_id}'s name")
+            count = data.read("Q", f"image {image_id}'s observation count")[0]
+            raw = data.read(f"{count * 24}s", f"image {image_id}'s {count} observations")[0]
+            obs = np.frombuffer(raw, dtype=np.dtype([("xy", "<f8", 2), ("id", "<i8")]))
+            images[image_id] = ColmapImage(image_id, np.array([qw, qx, qy, qz]), np.array([tx, ty, tz]), camera_id,
+                                           name, obs["xy"].copy(), obs["id"].copy())
+        data.finish()
+        return images
+    lines = _text_lines(path)
+    # Skip blank lines between records but not the (possibly empty) observation line that follows a header.
+    i = 0
+    while i < len(lines):
+        number, line = lines[i]
+        if not line:
+            i += 1
+            continue
+        fields = line.split(maxsplit=9)
+        try:
+            image_id, camera_id, name = int(fields[0]), int(fields[8]), fields[9]
+            pose = np.array([float(v) for v in fields[1:8]], dtype=np.float64)
+        except (IndexError, ValueError):
+            raise _parse_error(path, number, "IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME", line) from None
+        obs_number, obs_line = lines[i + 1] if i + 1 < len(lines) else (number + 1, "")
+        try:
+            values = obs_line.split()
+            xys = np.array([float(v) for v in values[0::3] + values[1::3]], dtype=np.float64)
+            xys = xys.reshape(2, -1).T if len(values) else np.zeros((0, 2))
+            ids = np.array([int(v) for v in values[2::3]], dtype=np.int64)
+            if len(values) % 3:
+                raise ValueError
+        except ValueError:
+            raise _parse_error(path, obs_number, "POINTS2D[] as (X, Y, POINT3D_ID)", obs_line) from None
+        images[image_id] = ColmapImage(image_id, pose[:4], pose[4:], camera_id, name.strip(), xys, ids)
+        i += 2
+    return images
+
+
+def read_points3d(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
+    """Read ``points3D.bin`` or ``points3D.txt`` (by suffix) as ``(ids [P] int64, xyz [P, 3] float64)``; colours,
+    errors and tracks are skipped."""
+    path = Path(path)
+    ids, xyz = [], []
+    if path.suffix == ".bin":
+        data = _Bytes(path)
+        for _ in range(data.read("Q", "the point count")[0]):
+            point_id, x, y, z, _r, _g, _b, _error, track = data.read("QdddBBBdQ", "a 3D point")
+            data.read(f"{track * 8}s", f"point {point_id}'s track of {track} observations")
+            ids.append(point_id)
+            xyz.append((x, y, z))
+        data.finish()
+    else:
+        for number, line in _text_lines(path):
+            if not line:
+                continue
+            fields = line.split()
+            try:
+                ids.append(int(fields[0]))
+                xyz.append(tuple(float(v) for v in fields[1:4]))
+                if len(fields) < 8 or (len(fields) - 8) % 2:
+                    raise ValueError
+            except (IndexError, ValueError):
+                raise _parse_error(path, number, "POINT3D_ID X Y Z R G B ERROR TRACK[]", line) from None
+    return np.array(ids, dtype=np.int64), np.array(xyz, dtype=np.float64).reshape(-1, 3)
+
+
+def read_depth_map(path: str | os.PathLike) -> np.ndarray:
+    """Read a COLMAP MVS ``.bin`` depth map as ``[H, W]`` float32 (channel 0 of a multi-channel map)."""
+    path = Path(path)
+    data = path.read_bytes()
+    parts = data.split(b"&", 3)
+    try:
+        width, height, channels = (int(v) for v in parts[:3])
+        body = parts[3]
+    except (IndexError, ValueError):
+        raise ValueError(f"{path}: expected a COLMAP array header 'width&height&channels&'") from None
+    expected = width * height * channels * 4
+    if len(body) != expected or min(width, height, channels) <= 0:
+        raise ValueError(
+            f"{path}: expected {expected} bytes of float32 data for {width}x{height}x{channels}, got {len(body)}"
+        )
+    # Column-major (width, height, channels) is row-major (channels, height, width).
+    return np.frombuffer(body, dtype="<f4").reshape(channels, height, width)[0].copy()
+
+
+def find_sparse_dir(root: str | os.PathLike) -> Path:
+    """The sparse model folder of a scene: ``root/sparse`` if it holds a model, else ``root/sparse/0``."""
+    root = Path(root)
+    for candidate in (root / "sparse", root / "sparse" / "0"):
+        if any((candidate / f"cameras{ext}").is_file() for ext in (".bin", ".txt")):
+            return candidate
+    raise FileNotFoundError(
+        f"{root}: no COLMAP sparse model: expected cameras.bin or cameras.txt in {root / 'sparse'} "
+        f"or {root / 'sparse' / '0'}"
+    )
+
+
+def _model_file(sparse_dir: Path, stem: str) -> Path:
+    for ext in (".bin", ".txt"):
+        if (sparse_dir / f"{stem}{ext}").is_file():
+            return sparse_dir / f"{stem}{ext}"
+    raise FileNotFoundError(f"{sparse_dir}: missing {stem}.bin or {stem}.txt")
+
+
+def read_model(sparse_dir: str | os.PathLike) -> ColmapModel:
+    """Read the cameras and images of a sparse model (points are read when first needed)."""
+    sparse_dir = Path(sparse_dir)
+    cameras = read_cameras(_model_file(sparse_dir, "cameras"))
+    images_file = _model_file(sparse_dir, "images")
+    images = read_images(images_file)
+    for image in images.values():
+        if image.camera_id not in cameras:
+            raise ValueError(f"{images_file}: image {image.name!r} uses camera {image.camera_id}, not in the model")
+    return ColmapModel(sparse_dir, cameras, images)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Conversion to vggt-ft cameras
+# --------------------------------------------------------------------------------------------------------------
+
+
+def camera_intrinsics(camera: ColmapCamera, source: str | os.PathLike = "cameras") -> tuple[np.ndarray, np.ndarray]:
+    """``(K [3, 3], distortion [4])``: pinhole matrix in vggt-ft pixels (principal point shifted by -0.5) and
+    OpenCV's ``k1 k2 p1 p2`` (all zero for pinhole models). ``source`` names the file in errors."""
+    p, model = camera.params, camera.model
+    if model == "SIMPLE_PINHOLE":
+        (fx, cx, cy), fy, dist = p, p[0], (0, 0, 0, 0)
+    elif model == "PINHOLE":
+        (fx, fy, cx, cy), dist = p, (0, 0, 0, 0)
+    elif model == "SIMPLE_RADIAL":
+        (fx, cx, cy, k1), fy = p, p[0]
+        dist = (k1, 0, 0, 0)
+    elif model == "RADIAL":
+        (fx, cx, cy, k1, k2), fy = p, p[0]
+        dist = (k1, k2, 0, 0)
+    elif model == "OPENCV":
+        fx, fy, cx, cy, *dist = p
+    else:
+        raise ValueError(
+            f"{source}: camera {camera.id} uses camera model {model}, which is not supported "
+            f"(supported: {', '.join(SUPPORTED_MODELS)})"
+        )
+    K = np.array([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0.0, 0.0, 1.0]], dtype=np.float64)
+    return K, np.asarray(dist, dtype=np.float64)
+
+
+def image_extrinsics(image: ColmapImage) -> np.ndarray:
+    """OpenCV camera-from-world ``[3, 4]`` float64 of a COLMAP image."""
+    qw, qx, qy, qz = image.qvec
+    rotation = quat_to_mat(torch.tensor([qx, qy, qz, qw], dtype=torch.float64)).numpy()
+    return np.concatenate([rotation, image.tvec[:, None]], axis=1)
+
+
+def _undistort(image: np.ndarray, depth: np.ndarray | None, K: np.ndarray, dist: np.ndarray):
+    """Undistort onto the pinhole camera ``K``: image bilinearly, depth nearest so depths never blend."""
+    h, w = image.shape[:2]
+    map_x, map_y = cv2.initUndistortRectifyMap(K, dist, None, K, (w, h), cv2.CV_32FC1)
+    image = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    if depth is not None:
+        depth = cv2.remap(depth, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return image, depth
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Dataset
+# --------------------------------------------------------------------------------------------------------------
+
+
+class ColmapScenes(Dataset):
+    """COLMAP scene folders as a dataset of multi-frame scenes, each item a dict like ``render_scene``'s.
+
+    Args:
+        roots: scene folders (see the module docstring for the layout).
+        num_frames: frames per item when the item is a plain index.
+        out_hw: fixed output ``(H, W)``; by default :func:`reference_target_hw` of the first sampled frame's size
+            with ``long_side``.
+        long_side: long output side when ``out_hw`` is not given (a multiple of 14).
+        seed: base seed of the frame sampling; an item's frames depend on ``(seed, epoch, index, num_frames)``.
+        centre_principal_point: process like the reference trainer (principal point moved to the centre);
+            otherwise scale-and-centre-crop.
+        use_mvs_depth: read ``stereo/depth_maps/<name>.geometric.bin`` when present; else (or when absent) depth
+            is sparse: each image's observed 3D points projected into the final frame, at their rounded pixels.
+
+    Items: ``index`` or ``(index, num_frames)`` (the framework's batch sampler). Returned tensors (``S`` frames):
+    ``images [S, 3, H, W]``, ``depth [S, H, W]``, ``world_points`` / ``cam_points [S, H, W, 3]``,
+    ``valid [S, H, W]`` bool, ``extrinsics [S, 3, 4]`` (the model's world frame), ``intrinsics [S, 3, 3]``.
+    """
+
+    def __init__(
+        self,
+        roots: Sequence[str | os.PathLike],
+        num_frames: int = 8,
+        out_hw: Sequence[int] | None = None,
+        long_side: int = 518,
+        seed: int = 0,
+        centre_principal_point: bool = True,
+        use_mvs_depth: bool = True,
+    ) -> None:
+        if isinstance(roots, (str, os.PathLike)):
+            roots = [roots]
+        if not roots:
+            raise ValueError("ColmapScenes needs at least one scene folder")
+        self.roots = [Path(root) for root in roots]
+        self.num_frames, self.out_hw, self.long_side = int(num_frames), out_hw, int(long_side)
+        self.seed, self.epoch = int(seed), 0
+        self.centre_principal_point, self.use_mvs_depth = centre_principal_point, use_mvs_depth
+        self.models, self.frames = [], []
+        for root in self.roots:
+            model = read_model(find_sparse_dir(root))
+            if not model.images:
+                raise ValueError(f"{model.path}: the model has no registered images")
+            cameras_file = _model_file(model.path, "cameras")
+            for camera_id in {image.camera_id for image in model.images.values()}:
+                camera_intrinsics(model.cameras[camera_id], cameras_file)  # reject unsupported models up front
+            self.models.append(model)
+            self.frames.append(sorted(model.images, key=lambda i: model.images[i].name))
+
+    def __len__(self) -> int:
+        return len(self.roots)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Draw different frames for the same item in a new epoch."""
+        self.epoch = int(epoch)
+
+    def load_view(self, scene: int, image_id: int) -> dict:
+        """One frame at its own resolution: ``image [3, H, W]``, ``intrinsics``, ``extrinsics`` and either
+        ``depth [H, W]`` (MVS) or ``sparse_points [N, 3]`` (camera frame)."""
+        root, model = self.roots[scene], self.models[scene]
+        info = model.images[image_id]
+        camera = model.cameras[info.camera_id]
+        K, dist = camera_intrinsics(camera, _model_file(model.path, "cameras"))
+        image = _read_rgb(root / "images" / info.name)
+        if image.shape[:2] != (camera.height, camera.width):
+            raise ValueError(
+                f"{root / 'images' / info.name}: image is {image.shape[1]}x{image.shape[0]}, but camera "
+                f"{camera.id} in {model.path} is {camera.width}x{camera.height}"
+            )
+        depth_path = root / "stereo" / "depth_maps" / f"{info.name}.geometric.bin"
+        depth = None
+        if self.use_mvs_depth and depth_path.is_file():
+            depth = read_depth_map(depth_path)
+            if depth.shape != image.shape[:2]:
+                # COLMAP may compute depth at a reduced size (max_image_size): same camera, scaled.
+                depth = resize_nearest(torch.from_numpy(depth), image.shape[:2]).numpy()
+        if dist.any():
+            image, depth = _undistort(image, depth, K, dist)
+        extrinsics = image_extrinsics(info)
+        view = {
+            "image": torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1),
+            "intrinsics": torch.from_numpy(K),
+            "extrinsics": torch.from_numpy(extrinsics),
+        }
+        if depth is not None:
+            view["depth"] = torch.from_numpy(depth)
+        else:
+            ids, xyz = model.points3d
+            order = np.argsort(ids)
+            observed = np.unique(info.point3d_ids[info.point3d_ids >= 0])
+            rows = np.searchsorted(ids[order], observed)
+            rows = rows[(rows < len(ids)) & (ids[order][np.minimum(rows, len(ids) - 1)] == observed)]
+            world = xyz[order][rows]
+            view["sparse_points"] = torch.from_numpy(world @ extrinsics[:, :3].T + extrinsics[:, 3])
+        return view
+
+    def __getitem__(self, item) -> dict[str, torch.Tensor]:
+        index, num_frames = scene_item(item, self.num_frames)
+        if not 0 <= index < len(self):
+            raise IndexError(f"scene index {index} out of range for {len(self)} COLMAP scenes")
+        rng = np.random.default_rng([self.seed, self.epoch, index, num_frames])
+        frames = self.frames[index]
+        views = [self.load_view(index, frames[i]) for i in sample_frames(len(frames), num_frames, rng)]
+        out_hw = self.out_hw
+        if out_hw is None:
+            out_hw = reference_target_hw(*views[0]["image"].shape[1:], long_side=self.long_side)
+        return views_to_scene(views, out_hw, self.centre_principal_point)
