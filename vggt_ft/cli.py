@@ -1,8 +1,10 @@
 """The ``vggt-ft`` command.
 
-``vggt-ft infer IMAGES --out preds.npz``: run a VGGT on a folder (or list) of images and save its
-predictions. The fine-tuning commands (``fit``, ``validate``, ``test``, ``predict`` on recipes) build on the
-same backbone and come with the training framework.
+- ``vggt-ft fit|validate|test|predict RECIPE [MORE.yaml ...] [--key.path=value ...]``: LightningCLI on a
+  recipe (a built-in name such as ``geometry`` or ``nvs``, or a YAML file); later files and flags override
+  earlier ones. Everything LightningCLI offers works (``--print_config``, ``--ckpt_path last``, ...).
+- ``vggt-ft export CKPT --out model.safetensors``: a plain VGGT checkpoint from a fine-tuning checkpoint.
+- ``vggt-ft infer IMAGES --out preds.npz``: run a VGGT on a folder (or list) of images.
 """
 
 from __future__ import annotations
@@ -63,7 +65,9 @@ def infer(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="vggt-ft", description="Fine-tune and run VGGT.")
+    parser = argparse.ArgumentParser(prog="vggt-ft", description="Fine-tune and run VGGT.",
+                                     epilog="Training: vggt-ft {fit,validate,test,predict} RECIPE [MORE.yaml ...] "
+                                            "[--key=value ...]; built-in recipes: " + ", ".join(builtin_recipes()))
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("infer", help="predict cameras, depth and points for a set of images")
     p.add_argument("images", nargs="+", help="a folder of images, or image files")
@@ -74,16 +78,76 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, default=518, help="target width (crop) or longest side (pad), multiple of 14")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.set_defaults(func=infer)
+    p = sub.add_parser("export", help="write a fine-tuning checkpoint as a plain VGGT state dict (.safetensors)")
+    p.add_argument("checkpoint", help="a Lightning checkpoint written by vggt-ft fit")
+    p.add_argument("--out", required=True, help="output .safetensors (task-only heads go to <out stem>.task.safetensors)")
+    p.set_defaults(func=export)
     return parser
 
 
+def export(args: argparse.Namespace) -> int:
+    from vggt_ft.export import export_checkpoint
+
+    written = export_checkpoint(args.checkpoint, args.out)
+    for kind, path in written.items():
+        print(f"{kind:8s} {path}")
+    return 0
+
+
+LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in LIGHTNING_COMMANDS:
+        from vggt_ft.lightning_cli import run_lightning
+
+        try:
+            argv = expand_recipes(argv)
+        except FileNotFoundError as err:
+            print(f"vggt-ft {argv[0]}: error: {err}", file=sys.stderr)
+            return 2
+        return run_lightning(argv)
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except (ValueError, FileNotFoundError) as err:
         print(f"vggt-ft {args.command}: error: {err}", file=sys.stderr)
         return 2
+
+
+RECIPES_DIR = Path(__file__).resolve().parents[1] / "recipes"
+
+
+def builtin_recipes() -> list[str]:
+    return sorted(p.stem for p in RECIPES_DIR.glob("*.yaml")) if RECIPES_DIR.is_dir() else []
+
+
+def resolve_recipe(name: str) -> Path:
+    """A YAML path as given, or the name of a built-in recipe (``recipes/<name>.yaml``)."""
+    path = Path(name).expanduser()
+    if path.is_file():
+        return path
+    if path.suffix in (".yaml", ".yml") or "/" in name:
+        raise FileNotFoundError(f"recipe file not found: {name}")
+    builtin = RECIPES_DIR / f"{name}.yaml"
+    if builtin.is_file():
+        return builtin
+    raise FileNotFoundError(f"{name!r} is neither a YAML file nor a built-in recipe ({', '.join(builtin_recipes())})")
+
+
+def expand_recipes(argv: list[str]) -> list[str]:
+    """``[cmd, a.yaml, b, --x=1]`` -> ``[cmd, --config, a.yaml, --config, recipes/b.yaml, --x=1]``.
+
+    Positional recipes are the arguments between the subcommand and the first flag.
+    """
+    command, rest = argv[0], argv[1:]
+    out = [command]
+    i = 0
+    while i < len(rest) and not rest[i].startswith("-"):
+        out += ["--config", str(resolve_recipe(rest[i]))]
+        i += 1
+    return out + rest[i:]
 
 
 if __name__ == "__main__":

@@ -34,10 +34,11 @@ from .geometry import (
 )
 from .images import load_and_preprocess_images
 from .model import VGGT
+from .module import VGGTBackbone
 from .weights import CheckpointMismatchError, load_into, read_state_dict, resolve_weights
 
 __all__ = [
-    "VGGT", "VGGTConfig", "Aggregator", "available_presets", "CheckpointMismatchError", "load_into",
+    "VGGT", "VGGTBackbone", "VGGTConfig", "Aggregator", "available_presets", "CheckpointMismatchError", "load_into",
     "read_state_dict", "resolve_weights", "load_and_preprocess_images", "extri_intri_to_pose_encoding",
     "pose_encoding_to_extri_intri", "depth_to_world_points",
 ]

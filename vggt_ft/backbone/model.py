@@ -81,7 +81,8 @@ class VGGT(nn.Module):
         quaternion xyzw and FoV (h, w) of OpenCV camera-from-world cameras in frame 0's coordinates;
         ``depth`` [B, S, H, W, 1], ``depth_conf`` [B, S, H, W]; ``world_points`` [B, S, H, W, 3],
         ``world_points_conf`` [B, S, H, W]; with ``query_points``: ``track`` [B, S, N, 2] pixels (x, y),
-        ``vis`` and ``conf`` [B, S, N] in (0, 1); ``aggregated_tokens`` {layer: [B, S, P, 2C]} when
+        ``vis`` and ``conf`` [B, S, N] in (0, 1), ``track_list`` (every iteration, for training);
+        ``aggregated_tokens`` {layer: [B, S, P, 2C]} when
         ``extra_layers`` asks for layers; and in eval mode ``images`` (the input), as the reference does.
         """
         images = check_images(images, self.config.patch_size)
@@ -109,6 +110,7 @@ class VGGT(nn.Module):
         if self.track_head is not None and query_points is not None:
             track_list, out["vis"], out["conf"] = self.track_head(tokens, (H, W), patch_start_idx, query_points)
             out["track"] = track_list[-1]
+            out["track_list"] = track_list
         if extra:
             out["aggregated_tokens"] = {i: tokens[i] for i in extra}
         if not self.training:

@@ -501,5 +501,11 @@ class SyntheticScenes(Dataset):
             raise IndexError(f"scene index {index} out of range for {self.num_scenes} scenes")
         return dataclasses.replace(self.cfg_template, seed=self.seed + index)
 
-    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+    def __getitem__(self, index: int | tuple[int, int]) -> dict[str, torch.Tensor]:
+        """Scene ``index``, or ``(index, num_frames)`` as :class:`~vggt_ft.data.batching.FrameBudgetBatchSampler`
+        asks: that seed rendered with ``num_frames`` frames (deterministic, but the frame count is part of the
+        scene's draw, so the objects differ from those of the template's frame count)."""
+        if isinstance(index, (tuple, list)):
+            index, num_frames = index
+            return render_scene(dataclasses.replace(self.config(int(index)), num_frames=int(num_frames)))
         return render_scene(self.config(index))

@@ -1,0 +1,90 @@
+"""Variable-frame batching under an image budget, across ranks and across a resume."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.utils.data import Dataset
+
+from vggt_ft.data import FrameBudgetBatchSampler, ResumableDataLoader, SceneDataModule
+
+
+@pytest.mark.parametrize("frames,max_images", [((2, 24), 48), ((1, 1), 4), ((3, 5), 10)])
+def test_batches_respect_the_image_budget_and_share_a_frame_count(frames, max_images):
+    sampler = FrameBudgetBatchSampler(100, max_images, frames, seed=1)
+    batches = list(sampler)
+    assert len(batches) == len(sampler)
+    counts = set()
+    for batch in batches:
+        sizes = {n for _, n in batch}
+        assert len(sizes) == 1
+        (n,) = sizes
+        assert frames[0] <= n <= frames[1]
+        assert len(batch) == max(1, max_images // n)
+        assert len(batch) * n <= max(max_images, n)
+        counts.add(n)
+        assert all(0 <= i < 100 for i, _ in batch)
+    if frames[0] < frames[1]:
+        assert len(counts) > 1, "the frame count should vary between batches"
+
+
+def test_epochs_differ_and_are_reproducible():
+    a = FrameBudgetBatchSampler(50, 12, (2, 6), seed=3)
+    b = FrameBudgetBatchSampler(50, 12, (2, 6), seed=3)
+    first = list(a)
+    assert first == list(b)
+    a.set_epoch(1)
+    assert list(a) != first
+
+
+@pytest.mark.parametrize("world", [2, 3])
+def test_ranks_agree_on_the_number_of_batches_and_split_the_global_list(world):
+    samplers = [FrameBudgetBatchSampler(37, 12, (2, 6), seed=5, num_replicas=world, rank=r) for r in range(world)]
+    lengths = {len(s) for s in samplers}
+    assert len(lengths) == 1
+    per_rank = [list(s) for s in samplers]
+    assert {len(b) for b in per_rank} == lengths
+    global_batches = samplers[0].global_batches()
+    for r, batches in enumerate(per_rank):
+        assert batches == global_batches[r::world][: len(batches)]
+
+
+def test_bad_sampler_arguments_are_named():
+    with pytest.raises(ValueError, match="frames"):
+        FrameBudgetBatchSampler(10, 12, (5, 2))
+    with pytest.raises(ValueError, match="max_images"):
+        FrameBudgetBatchSampler(10, 2, (4, 8))
+    with pytest.raises(ValueError, match="rank"):
+        FrameBudgetBatchSampler(10, 12, (2, 4), num_replicas=2, rank=2)
+
+
+class _Echo(Dataset):
+    def __len__(self):
+        return 20
+
+    def __getitem__(self, item):
+        index, frames = item
+        return {"index": torch.tensor(index), "frames": torch.tensor(frames)}
+
+
+def test_resumable_loader_skips_what_an_interrupted_epoch_consumed():
+    def loader():
+        return ResumableDataLoader(_Echo(), batch_sampler=FrameBudgetBatchSampler(20, 6, (1, 3), seed=0))
+
+    full = [b["index"].tolist() for b in loader()]
+    interrupted = loader()
+    it = iter(interrupted)
+    seen = [next(it)["index"].tolist() for _ in range(3)]
+    state = interrupted.state_dict()
+    assert state == {"consumed": 3}
+    resumed = loader()
+    resumed.load_state_dict(state)
+    rest = [b["index"].tolist() for b in resumed]
+    assert seen + rest == full
+    assert [b["index"].tolist() for b in resumed] == full, "the skip applies to the resumed epoch only"
+
+
+def test_datamodule_needs_the_split_it_is_asked_for():
+    dm = SceneDataModule(train=_Echo())
+    with pytest.raises(ValueError, match="data.init_args.val"):
+        dm.val_dataloader()

@@ -1,0 +1,105 @@
+"""Every recipe parses, prints its config and fits a few steps on CPU; bad recipes fail naming the key.
+
+Parametrized over ``recipes/*.yaml``, so a new recipe is covered by adding the file.
+"""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+import yaml
+
+from conftest import REPO
+from vggt_ft.cli import builtin_recipes, expand_recipes, main, resolve_recipe
+
+RECIPES = sorted((REPO / "recipes").glob("*.yaml"))
+
+
+def fast_overrides(tmp_path, steps: int = 2, extra: dict | None = None):
+    """A YAML layered over a recipe: a few steps, one validation batch, CSV logs under ``tmp_path``."""
+    trainer = {"max_steps": steps, "val_check_interval": steps, "check_val_every_n_epoch": None,
+               "limit_val_batches": 1, "log_every_n_steps": 1, "enable_progress_bar": False,
+               "default_root_dir": str(tmp_path / "run"),
+               "logger": [{"class_path": "lightning.pytorch.loggers.CSVLogger",
+                           "init_args": {"save_dir": str(tmp_path / "run"), "name": "csv"}}],
+               "callbacks": [{"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+                              "init_args": {"dirpath": str(tmp_path / "run" / "checkpoints"), "save_last": True}}]}
+    config = {"trainer": trainer}
+    for key, value in (extra or {}).items():
+        node = config
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    path = tmp_path / "fast.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return str(path)
+
+
+def test_recipes_exist_and_resolve_by_name():
+    assert RECIPES, "no recipes found"
+    assert set(builtin_recipes()) == {p.stem for p in RECIPES}
+    for recipe in RECIPES:
+        assert resolve_recipe(recipe.stem) == recipe
+        assert resolve_recipe(str(recipe)) == recipe
+
+
+def test_positional_recipes_become_configs_in_order(tmp_path):
+    extra = tmp_path / "more.yaml"
+    extra.write_text("trainer: {max_steps: 1}\n")
+    argv = expand_recipes(["fit", "geometry", str(extra), "--trainer.max_steps=3"])
+    assert argv == ["fit", "--config", str(REPO / "recipes" / "geometry.yaml"), "--config", str(extra),
+                    "--trainer.max_steps=3"]
+
+
+@pytest.mark.parametrize("recipe", RECIPES, ids=lambda p: p.stem)
+def test_recipe_prints_its_config(recipe, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", str(recipe), "--print_config"])
+    assert exit_info.value.code in (0, None)
+    config = yaml.safe_load(capsys.readouterr().out)
+    assert config["model"]["class_path"].startswith("vggt_ft.tasks.")
+    assert config["model"]["init_args"]["backbone"]["class_path"] == "vggt_ft.backbone.VGGTBackbone"
+
+
+@pytest.mark.parametrize("recipe", RECIPES, ids=lambda p: p.stem)
+def test_recipe_fits_a_few_steps_on_cpu(recipe, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["fit", str(recipe), fast_overrides(tmp_path)]) == 0
+    run = tmp_path / "run"
+    assert (run / "checkpoints" / "last.ckpt").is_file()
+    assert not list((run / "checkpoints").glob(".*.tmp")), "a temporary checkpoint file was left behind"
+    (metrics,) = run.glob("csv/version_*/metrics.csv")
+    rows = list(csv.DictReader(metrics.open()))
+    assert any(r.get("train/loss") for r in rows), "no training loss was logged"
+    assert any(k.startswith("val/") and r[k] for r in rows for k in r), "no validation metric was logged"
+    assert list((run / "images").rglob("*.png")), "no example images were logged"
+
+
+@pytest.mark.parametrize("flag,needle", [
+    ("--model.init_args.no_such_option=1", "no_such_option"),
+    ("--trainer.max_steps=many", "max_steps"),
+    ("--model.init_args.backbone.init_args.trainable=sideways", "trainable"),
+])
+def test_bad_recipe_values_exit_2_naming_the_key(flag, needle, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", "geometry", flag])
+    assert exit_info.value.code == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_unknown_key_in_a_recipe_file_is_named(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("model:\n  init_args:\n    backbone:\n      init_args:\n        heds: [camera]\n")
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", "geometry", str(bad)])
+    assert exit_info.value.code == 2
+    assert "heds" in capsys.readouterr().err
+
+
+def test_missing_recipe_exits_2(capsys):
+    assert main(["fit", "no-such-recipe"]) == 2
+    assert "no-such-recipe" in capsys.readouterr().err
+    assert main(["fit", "missing/file.yaml"]) == 2

@@ -1,0 +1,278 @@
+"""The training loop's guarantees: exact resume, slim and atomic checkpoints, non-finite steps, trainable
+policies, parameter groups, export, and DDP on CPU (gloo)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import lightning as L
+import pytest
+import torch
+from safetensors.torch import save_file
+from torch.utils.data import default_collate
+
+from conftest import REPO
+from test_recipes import fast_overrides
+from vggt_ft.backbone import VGGT, VGGTBackbone
+from vggt_ft.backbone.trainable import LoRAConfig
+from vggt_ft.checkpointing import SLIM_KEY, AtomicCheckpointIO
+from vggt_ft.cli import main
+from vggt_ft.data import SceneConfig, SceneDataModule, SyntheticScenes
+from vggt_ft.optim import WarmupCosine, param_groups
+from vggt_ft.tasks.base import NonFiniteLossError
+from vggt_ft.tasks.geometry import GeometryLoss, GeometryTask
+
+SMALL_SCENES = {"height": 28, "width": 28, "num_objects": 2, "num_tracks": 0}
+
+
+def small_data(frames=(2, 3), max_images=4, num_scenes=6) -> SceneDataModule:
+    train = SyntheticScenes(num_scenes, SceneConfig(**SMALL_SCENES), seed=0)
+    val = SyntheticScenes(2, SceneConfig(num_frames=2, **SMALL_SCENES), seed=1000)
+    return SceneDataModule(train=train, val=val, frames=frames, max_images=max_images, batch_size=2)
+
+
+def trainer(tmp_path, **kwargs) -> L.Trainer:
+    defaults = dict(max_steps=2, limit_val_batches=0, logger=False, enable_checkpointing=False,
+                    enable_progress_bar=False, enable_model_summary=False, default_root_dir=str(tmp_path),
+                    accelerator="cpu", devices=1)
+    return L.Trainer(**{**defaults, **kwargs})
+
+
+def tiny_weights(tmp_path) -> str:
+    path = tmp_path / "tiny.safetensors"
+    save_file(VGGT("tiny").state_dict(), str(path))
+    return str(path)
+
+
+# -- resume ----------------------------------------------------------------------------------------------------
+class CrashAtStep(L.Callback):
+    """Simulates a crash: raises once the optimiser has taken ``step`` steps (before that step's checkpoint)."""
+
+    def __init__(self, step: int) -> None:
+        self.step = step
+
+    def on_train_batch_end(self, trainer, *args) -> None:
+        if trainer.global_step == self.step:
+            raise RuntimeError("simulated crash")
+
+
+def _resume_run(tmp_path, name: str, crash_at: int | None = None, resume: bool = False):
+    run = tmp_path / name
+    callbacks = [{"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+                  "init_args": {"dirpath": str(run / "checkpoints"), "save_last": True, "every_n_train_steps": 3,
+                                "save_top_k": -1}}]
+    if crash_at is not None:
+        callbacks.insert(0, {"class_path": "test_training.CrashAtStep", "init_args": {"step": crash_at}})
+    data = {"class_path": "vggt_ft.data.SceneDataModule", "init_args": {
+        "train": {"class_path": "vggt_ft.data.SyntheticScenes",
+                  "init_args": {"num_scenes": 6, "cfg_template": SMALL_SCENES}},
+        "frames": [2, 3], "max_images": 4}}
+    overrides = fast_overrides(run, steps=9, extra={"trainer.limit_val_batches": 0, "trainer.callbacks": callbacks,
+                                                    "data": data, "trainer.val_check_interval": None})
+    argv = ["fit", "geometry", overrides, f"--trainer.default_root_dir={run}"]
+    if resume:
+        argv.append(f"--ckpt_path={run / 'checkpoints' / 'last.ckpt'}")
+    return main(argv), run
+
+
+def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert _resume_run(tmp_path, "straight")[0] == 0
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        _resume_run(tmp_path, "crashed", crash_at=5)
+    interrupted = torch.load(tmp_path / "crashed" / "checkpoints" / "last.ckpt", weights_only=False)
+    assert interrupted["global_step"] == 3
+    assert interrupted["loops"]["fit_loop"]["state_dict"].get("combined_loader"), "the loader position was not saved"
+    assert _resume_run(tmp_path, "crashed", resume=True)[0] == 0
+    a = torch.load(tmp_path / "straight" / "checkpoints" / "last.ckpt", weights_only=False)
+    b = torch.load(tmp_path / "crashed" / "checkpoints" / "last.ckpt", weights_only=False)
+    assert a["global_step"] == b["global_step"] == 9
+    assert a["epoch"] >= 1, "the run should cross an epoch boundary"
+    for key, value in a["state_dict"].items():
+        assert torch.equal(value, b["state_dict"][key]), key
+    for sa, sb in zip(a["optimizer_states"][0]["state"].values(), b["optimizer_states"][0]["state"].values()):
+        assert torch.equal(sa["exp_avg"], sb["exp_avg"])
+
+
+# -- checkpoints -----------------------------------------------------------------------------------------------
+def test_frozen_backbone_checkpoints_leave_out_the_weights_file(tmp_path):
+    weights = tiny_weights(tmp_path)
+    task = GeometryTask(VGGTBackbone("tiny", weights=weights, trainable="frozen", verbose=False))
+    t = trainer(tmp_path)
+    t.fit(task, datamodule=small_data())
+    path = tmp_path / "slim.ckpt"
+    t.save_checkpoint(path)
+    ckpt = torch.load(path, weights_only=False)
+    assert not any(k.startswith("backbone.model.aggregator.") for k in ckpt["state_dict"])
+    assert any(k.startswith("backbone.model.depth_head.") for k in ckpt["state_dict"])
+    assert ckpt[SLIM_KEY]["path"].endswith("tiny.safetensors")
+    assert not list(tmp_path.glob(".*.tmp"))
+
+    loaded = GeometryTask.load_from_checkpoint(path, backbone=VGGTBackbone("tiny", weights=weights, verbose=False))
+    for key, value in task.state_dict().items():
+        assert torch.equal(value, loaded.state_dict()[key]), key
+
+    with pytest.raises(ValueError, match="weights"):
+        GeometryTask.load_from_checkpoint(path, backbone=VGGTBackbone("tiny", verbose=False))
+
+
+def test_atomic_checkpoint_io_keeps_the_old_file_when_a_save_fails(tmp_path, monkeypatch):
+    io = AtomicCheckpointIO()
+    path = tmp_path / "a.ckpt"
+    io.save_checkpoint({"x": torch.ones(3)}, path)
+    real_save = torch.save
+
+    def broken(obj, f, *args, **kwargs):
+        real_save(obj, f, *args, **kwargs)
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", broken)
+    with pytest.raises(OSError):
+        io.save_checkpoint({"x": torch.zeros(3)}, path)
+    monkeypatch.setattr(torch, "save", real_save)
+    assert torch.equal(torch.load(path)["x"], torch.ones(3))
+    assert [p.name for p in tmp_path.iterdir()] == ["a.ckpt"]
+
+
+# -- non-finite losses -------------------------------------------------------------------------------------------
+class NaNLoss(GeometryLoss):
+    def __init__(self, bad_calls: set[int]) -> None:
+        super().__init__()
+        self.bad_calls, self.calls = bad_calls, 0
+
+    def forward(self, predictions, batch):
+        out = super().forward(predictions, batch)
+        if self.calls in self.bad_calls:
+            out["loss"] = out["loss"] * float("nan")
+        self.calls += 1
+        return out
+
+
+def test_a_non_finite_loss_skips_its_step_and_is_counted(tmp_path):
+    task = GeometryTask(VGGTBackbone("tiny", trainable="full", verbose=False), loss=NaNLoss({0}))
+    before = {k: v.clone() for k, v in task.state_dict().items()}
+    trainer(tmp_path, max_steps=1).fit(task, datamodule=small_data())
+    assert task.nonfinite_total == 1
+    assert all(torch.equal(before[k], v) for k, v in task.state_dict().items()), "the NaN batch moved the weights"
+    # Training goes on with the next (finite) batch.
+    task.loss.bad_calls = set()
+    trainer(tmp_path, max_steps=1).fit(task, datamodule=small_data())
+    assert any(not torch.equal(before[k], v) for k, v in task.state_dict().items())
+    assert all(torch.isfinite(v).all() for v in task.state_dict().values() if v.is_floating_point())
+
+
+def test_several_non_finite_losses_in_a_row_stop_the_run(tmp_path):
+    task = GeometryTask(VGGTBackbone("tiny", trainable="full", verbose=False), loss=NaNLoss({0, 1, 2}),
+                        max_nonfinite_steps=3)
+    with pytest.raises(NonFiniteLossError, match="3 steps in a row"):
+        trainer(tmp_path, max_steps=5).fit(task, datamodule=small_data())
+
+
+# -- trainable policies --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("policy,kwargs", [
+    ("frozen", {}),
+    ("last_k", {"last_k": 1}),
+    ("patterns", {"patterns": ["aggregator.global_blocks.0.*"]}),
+    ("lora", {"lora": LoRAConfig(rank=2, targets=["qkv"])}),
+])
+def test_policies_train_exactly_their_parameters(policy, kwargs, tmp_path):
+    backbone = VGGTBackbone("tiny", trainable=policy, verbose=False, **kwargs)
+    task = GeometryTask(backbone)
+    trainable = {n for n, p in task.named_parameters() if p.requires_grad}
+    before = {n: p.detach().clone() for n, p in task.named_parameters()}
+    trainer(tmp_path, max_steps=2).fit(task, datamodule=small_data())
+    changed = {n for n, p in task.named_parameters() if not torch.equal(before[n], p.detach())}
+    assert changed <= trainable, f"frozen parameters changed: {sorted(changed - trainable)[:5]}"
+    agg_trainable = {n for n in trainable if n.startswith("backbone.model.aggregator.")}
+    agg_changed = {n for n in changed if n.startswith("backbone.model.aggregator.")}
+    if policy == "frozen":
+        assert not agg_trainable
+        assert backbone.model.aggregator.training is False, "a frozen aggregator stays in eval mode"
+    else:
+        assert agg_changed, "the unfrozen backbone parameters did not move"
+    if policy == "lora":
+        assert all(".lora_" in n for n in agg_trainable)
+    if policy == "last_k":
+        last = backbone.config.depth - 1
+        assert agg_trainable and all(f".frame_blocks.{last}." in n or f".global_blocks.{last}." in n
+                                     for n in agg_trainable)
+    assert any(n.startswith("backbone.model.depth_head.") for n in changed), "the heads did not train"
+
+
+def test_parameter_groups_exclude_norms_biases_and_tokens_from_decay():
+    task = GeometryTask(VGGTBackbone("tiny", trainable="full", verbose=False), backbone_lr_mult=0.1)
+    groups = {g["name"]: g for g in param_groups(task, backbone_lr_mult=0.1)}
+    assert set(groups) == {"backbone", "backbone_no_decay", "heads", "heads_no_decay"}
+    names = {id(p): n for n, p in task.named_parameters()}
+    no_decay = {names[id(p)] for g in ("backbone_no_decay", "heads_no_decay") for p in groups[g]["params"]}
+    assert "backbone.model.aggregator.camera_token" in no_decay
+    assert "backbone.model.aggregator.patch_embed.pos_embed" in no_decay
+    assert all(n.endswith(("bias", "token", "tokens", "pos_embed", "gamma", "weight")) for n in no_decay)
+    assert all(groups[g]["weight_decay"] == 0.0 for g in ("backbone_no_decay", "heads_no_decay"))
+    assert groups["backbone"]["lr_mult"] == 0.1 and groups["heads"]["lr_mult"] == 1.0
+    decayed = {names[id(p)] for g in ("backbone", "heads") for p in groups[g]["params"]}
+    assert all(dict(task.named_parameters())[n].ndim >= 2 for n in decayed)
+
+
+def test_warmup_then_cosine():
+    opt = torch.optim.AdamW([{"params": [torch.nn.Parameter(torch.zeros(1))], "lr_mult": 0.5}], lr=1.0)
+    sched = WarmupCosine(opt, warmup_steps=4, total_steps=14, min_lr_ratio=0.1)
+    lrs = []
+    for _ in range(15):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    assert lrs[:4] == pytest.approx([0.125, 0.25, 0.375, 0.5])
+    assert lrs[4] == pytest.approx(0.5)
+    assert lrs[9] == pytest.approx(0.5 * (0.1 + 0.9 * 0.5))
+    assert lrs[14] == pytest.approx(0.05)
+
+
+def test_grad_clip_prefix_that_selects_nothing_fails_before_training(tmp_path):
+    task = GeometryTask(VGGTBackbone("tiny", verbose=False), grad_clip={"backbone.model.agregator": 1.0})
+    with pytest.raises(ValueError, match="agregator"):
+        trainer(tmp_path).fit(task, datamodule=small_data())
+
+
+# -- export ----------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("policy", ["lora", "full"])
+def test_export_round_trips_into_from_pretrained(policy, tmp_path):
+    weights = tiny_weights(tmp_path)
+    lora = LoRAConfig(rank=2) if policy == "lora" else None
+    task = GeometryTask(VGGTBackbone("tiny", weights=weights, trainable=policy, lora=lora, verbose=False))
+    task.save_hyperparameters({"backbone": {"class_path": "vggt_ft.backbone.VGGTBackbone", "init_args": {
+        "config": "tiny", "weights": weights, "trainable": policy,
+        "lora": {"rank": 2} if lora else None}}, "_class_path": "vggt_ft.tasks.geometry.GeometryTask",
+        "_instantiator": "lightning.pytorch.cli.instantiate_module"})
+    t = trainer(tmp_path, max_steps=2)
+    t.fit(task, datamodule=small_data())
+    ckpt = tmp_path / "task.ckpt"
+    t.save_checkpoint(ckpt)
+    out = tmp_path / "export" / "model.safetensors"
+    assert main(["export", str(ckpt), "--out", str(out)]) == 0
+    exported = VGGT.from_pretrained(out, config=out.with_name("model.config.json"))
+    assert set(exported.state_dict()) == set(VGGT("tiny").state_dict()), "not the reference's names"
+    images = default_collate([SyntheticScenes(1, SceneConfig(num_frames=2, **SMALL_SCENES))[0]])["images"]
+    task.eval()
+    exported.eval()
+    with torch.no_grad():
+        ours = task.backbone(images)
+        theirs = exported(images)
+    for key in ("pose_enc", "depth", "world_points"):
+        torch.testing.assert_close(theirs[key], ours[key], rtol=1e-5, atol=1e-5)
+
+
+# -- DDP -------------------------------------------------------------------------------------------------------
+def test_ddp_on_two_cpu_processes(tmp_path):
+    overrides = fast_overrides(tmp_path, steps=2)
+    env = {**os.environ, "PYTHONPATH": str(REPO), "WANDB_MODE": "offline", "HF_HUB_OFFLINE": "1",
+           "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(
+        [sys.executable, "-m", "vggt_ft.cli", "fit", "geometry", overrides, "--trainer.strategy=ddp",
+         "--trainer.devices=2", "--trainer.accelerator=cpu"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert (tmp_path / "run" / "checkpoints" / "last.ckpt").is_file()
+    assert "distributed_backend=gloo" in result.stderr + result.stdout

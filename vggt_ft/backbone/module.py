@@ -1,0 +1,177 @@
+"""``VGGTBackbone``: the VGGT a task fine-tunes, as one injectable module (config + weights + heads + policy).
+
+Recipes build it with ``class_path: vggt_ft.backbone.VGGTBackbone`` and hand it to a task module. It owns a
+:class:`~vggt_ft.backbone.model.VGGT` under ``.model`` with the reference's parameter names, so what it holds
+exports back to a plain VGGT checkpoint (:meth:`reference_state_dict`).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from .config import VGGTConfig
+from .lora import LoRALinear
+from .model import VGGT
+from .trainable import LoRAConfig, Policy, TrainableSummary, set_trainable
+from .weights import load_into, read_state_dict, resolve_weights
+
+BACKBONE_HEADS = ("camera", "depth", "point", "track", "track_features")
+_TRACKER_PREFIX = "track_head.tracker."
+
+
+class VGGTBackbone(nn.Module):
+    """VGGT with a chosen set of heads, weights and trainable policy.
+
+    Args:
+        config: preset name (``vggt-1b``, ``small``, ``tiny``), a config file, a dict or a :class:`VGGTConfig`.
+        weights: ``None`` (random init: smoke tests and synthetic demos), a checkpoint file / folder, or a Hub
+            id such as ``facebook/VGGT-1B``. The tensors of heads not built are ignored; anything else that
+            does not fit is an error.
+        heads: VGGT heads to build, among ``camera``, ``depth``, ``point``, ``track`` and ``track_features``
+            (the track head's DPT feature extractor alone: dense features for a tracker of your own).
+        trainable: policy for the aggregator (see :func:`~vggt_ft.backbone.trainable.set_trainable`): ``frozen``
+            (the reference's fine-tuning default; the frozen aggregator is kept in eval mode), ``full``,
+            ``last_k``, ``patterns`` (globs over the reference's parameter names, e.g. ``aggregator.global_blocks.2*``),
+            ``lora``.
+        train_heads: whether the VGGT heads built here train (the task's own heads always do).
+        grad_checkpointing: recompute aggregator blocks in backward (memory for compute).
+        frames_chunk_size: frames per DPT chunk (``None``: all at once).
+    """
+
+    def __init__(self, config: str | dict | VGGTConfig = "vggt-1b", weights: str | None = None,
+                 heads: Sequence[str] = ("camera", "depth", "point"), trainable: Policy = "frozen",
+                 last_k: int = 0, patterns: list[str] | None = None, lora: LoRAConfig | None = None,
+                 train_heads: bool = True, grad_checkpointing: bool = False,
+                 frames_chunk_size: int | None = 8, verbose: bool = True) -> None:
+        super().__init__()
+        heads = list(heads)
+        unknown = sorted(set(heads) - set(BACKBONE_HEADS))
+        if unknown:
+            raise ValueError(f"backbone heads {unknown} do not exist; choose from {list(BACKBONE_HEADS)}")
+        self.heads = heads
+        self.weights = None if weights in (None, "", "none") else str(weights)
+        kwargs = dict(enable_camera="camera" in heads, enable_depth="depth" in heads,
+                      enable_point="point" in heads,
+                      enable_track="track" in heads or "track_features" in heads,
+                      frames_chunk_size=frames_chunk_size)
+        if self.weights is None:
+            self.model = VGGT(config, **kwargs)
+            self.weights_path: Path | None = None
+        else:
+            self.weights_path = resolve_weights(self.weights)
+            state_dict = read_state_dict(self.weights_path)
+            with torch.device("meta"):
+                self.model = VGGT(config, **kwargs)
+            if "track" not in heads and "track_features" in heads:
+                self.model.track_head.tracker = None
+            built = self.model.state_dict().keys()
+            # Tensors of heads we did not build are dropped; a missing or misshapen tensor still fails.
+            prefixes = tuple(f"{h}_head." for h in ("camera", "depth", "point", "track")
+                             if not any(k.startswith(f"{h}_head.") for k in built))
+            if self.model.track_head is not None and self.model.track_head.tracker is None:
+                prefixes += (_TRACKER_PREFIX,)
+            state_dict = {k: v for k, v in state_dict.items() if not (prefixes and k.startswith(prefixes))}
+            load_into(self.model, state_dict, source=str(self.weights_path), assign=True)
+        if self.model.track_head is not None and "track" not in heads and self.model.track_head.tracker is not None:
+            self.model.track_head.tracker = None
+        self.config: VGGTConfig = self.model.config
+
+        # Heads first, so that a ``patterns`` policy may still pick head parameters and LoRA may freeze the
+        # camera trunk's base weights.
+        for name, child in self.model.named_children():
+            if name != "aggregator":
+                child.requires_grad_(train_heads)
+        self.summary: TrainableSummary = set_trainable(self.model, trainable, last_k=last_k, patterns=patterns,
+                                                       lora=lora)
+        self.trainable_policy = trainable
+        self._frozen_modules = [n for n, m in self.model.named_children()
+                                if any(True for _ in m.parameters()) and not any(p.requires_grad for p in m.parameters())]
+        self.model.set_grad_checkpointing(grad_checkpointing)
+        self.train(self.training)  # put the frozen modules in eval mode now; train() keeps them there
+        if verbose:
+            print(f"vggt-ft backbone: {self.trainable_count():,} of {self.parameter_count():,} parameters train "
+                  f"(policy {trainable!r}, heads {heads}, weights {self.weights or 'random init'})")
+
+    # ------------------------------------------------------------------------------------------------
+    def parameter_count(self) -> int:
+        return sum(p.numel() for p in self.model.parameters())
+
+    def trainable_count(self) -> int:
+        return sum(p.numel() for p in self.model.parameters() if p.requires_grad)
+
+    @property
+    def frozen_modules(self) -> list[str]:
+        """Top-level VGGT modules with no trainable parameter: kept in eval mode (no dropout, fixed stats)."""
+        return list(self._frozen_modules)
+
+    def train(self, mode: bool = True) -> "VGGTBackbone":
+        super().train(mode)
+        for name in self._frozen_modules:
+            getattr(self.model, name).eval()
+        return self
+
+    # timm-style contract ----------------------------------------------------------------------------
+    def set_grad_checkpointing(self, enable: bool = True) -> None:
+        self.model.set_grad_checkpointing(enable)
+
+    def no_weight_decay(self) -> set[str]:
+        return {f"model.{n}" for n in self.model.no_weight_decay()}
+
+    # entry points -----------------------------------------------------------------------------------
+    @property
+    def patch_size(self) -> int:
+        return self.config.patch_size
+
+    @property
+    def token_dim(self) -> int:
+        """Channels of an aggregated token: ``2 * embed_dim`` (frame ‖ global state)."""
+        return 2 * self.config.embed_dim
+
+    def forward(self, images: Tensor, query_points: Tensor | None = None, *, extra_layers: Iterable[int] = ()) -> dict:
+        """VGGT's prediction dict for the heads built here (see :meth:`VGGT.forward`)."""
+        return self.model(images, query_points, extra_layers=extra_layers)
+
+    def aggregate(self, images: Tensor, layers: Iterable[int] | None = None) -> tuple[dict[int, Tensor], int]:
+        """``[B, S, 3, H, W]`` in [0, 1] -> (``{layer: [B, S, P, 2C]}``, ``patch_start_idx``)."""
+        return self.model.aggregator(images, layers=layers)
+
+    def track_features(self, tokens: dict[int, Tensor], image_hw: tuple[int, int], patch_start_idx: int) -> Tensor:
+        """Dense tracking features ``[B, S, C, H/2, W/2]`` from the track head's DPT feature extractor."""
+        if self.model.track_head is None:
+            raise ValueError("track_features needs the backbone built with heads including 'track_features' or 'track'")
+        return self.model.track_head.feature_extractor(tokens, image_hw, patch_start_idx)
+
+    def track_feature_layers(self) -> list[int]:
+        return list(self.config.dense_head.intermediate_layer_idx)
+
+    # export -----------------------------------------------------------------------------------------
+    def reference_state_dict(self) -> dict[str, Tensor]:
+        """This VGGT's tensors under the reference's names, LoRA adapters merged (the module is not changed)."""
+        out: dict[str, Tensor] = {}
+        lora_prefixes = []
+        for name, module in self.model.named_modules():
+            if isinstance(module, LoRALinear):
+                merged = module.merged()
+                out[f"{name}.weight"] = merged.weight.detach().clone()
+                if merged.bias is not None:
+                    out[f"{name}.bias"] = merged.bias.detach().clone()
+                lora_prefixes.append(f"{name}.")
+        for key, value in self.model.state_dict().items():
+            if lora_prefixes and key.startswith(tuple(lora_prefixes)):
+                continue
+            out[key] = value.detach().clone()
+        return out
+
+    def weights_fingerprint(self) -> dict | None:
+        """What identifies the weights file the frozen tensors come from (path and size), or ``None``."""
+        if self.weights_path is None:
+            return None
+        path = self.weights_path
+        if path.is_dir():
+            return {"source": self.weights, "path": str(path)}
+        return {"source": self.weights, "path": str(path), "bytes": os.path.getsize(path)}

@@ -1,0 +1,111 @@
+"""``SceneDataModule``: train / val / test / predict datasets from the recipe, batched for scene tasks.
+
+Training batches come from :class:`~vggt_ft.data.batching.FrameBudgetBatchSampler` when ``frames`` is a range
+(a variable number of frames per batch under ``max_images``), else in fixed ``batch_size`` batches. The module
+shards every split across ranks itself: set ``trainer.use_distributed_sampler: false`` (the recipes do). Evaluation
+batches have a fixed size (and ``eval_frames`` frames per scene when given), so metrics are comparable.
+"""
+
+from __future__ import annotations
+
+import lightning as L
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
+
+from .batching import FrameBudgetBatchSampler, ResumableDataLoader
+
+
+class _WithFrames(Dataset):
+    """Items ``(index, num_frames)`` of ``dataset`` for a fixed ``num_frames``."""
+
+    def __init__(self, dataset: Dataset, num_frames: int) -> None:
+        self.dataset, self.num_frames = dataset, int(num_frames)
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int):
+        return self.dataset[(index, self.num_frames)]
+
+
+class SceneDataModule(L.LightningDataModule):
+    """Args:
+        train, val, test, predict: datasets (``class_path`` in recipes); any may be left out.
+        max_images: images per training batch per device, when ``frames`` is a range.
+        frames: ``[min, max]`` frames per training scene, drawn per batch; ``None``: the datasets' own frame count
+            and ``batch_size`` scenes per batch.
+        batch_size: scenes per batch when ``frames`` is ``None``, and for evaluation.
+        eval_frames: frames per evaluation scene (``None``: the dataset's own).
+        num_batches: training batches per epoch over all devices (default: about one pass over the scenes).
+        limit_val_scenes: evaluate on the first this-many validation scenes only.
+        num_workers: DataLoader workers.
+        seed: the batch sampler's seed (frame counts and scene order), independent of the global seed.
+    """
+
+    def __init__(self, train: Dataset | None = None, val: Dataset | None = None, test: Dataset | None = None,
+                 predict: Dataset | None = None, max_images: int = 48, frames: tuple[int, int] | None = (2, 24),
+                 batch_size: int = 1, eval_frames: int | None = None, num_batches: int | None = None,
+                 limit_val_scenes: int | None = None, num_workers: int = 0, seed: int = 0) -> None:
+        super().__init__()
+        self.train_set, self.val_set, self.test_set, self.predict_set = train, val, test, predict
+        self.max_images, self.frames, self.batch_size = int(max_images), frames, int(batch_size)
+        self.eval_frames, self.num_batches = eval_frames, num_batches
+        self.limit_val_scenes = limit_val_scenes
+        self.num_workers, self.seed = int(num_workers), int(seed)
+
+    def _require(self, dataset: Dataset | None, split: str) -> Dataset:
+        if dataset is None:
+            raise ValueError(f"this run needs a {split} dataset: set data.init_args.{split} in the recipe")
+        return dataset
+
+    def _rank(self) -> tuple[int, int]:
+        trainer = self.trainer
+        return (trainer.world_size, trainer.global_rank) if trainer is not None else (1, 0)
+
+    def train_dataloader(self) -> DataLoader:
+        dataset = self._require(self.train_set, "train")
+        world, rank = self._rank()
+        common = dict(num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+        if self.frames is None:
+            # One "frame" per item and a budget of batch_size: fixed-size batches of plain indices.
+            sampler = FrameBudgetBatchSampler(len(dataset), self.batch_size, (1, 1), seed=self.seed,
+                                              num_batches=self.num_batches, num_replicas=world, rank=rank)
+            return ResumableDataLoader(_PlainIndices(dataset), batch_sampler=sampler, **common)
+        sampler = FrameBudgetBatchSampler(len(dataset), self.max_images, tuple(self.frames), seed=self.seed,
+                                          num_batches=self.num_batches, num_replicas=world, rank=rank)
+        return ResumableDataLoader(dataset, batch_sampler=sampler, **common)
+
+    def _eval_loader(self, dataset: Dataset) -> DataLoader:
+        if self.eval_frames is not None:
+            dataset = _WithFrames(dataset, self.eval_frames)
+        world, rank = self._rank()
+        # Recipes set trainer.use_distributed_sampler=false for the training sampler, so split evaluation here
+        # (DistributedSampler repeats a few scenes to even out the ranks).
+        sampler = DistributedSampler(dataset, world, rank, shuffle=False) if world > 1 else None
+        return DataLoader(dataset, batch_size=self.batch_size, shuffle=False, sampler=sampler,
+                          num_workers=self.num_workers)
+
+    def val_dataloader(self) -> DataLoader:
+        dataset = self._require(self.val_set, "val")
+        if self.limit_val_scenes is not None:
+            dataset = Subset(dataset, range(min(self.limit_val_scenes, len(dataset))))
+        return self._eval_loader(dataset)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._eval_loader(self._require(self.test_set, "test"))
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._eval_loader(self._require(self.predict_set, "predict"))
+
+
+class _PlainIndices(Dataset):
+    """Maps the sampler's ``(index, num_frames)`` items back to plain indices (datasets of fixed length)."""
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, item):
+        return self.dataset[item[0] if isinstance(item, tuple) else item]
+

@@ -1,0 +1,77 @@
+"""``vggt-ft export``: a fine-tuning checkpoint -> a plain VGGT checkpoint with the reference's names.
+
+The output holds the backbone's VGGT (LoRA merged) on top of the weights file it started from, so the result
+of fine-tuning ``facebook/VGGT-1B`` is a complete VGGT-1B checkpoint again, loadable with
+``VGGT.from_pretrained(out)`` and with the reference's ``model.load_state_dict``. A backbone trained from
+random init exports the heads it has (load it with the matching ``enable_*`` flags). The task's own heads
+(e.g. an RGB head for novel view synthesis) go to ``<out stem>.task.safetensors`` beside it, and the
+architecture to ``<out stem>.config.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+from pathlib import Path
+
+from safetensors.torch import save_file
+
+from vggt_ft.backbone.weights import read_state_dict
+
+
+def _save_safetensors_atomic(tensors: dict, path: Path, metadata: dict[str, str]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        save_file({k: v.contiguous() for k, v in tensors.items()}, tmp, metadata=metadata)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _write_text_atomic(text: str, path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def load_task(checkpoint: str | Path, map_location: str = "cpu"):
+    """The task module a ``vggt-ft fit`` checkpoint was written by, rebuilt from its hyper-parameters."""
+    from vggt_ft.lightning_cli import import_tasks
+    from vggt_ft.tasks.base import TaskModule
+
+    checkpoint = Path(checkpoint)
+    if not checkpoint.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {checkpoint}")
+    import_tasks()
+    return TaskModule.load_from_checkpoint(checkpoint, map_location=map_location, weights_only=False)
+
+
+def export_checkpoint(checkpoint: str | Path, out: str | Path) -> dict[str, Path]:
+    """Write the VGGT of ``checkpoint`` to ``out`` (.safetensors); returns the files written by kind."""
+    out = Path(out)
+    if out.suffix != ".safetensors":
+        raise ValueError(f"--out must end in .safetensors, got {out}")
+    task = load_task(checkpoint)
+    backbone = task.backbone
+    tensors = backbone.reference_state_dict()
+    if backbone.weights_path is not None and backbone.weights_path.is_file():
+        base = read_state_dict(backbone.weights_path)
+        tensors = {**base, **tensors}
+    metadata = {"format": "pt", "source_checkpoint": str(checkpoint), "base_weights": str(backbone.weights or "")}
+    _save_safetensors_atomic(tensors, out, metadata)
+    written = {"vggt": out}
+    config = out.with_name(out.stem + ".config.json")
+    _write_text_atomic(json.dumps(dataclasses.asdict(backbone.config), indent=2), config)
+    written["config"] = config
+    task_tensors = task.task_state_dict()
+    if task_tensors:
+        task_out = out.with_name(out.stem + ".task.safetensors")
+        _save_safetensors_atomic(task_tensors, task_out, {"format": "pt", "task": type(task).__qualname__})
+        written["task"] = task_out
+    return written

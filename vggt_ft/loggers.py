@@ -1,0 +1,82 @@
+"""Loggers: Weights & Biases offline by default (no account needed), CSV beside it, images as PNG files.
+
+``WandbLogger`` here is Lightning's with one change of default: it runs offline unless the environment says
+otherwise (``WANDB_MODE=online``, or a ``WANDB_API_KEY``). Runs logged offline can be uploaded later with
+``wandb sync``.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+from lightning.pytorch.loggers import WandbLogger as _LightningWandbLogger
+
+__all__ = ["WandbLogger", "log_images", "colorize", "to_uint8"]
+
+
+def _offline_by_default() -> bool:
+    mode = os.environ.get("WANDB_MODE", "").lower()
+    if mode:
+        return mode in ("offline", "dryrun", "disabled")
+    return not os.environ.get("WANDB_API_KEY")
+
+
+class WandbLogger(_LightningWandbLogger):
+    """Lightning's ``WandbLogger``; ``offline=None`` (the default) means offline unless the environment opts in."""
+
+    def __init__(self, name: str | None = None, save_dir: str = ".", project: str = "vggt-ft",
+                 offline: bool | None = None, log_model: bool = False, **kwargs) -> None:
+        os.makedirs(save_dir, exist_ok=True)
+        super().__init__(name=name, save_dir=save_dir, project=project,
+                         offline=_offline_by_default() if offline is None else offline, log_model=log_model, **kwargs)
+
+
+def to_uint8(image: np.ndarray) -> np.ndarray:
+    """``[3, H, W]`` or ``[H, W, 3]`` float in [0, 1] -> ``[H, W, 3]`` uint8 RGB."""
+    image = np.asarray(image, dtype=np.float32)
+    if image.ndim == 3 and image.shape[0] in (1, 3) and image.shape[-1] not in (1, 3):
+        image = image.transpose(1, 2, 0)
+    if image.shape[-1] == 1:
+        image = np.repeat(image, 3, axis=-1)
+    return (np.clip(image, 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
+
+
+def colorize(values: np.ndarray, valid: np.ndarray | None = None, lo: float | None = None,
+             hi: float | None = None) -> np.ndarray:
+    """``[H, W]`` scalar map (e.g. depth) -> ``[H, W, 3]`` uint8 RGB (turbo colour map); invalid pixels black."""
+    values = np.asarray(values, dtype=np.float32)
+    mask = np.isfinite(values) if valid is None else (np.asarray(valid, bool) & np.isfinite(values))
+    if mask.any():
+        lo = float(np.percentile(values[mask], 2)) if lo is None else lo
+        hi = float(np.percentile(values[mask], 98)) if hi is None else hi
+    else:
+        lo, hi = 0.0, 1.0
+    scaled = np.clip((values - lo) / max(hi - lo, 1e-8), 0, 1)
+    color = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1]
+    return np.where(mask[..., None], color, 0).astype(np.uint8)
+
+
+def log_images(module, key: str, images: list[np.ndarray], caption: str | None = None) -> list[Path]:
+    """Log ``[H, W, 3]`` uint8 RGB ``images`` under ``key`` at the current global step.
+
+    They always go to ``<trainer.default_root_dir>/images/<key>/step<N>_<i>.png`` (the run directory is where a person looks
+    first), and to every logger that takes images (wandb).
+    """
+    trainer = module.trainer
+    step = trainer.global_step
+    written = []
+    if trainer.is_global_zero:
+        root = Path(trainer.default_root_dir) / "images" / key.replace("/", "_")
+        root.mkdir(parents=True, exist_ok=True)
+        for i, image in enumerate(images):
+            path = root / f"step{step:07d}_{i}.png"
+            cv2.imwrite(str(path), np.ascontiguousarray(image[..., ::-1]))
+            written.append(path)
+    for logger in trainer.loggers:
+        if isinstance(logger, _LightningWandbLogger):
+            logger.log_image(key=key, images=list(images), step=step,
+                             caption=[caption] * len(images) if caption else None)
+    return written

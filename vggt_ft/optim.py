@@ -1,0 +1,93 @@
+"""Optimiser parameter groups and the warm-up + cosine learning-rate schedule."""
+
+from __future__ import annotations
+
+import math
+
+from torch import nn
+from torch.optim import Optimizer
+from torch.optim.lr_scheduler import LambdaLR
+
+
+def _no_decay_names(module: nn.Module) -> set[str]:
+    """Names every ``no_weight_decay()`` below ``module`` declares (timm's contract), made absolute."""
+    names: set[str] = set()
+    for prefix, child in module.named_modules():
+        fn = getattr(child, "no_weight_decay", None)
+        if callable(fn):
+            for n in fn():
+                names.add(f"{prefix}.{n}" if prefix else n)
+    return names
+
+
+def param_groups(module: nn.Module, *, backbone_prefix: str = "backbone.",
+                 backbone_lr_mult: float = 1.0) -> list[dict]:
+    """Trainable parameters of ``module`` in up to four AdamW groups.
+
+    ``backbone`` / ``heads`` by whether the name starts with ``backbone_prefix.model.aggregator`` (LoRA
+    adapters anywhere count as backbone), each split into decayed and not decayed: no weight decay on
+    biases, norms (every tensor with fewer than 2 dims) and the tokens ``no_weight_decay()`` names.
+    Decayed groups take the optimiser's weight decay; the others set it to 0. Each group carries ``name`` and
+    ``lr_mult`` (the scheduler multiplies the base lr by it).
+    """
+    skip = _no_decay_names(module)
+    buckets: dict[tuple[str, bool], list] = {}
+    for name, p in module.named_parameters():
+        if not p.requires_grad:
+            continue
+        is_backbone = name.startswith(f"{backbone_prefix}model.aggregator.") or ".lora_" in name
+        decay = p.ndim >= 2 and name not in skip
+        buckets.setdefault(("backbone" if is_backbone else "heads", decay), []).append(p)
+    if not buckets:
+        raise ValueError("no parameter is trainable: check the backbone's trainable policy and the task heads")
+    groups = []
+    for (part, decay), params in sorted(buckets.items()):
+        group = {"params": params, "name": f"{part}{'' if decay else '_no_decay'}",
+                 "lr_mult": backbone_lr_mult if part == "backbone" else 1.0}
+        if not decay:
+            group["weight_decay"] = 0.0
+        groups.append(group)
+    return groups
+
+
+class WarmupCosine(LambdaLR):
+    """Linear warm-up from 0 over ``warmup_steps``, then cosine decay to ``min_lr_ratio`` x lr at ``total_steps``.
+
+    Each parameter group's lr is its ``initial_lr`` times ``lr_mult`` (from :func:`param_groups`) times the
+    schedule. ``total_steps=None`` is filled in by the task from the trainer's estimated optimiser steps.
+    Stepped once per optimiser step.
+    """
+
+    def __init__(self, optimizer: Optimizer, warmup_steps: int = 0, total_steps: int | None = None,
+                 min_lr_ratio: float = 0.0) -> None:
+        if warmup_steps < 0:
+            raise ValueError(f"warmup_steps must be >= 0, got {warmup_steps}")
+        if not 0.0 <= min_lr_ratio <= 1.0:
+            raise ValueError(f"min_lr_ratio must be in [0, 1], got {min_lr_ratio}")
+        self.warmup_steps = int(warmup_steps)
+        self.total_steps = total_steps
+        self.min_lr_ratio = float(min_lr_ratio)
+        mults = [g.get("lr_mult", 1.0) for g in optimizer.param_groups]
+        super().__init__(optimizer, [lambda step, m=m: m * self.factor(step) for m in mults])
+
+    def factor(self, step: int) -> float:
+        if self.warmup_steps and step < self.warmup_steps:
+            return (step + 1) / self.warmup_steps
+        if self.total_steps is None:
+            return 1.0
+        span = max(self.total_steps - self.warmup_steps, 1)
+        progress = min(max(step - self.warmup_steps, 0) / span, 1.0)
+        return self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+    def set_total_steps(self, total_steps: int) -> None:
+        self.total_steps = int(total_steps)
+        # Recompute the current lr now that the horizon is known.
+        for group, lr_lambda, base in zip(self.optimizer.param_groups, self.lr_lambdas, self.base_lrs):
+            group["lr"] = base * lr_lambda(self.last_epoch)
+
+    def state_dict(self) -> dict:
+        # LambdaLR would try to pickle the lambdas; our state is plain numbers.
+        return {k: v for k, v in self.__dict__.items() if k not in ("optimizer", "lr_lambdas")}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        self.__dict__.update(state_dict)

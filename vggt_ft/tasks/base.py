@@ -1,0 +1,211 @@
+"""``TaskModule``: the LightningModule every task extends (backbone + heads + loss + metrics + optimiser).
+
+A task implements two methods:
+
+- ``compute_loss(batch, stage) -> (losses, outputs)``: ``losses`` holds the scalar ``loss`` to optimise and
+  any terms worth logging; ``outputs`` is whatever ``update_metrics`` / ``log_examples`` need.
+- ``update_metrics(batch, outputs, stage)``: feed the stage's torchmetrics (``self.metrics[stage]``).
+
+and may override ``log_examples(batch, outputs, batch_idx)`` to log images during validation, and
+``predict_step``. Everything else (parameter groups, schedules, per-group clipping, non-finite steps, slim
+checkpoints, frozen modules kept in eval) lives here.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+import lightning as L
+import torch
+from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
+from lightning.pytorch.plugins.io import TorchCheckpointIO
+from torch import Tensor, nn
+
+from vggt_ft.backbone.module import VGGTBackbone
+from vggt_ft.checkpointing import SLIM_KEY, AtomicCheckpointIO, fill_slim_state_dict, slim_state_dict
+from vggt_ft.optim import WarmupCosine, param_groups
+
+
+def default_optimizer(params: Iterable) -> torch.optim.Optimizer:
+    """AdamW at the reference fine-tuning's learning rate (5e-5), betas (0.9, 0.95), weight decay 0.05."""
+    return torch.optim.AdamW(params, lr=5e-5, betas=(0.9, 0.95), weight_decay=0.05)
+
+
+def default_scheduler(optimizer: torch.optim.Optimizer) -> WarmupCosine:
+    return WarmupCosine(optimizer, warmup_steps=0)
+
+
+class NonFiniteLossError(RuntimeError):
+    pass
+
+
+class TaskModule(L.LightningModule):
+    """Base of every task.
+
+    Args:
+        backbone: the :class:`~vggt_ft.backbone.module.VGGTBackbone` (injected from the recipe).
+        optimizer: called with the parameter groups (AdamW by default); its weight decay applies to the
+            decayed groups only (norms, biases and tokens never decay).
+        lr_scheduler: called with the optimiser; stepped per optimiser step. A :class:`WarmupCosine` without
+            ``total_steps`` gets the trainer's estimated number of steps.
+        backbone_lr_mult: learning-rate multiplier of the backbone (aggregator and LoRA) groups.
+        grad_clip: max gradient norm per module, by parameter-name prefix (e.g. ``{"backbone.model.aggregator":
+            1.0, "head": 1.0}``; ``"*"`` for all trainable parameters together). A prefix that selects no
+            trainable parameter is an error.
+        max_nonfinite_steps: a non-finite loss skips its step; this many in a row stop the run.
+        log_images_every_n_epochs: validation batches 0 logs example images every this many epochs (0: never).
+    """
+
+    def __init__(self, backbone: VGGTBackbone, optimizer: OptimizerCallable = default_optimizer,
+                 lr_scheduler: LRSchedulerCallable = default_scheduler, backbone_lr_mult: float = 1.0,
+                 grad_clip: dict[str, float] | None = None, max_nonfinite_steps: int = 5,
+                 log_images_every_n_epochs: int = 1) -> None:
+        super().__init__()
+        self.backbone = backbone
+        self.optimizer_factory = optimizer
+        self.scheduler_factory = lr_scheduler
+        self.backbone_lr_mult = float(backbone_lr_mult)
+        self.grad_clip = dict(grad_clip or {})
+        self.max_nonfinite_steps = int(max_nonfinite_steps)
+        self.log_images_every_n_epochs = int(log_images_every_n_epochs)
+        self.nonfinite_in_row = 0
+        self.nonfinite_total = 0
+        self.metrics = nn.ModuleDict()
+
+    # -- task contract --------------------------------------------------------------------------------
+    def compute_loss(self, batch: dict, stage: str) -> tuple[dict[str, Tensor], dict]:
+        raise NotImplementedError
+
+    def update_metrics(self, batch: dict, outputs: dict, stage: str) -> None:
+        pass
+
+    def log_examples(self, batch: dict, outputs: dict, batch_idx: int) -> None:
+        pass
+
+    def task_state_dict(self) -> dict[str, Tensor]:
+        """Tensors of the task's own heads (not VGGT's), for ``vggt-ft export`` to save beside the backbone."""
+        return {k: v for k, v in self.state_dict().items() if not k.startswith("backbone.")}
+
+    # -- training loop ----------------------------------------------------------------------------------
+    def _batch_size(self, batch: dict) -> int:
+        for value in batch.values():
+            if isinstance(value, Tensor):
+                return value.shape[0]
+        return 1
+
+    def training_step(self, batch: dict, batch_idx: int):
+        losses, _ = self.compute_loss(batch, "train")
+        loss = losses["loss"]
+        finite = torch.isfinite(loss.detach()).to(torch.float32)
+        if self.trainer.world_size > 1:
+            # Every rank must agree to skip, or DDP would wait forever for the skipping rank's gradients.
+            finite = self.trainer.strategy.reduce(finite, reduce_op="min")
+        if finite.item() < 1:
+            self.nonfinite_in_row += 1
+            self.nonfinite_total += 1
+            self.log("train/nonfinite_steps", float(self.nonfinite_total), rank_zero_only=True)
+            bad = [k for k, v in losses.items() if not torch.isfinite(v.detach()).all()]
+            if self.nonfinite_in_row >= self.max_nonfinite_steps:
+                raise NonFiniteLossError(
+                    f"{self.nonfinite_in_row} steps in a row had a non-finite loss (terms {bad} at step "
+                    f"{self.global_step}); stopping. Lower the learning rate, check the data, or try precision "
+                    "32 to find the source")
+            return None  # Lightning skips backward and the optimiser step
+        self.nonfinite_in_row = 0
+        bs = self._batch_size(batch)
+        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, prog_bar=False, batch_size=bs)
+        self.log("train_loss", loss.detach(), prog_bar=True, logger=False, batch_size=bs)
+        return loss
+
+    def _eval_step(self, batch: dict, batch_idx: int, stage: str) -> dict:
+        losses, outputs = self.compute_loss(batch, stage)
+        bs = self._batch_size(batch)
+        self.log_dict({f"{stage}/{k}": v.detach() for k, v in losses.items()}, batch_size=bs, sync_dist=True)
+        self.update_metrics(batch, outputs, stage)
+        return outputs
+
+    def validation_step(self, batch: dict, batch_idx: int):
+        outputs = self._eval_step(batch, batch_idx, "val")
+        every = self.log_images_every_n_epochs
+        if batch_idx == 0 and every and self.current_epoch % every == 0 and not self.trainer.sanity_checking:
+            self.log_examples(batch, outputs, batch_idx)
+
+    def test_step(self, batch: dict, batch_idx: int):
+        self._eval_step(batch, batch_idx, "test")
+
+    def _log_metrics(self, stage: str) -> None:
+        """Compute, log and reset ``self.metrics[stage]``: a Metric, or a ModuleDict / MetricCollection of them
+        (dict results are flattened as ``stage/key``)."""
+        if stage not in self.metrics:
+            return
+        group = self.metrics[stage]
+        flat = {}
+        for name, metric in (group.items() if isinstance(group, nn.ModuleDict) else [(stage, group)]):
+            if metric.update_count == 0:
+                continue
+            value = metric.compute()
+            for key, v in (value.items() if isinstance(value, dict) else [(name, value)]):
+                if isinstance(v, Tensor) and v.numel() == 1:
+                    flat[f"{stage}/{key}"] = v.float()
+            metric.reset()
+        self.log_dict(flat)
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_metrics("val")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_metrics("test")
+
+    # -- optimisation -----------------------------------------------------------------------------------
+    def configure_optimizers(self):
+        optimizer = self.optimizer_factory(param_groups(self, backbone_lr_mult=self.backbone_lr_mult))
+        scheduler = self.scheduler_factory(optimizer)
+        if isinstance(scheduler, WarmupCosine) and scheduler.total_steps is None:
+            scheduler.set_total_steps(self._total_steps())
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+    def _total_steps(self) -> int:
+        steps = self.trainer.estimated_stepping_batches if self._trainer is not None else math.inf
+        if not math.isfinite(steps):
+            raise ValueError("the cosine schedule needs a horizon: set trainer.max_steps or trainer.max_epochs, "
+                             "or lr_scheduler.init_args.total_steps")
+        return int(steps)
+
+    def _clip_groups(self) -> dict[str, list[nn.Parameter]]:
+        named = [(n, p) for n, p in self.named_parameters() if p.requires_grad]
+        groups = {}
+        for prefix in self.grad_clip:
+            params = [p for n, p in named if prefix == "*" or n == prefix or n.startswith(prefix + ".")]
+            if not params:
+                raise ValueError(f"grad_clip prefix {prefix!r} selects no trainable parameter; trainable names "
+                                 f"start with {sorted({n.split('.')[0] for n, _ in named})}")
+            groups[prefix] = params
+        return groups
+
+    def setup(self, stage: str) -> None:
+        strategy = self.trainer.strategy
+        if type(strategy.checkpoint_io) is TorchCheckpointIO:  # the default: make its writes atomic
+            strategy.checkpoint_io = AtomicCheckpointIO()
+
+    def on_fit_start(self) -> None:
+        self._clip_params = self._clip_groups()  # checked now so a typo fails before the first step
+
+    def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None) -> None:
+        for prefix, params in getattr(self, "_clip_params", {}).items():
+            norm = torch.nn.utils.clip_grad_norm_(params, self.grad_clip[prefix])
+            self.log(f"grad_norm/{prefix}", norm, rank_zero_only=True)
+        if gradient_clip_val:
+            self.clip_gradients(optimizer, gradient_clip_val, gradient_clip_algorithm)
+
+    # -- checkpoints ------------------------------------------------------------------------------------
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["state_dict"], record = slim_state_dict(checkpoint["state_dict"], self.backbone)
+        if record is not None:
+            checkpoint[SLIM_KEY] = record
+        checkpoint["vggt_ft_counters"] = {"nonfinite_total": self.nonfinite_total}
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        fill_slim_state_dict(checkpoint, self.backbone)
+        self.nonfinite_total = checkpoint.get("vggt_ft_counters", {}).get("nonfinite_total", 0)
+

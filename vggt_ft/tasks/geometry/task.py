@@ -1,0 +1,122 @@
+"""``GeometryTask``: fine-tune VGGT's camera / depth / point (/ track) heads, as the reference trainer does.
+
+Batches are scene dicts (``vggt_ft.data.synthetic.render_scene``'s keys, batched): ``images [B, S, 3, H, W]``,
+``depth [B, S, H, W]``, ``world_points [B, S, H, W, 3]``, ``valid [B, S, H, W]``, ``extrinsics [B, S, 3, 4]``,
+``intrinsics [B, S, 3, 3]`` and optionally ``tracks [B, S, N, 2]`` / ``track_visibility [B, S, N]``. Ground
+truth is normalised into frame 0's camera at unit mean point distance (:func:`normalize_scene`), which is what
+VGGT predicts.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from vggt_ft.backbone.geometry import pose_encoding_to_extri_intri
+from vggt_ft.backbone.module import VGGTBackbone
+from vggt_ft.loggers import colorize, log_images, to_uint8
+from vggt_ft.tasks.base import TaskModule
+
+from .losses import GeometryLoss
+from .metrics import CameraPoseAUC, DepthMetrics, PointMapMetrics
+from .normalize import normalize_scene
+
+
+class GeometryTask(TaskModule):
+    """Args:
+        backbone: a :class:`VGGTBackbone` with (some of) the ``camera``, ``depth``, ``point``, ``track`` heads.
+        loss: the multi-task loss (reference weights by default).
+        num_query_points: tracks queried per scene when the backbone has the track head and the batch has
+            tracks (the first ones visible in frame 0; VGGT's tracker queries frame 0).
+        auc_thresholds: pose AUC thresholds in degrees (the paper reports 30).
+        **kwargs: :class:`TaskModule`'s optimiser, schedule, clipping and logging options.
+    """
+
+    def __init__(self, backbone: VGGTBackbone, loss: GeometryLoss | None = None, num_query_points: int = 32,
+                 auc_thresholds: tuple[int, ...] = (30,), **kwargs) -> None:
+        super().__init__(backbone, **kwargs)
+        self.loss = loss if loss is not None else GeometryLoss()
+        self.num_query_points = int(num_query_points)
+        self.metrics = nn.ModuleDict({
+            stage: nn.ModuleDict({"pose": CameraPoseAUC(auc_thresholds), "depth": DepthMetrics(),
+                                  "points": PointMapMetrics(max_points=4096)})
+            for stage in ("val", "test")})
+
+    # ------------------------------------------------------------------------------------------------
+    def _queries(self, batch: dict) -> tuple[Tensor | None, dict]:
+        """Query points from the ground-truth tracks: those visible in frame 0 first, ``num_query_points`` of them."""
+        if self.backbone.model.track_head is None or self.backbone.model.track_head.tracker is None or "tracks" not in batch:
+            return None, batch
+        tracks, visible = batch["tracks"], batch["track_visibility"].bool()
+        order = torch.argsort((~visible[:, 0]).to(torch.int8), dim=1, stable=True)[:, : self.num_query_points]
+        take = lambda x: torch.gather(x, 2, order[:, None, :, None].expand(-1, x.shape[1], -1, x.shape[-1]))  # noqa: E731
+        tracks = take(tracks)
+        visible = take(visible[..., None])[..., 0]
+        return tracks[:, 0], {**batch, "tracks": tracks, "track_visibility": visible}
+
+    def forward(self, images: Tensor, query_points: Tensor | None = None) -> dict:
+        return self.backbone(images, query_points)
+
+    def compute_loss(self, batch: dict, stage: str) -> tuple[dict[str, Tensor], dict]:
+        query_points, batch = self._queries(batch)
+        target, _ = normalize_scene(batch)
+        predictions = self(batch["images"], query_points)
+        losses = self.loss(predictions, target)
+        return losses, {"predictions": predictions, "target": target}
+
+    def update_metrics(self, batch: dict, outputs: dict, stage: str) -> None:
+        pred, gt = outputs["predictions"], outputs["target"]
+        metrics = self.metrics[stage]
+        if "pose_enc" in pred:
+            extrinsics, _ = pose_encoding_to_extri_intri(pred["pose_enc"], batch["images"].shape[-2:])
+            metrics["pose"].update(extrinsics, gt["extrinsics"])
+        if "depth" in pred:
+            metrics["depth"].update(pred["depth"], gt["depth"], gt["valid"])
+        if "world_points" in pred:
+            metrics["points"].update(pred["world_points"], gt["world_points"], gt["valid"])
+
+    # ------------------------------------------------------------------------------------------------
+    def log_examples(self, batch: dict, outputs: dict, batch_idx: int) -> None:
+        """Scene 0: RGB | GT depth | predicted depth per frame, and a top view of the camera centres."""
+        pred, gt = outputs["predictions"], outputs["target"]
+        rows = []
+        for s in range(batch["images"].shape[1]):
+            tiles = [to_uint8(batch["images"][0, s].float().cpu().numpy())]
+            if "depth" in pred:
+                valid = gt["valid"][0, s].cpu().numpy()
+                g = gt["depth"][0, s].float().cpu().numpy()
+                lo, hi = (np.percentile(g[valid], 2), np.percentile(g[valid], 98)) if valid.any() else (None, None)
+                tiles.append(colorize(g, valid, lo, hi))
+                tiles.append(colorize(pred["depth"][0, s, ..., 0].float().cpu().numpy(), None, lo, hi))
+            rows.append(np.concatenate(tiles, axis=1))
+        images = [np.concatenate(rows, axis=0)]
+        if "pose_enc" in pred:
+            extrinsics, _ = pose_encoding_to_extri_intri(pred["pose_enc"], batch["images"].shape[-2:])
+            images.append(camera_top_view(extrinsics[0].float().cpu(), gt["extrinsics"][0].float().cpu()))
+        log_images(self, "val/examples", images[:1], caption="rgb | gt depth | predicted depth")
+        if len(images) > 1:
+            log_images(self, "val/cameras", images[1:], caption="camera centres from above: gt green, predicted red")
+
+    def predict_step(self, batch: dict, batch_idx: int) -> dict:
+        return self(batch["images"])
+
+
+def camera_top_view(pred_extrinsics: Tensor, gt_extrinsics: Tensor, size: int = 256) -> np.ndarray:
+    """Camera centres (x, z of frame 0's camera) seen from above: ground truth green, predicted red, linked."""
+    def centres(e: Tensor) -> np.ndarray:
+        R, t = e[:, :, :3], e[:, :, 3]
+        return (-(R.transpose(1, 2) @ t[..., None])[..., 0])[:, [0, 2]].numpy()
+
+    p, g = centres(pred_extrinsics), centres(gt_extrinsics)
+    both = np.concatenate([p, g])
+    lo, hi = both.min(0), both.max(0)
+    span = max(float((hi - lo).max()), 1e-6)
+    to_px = lambda c: (16 + (c - lo) / span * (size - 32)).astype(int)  # noqa: E731
+    canvas = np.full((size, size, 3), 255, np.uint8)
+    for a, b in zip(to_px(g), to_px(p)):
+        cv2.line(canvas, tuple(map(int, a)), tuple(map(int, b)), (160, 160, 160), 1)
+        cv2.circle(canvas, tuple(map(int, a)), 4, (0, 170, 0), -1)
+        cv2.circle(canvas, tuple(map(int, b)), 3, (220, 0, 0), -1)
+    return canvas
