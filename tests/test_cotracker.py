@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -15,6 +17,19 @@ from vggt_ft.tasks.tracking.cotracker import (
 )
 
 TINY = REFERENCE / "cotracker2-tiny"
+CASES = Path(__file__).resolve().parent / "fixtures" / "cotracker"
+
+
+def _fixture_generators():
+    """The seeded generators of ``tests/fixtures/make_cotracker_fixtures.py`` (importable without the reference)."""
+    path = CASES.parent / "make_cotracker_fixtures.py"
+    spec = importlib.util.spec_from_file_location("make_cotracker_fixtures", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+GEN = _fixture_generators()
 
 
 @pytest.fixture(scope="module")
@@ -99,6 +114,79 @@ def test_fixture_is_a_sample_of_our_chaotic_spread(tiny_tracker, tiny_inputs):
         z = ((expected[name] - stack.mean(0)) / stack.std(0)).abs()
         print(f"{name}: median |z| {z.median().item():.2f}, max |z| {z.max().item():.2f}")
         assert z.median() < 1.5 and z.max() < 10, name
+
+
+# Cases made on this machine by tests/fixtures/make_cotracker_fixtures.py with the reference code (branch
+# cotracker2v1_release, eval mode, fnet stubbed to return the fmaps): the released architecture (6 + 6 blocks,
+# 64 virtual tracks, 384x512, fmaps 96x128, 12 frames, 2 windows) and the tiny one (batch 2, 15 frames,
+# 3 windows, queries up to t = 13, 16 tracks = 16 virtual tracks). Weights and fmaps come from the seeded
+# generator (checked against the stored SHA-256), scaled so the tracker is not chaotic. Measured here
+# (torch 2.13 CPU, fixtures made with 2 threads): our max error is 0.0 for coords, vis and every per-update
+# window output at 2 threads; at 1 thread 9.2e-5 px / 1.1e-6 (full-size) and 0.0 (tiny). A 1e-7 relative
+# change of the fmaps moves coords by 9.2e-5 px (full-size, ~3 float32 ulps of ~400 px) and 3.8e-5 px (tiny),
+# vis by 1.7e-6 / 7.8e-7. The inputs the generator damps most (the flow-embedding columns) still matter:
+# zeroing them moves full-size coords by 7.5e-2 px and vis by 1.1e-3.
+
+
+def _reference_case(name: str, cache: dict = {}):  # noqa: B006 - one build per case and session
+    if name not in cache:
+        meta = json.loads((CASES / f"{name}.json").read_text())
+        data = load_file(str(CASES / f"{name}.safetensors"))
+        case = {k: meta[k] for k in ("config", "batch", "frames", "tracks", "iters", "seed")}
+        assert meta["levels"] == GEN.LEVELS and meta["scales"] == GEN.SCALES, "generator settings changed"
+        tracker = CoTracker2Tracker(CoTrackerConfig.from_dict(case["config"])).eval()
+        shapes = {k: tuple(v.shape) for k, v in tracker.state_dict().items()}
+        weights = GEN.seeded_weights(shapes, case["seed"])
+        assert GEN.sha256(weights) == meta["weights_sha256"], f"{name}: regenerated weights differ from the fixture's"
+        tracker.load_state_dict(weights, strict=False)  # the two buffers are our own
+        fmaps = GEN.case_fmaps(case)
+        assert GEN.sha256({"fmaps": fmaps}) == meta["fmaps_sha256"], f"{name}: regenerated fmaps differ"
+        assert torch.equal(GEN.case_queries(case), data["queries"])
+        with torch.no_grad():
+            out = tracker.forward_fmaps(fmaps, data["queries"], case["frames"], iters=case["iters"], return_all=True)
+        cache[name] = tracker, fmaps, case, data, out
+    return cache[name]
+
+
+REFERENCE_CASES = sorted(p.stem for p in CASES.glob("*.json"))
+
+
+def test_reference_cases_cover_the_released_and_a_three_window_clip():
+    assert REFERENCE_CASES == ["full-size", "tiny-3windows"]
+    assert CoTrackerConfig.from_dict(json.loads((CASES / "full-size.json").read_text())["config"]) == CoTrackerConfig()
+    tiny = json.loads((CASES / "tiny-3windows.json").read_text())
+    assert CoTrackerConfig.from_dict(tiny["config"]).model_resolution == (96, 128)
+
+
+@pytest.mark.parametrize("name", REFERENCE_CASES)
+def test_parity_with_reference_cases(name):
+    _, _, case, data, (coords, vis, windows) = _reference_case(name)
+    errors = {"coords": (coords - data["coords"]).abs().max().item(), "vis": (vis - data["vis"]).abs().max().item()}
+    assert torch.equal(windows.valid, data["valid"].bool())
+    assert len(windows.coords) == len({k.split(".")[0] for k in data if k.startswith("window")})
+    for w, (window_coords, window_vis) in enumerate(zip(windows.coords, windows.vis)):
+        assert len(window_coords) == case["iters"]
+        for i, c in enumerate(window_coords):
+            errors[f"window{w}.coords{i}"] = (c - data[f"window{w}.coords{i}"]).abs().max().item()
+        errors[f"window{w}.vis"] = (window_vis - data[f"window{w}.vis"]).abs().max().item()
+    print(f"{name} parity, max errors:", {k: f"{v:.3g}" for k, v in errors.items()})
+    for key, err in errors.items():
+        assert err <= (1e-4 if key.endswith("vis") else 1e-3), f"{name}: {key} max error {err:.3g}"
+    # The case is not trivial: tracks move and visibilities spread.
+    moved = (coords - data["queries"][:, None, :, 1:]).norm(dim=-1)[windows.valid]
+    assert moved.median() > 2 and vis[windows.valid].std() > 0.05
+
+
+@pytest.mark.parametrize("name", REFERENCE_CASES)
+def test_reference_cases_are_not_chaotic(name):
+    """Unlike the shared tiny fixture, 1e-7 relative noise on the fmaps stays at float32 rounding."""
+    tracker, fmaps, case, data, (coords, vis, _) = _reference_case(name)
+    noisy = fmaps * (1 + 1e-7 * torch.randn(fmaps.shape, generator=torch.Generator().manual_seed(0)))
+    with torch.no_grad():
+        coords_n, vis_n = tracker.forward_fmaps(noisy, data["queries"], case["frames"], iters=case["iters"])
+    moved, vis_moved = (coords - coords_n).abs().max().item(), (vis - vis_n).abs().max().item()
+    print(f"{name}: 1e-7 fmaps noise moves coords {moved:.3g} px, vis {vis_moved:.3g}")
+    assert moved < 2e-4 and vis_moved < 1e-5
 
 
 # --------------------------------------------------------------------------------------- layout, shapes
