@@ -7,6 +7,13 @@
 #
 #   vggt-ft fit geometry
 #   vggt-ft fit geometry configs/paper/geometry-finetune.yaml --trainer.devices 8
+#
+# Predicting cameras, depth and points for folders of your photos (one .npz per folder, written by the
+# GeometryPredictionWriter callback below into runs/geometry/predictions):
+#
+#   vggt-ft predict geometry --ckpt_path runs/geometry/checkpoints/last.ckpt \
+#     --data.init_args.predict=vggt_ft.data.ImageFolders --data.init_args.predict.init_args.folders='[DIR]' \
+#     --data.init_args.predict.init_args.size=112
 
 seed_everything: 0
 
@@ -86,3 +93,5 @@ trainer:
                   monitor: val/abs_rel, mode: min}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}
+    - class_path: vggt_ft.tasks.geometry.GeometryPredictionWriter   # acts in `predict` only
+      init_args: {output_dir: runs/geometry/predictions}

@@ -21,7 +21,7 @@ from vggt_ft.data import SceneDataModule
 from vggt_ft.optim import WarmupCosine
 from vggt_ft.tasks.nvs import NVSPredictImages, NVSTask, SyntheticObjectViews, orbit_cameras, pinhole_intrinsics
 from vggt_ft.tasks.nvs import losses as nvs_losses
-from vggt_ft.tasks.nvs.metrics import LPIPSUnavailableError, psnr_per_image
+from vggt_ft.tasks.nvs.metrics import psnr_per_image
 
 
 @pytest.fixture
@@ -204,19 +204,16 @@ def test_predict_writes_png_frames_and_mp4_from_a_checkpoint(tmp_path, monkeypat
     video.release()
 
 
-def test_perceptual_recipe_without_lpips_fails_at_start(tmp_path, monkeypatch):
+def test_perceptual_recipe_without_lpips_fails_at_start(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(nvs_losses, "lpips_available", lambda net="vgg": (False, "LPIPS (VGG) is unavailable: test"))
-    with pytest.raises(Exception) as info:
-        main(["fit", "nvs", fast_yaml(tmp_path), "--model.init_args.loss.init_args.perceptual_weight=0.5"])
-    # jsonargparse wraps the error raised while building the model; the cause is ours, and so is the message.
-    chain, error = [], info.value
-    while error is not None:
-        chain.append(error)
-        error = error.__cause__ or error.__context__
-    assert any(isinstance(e, LPIPSUnavailableError) for e in chain), [type(e) for e in chain]
-    assert "NVSLoss(perceptual_weight=0.5) needs LPIPS" in str(info.value)
-    assert "perceptual_weight=0) for an MSE-only loss" in str(info.value)
+    code = main(["fit", "nvs", fast_yaml(tmp_path), "--model.init_args.loss.init_args.perceptual_weight=0.5"])
+    assert code == 2
+    # jsonargparse wraps the error raised while building the model; the CLI digs out ours and prints it alone.
+    err = capsys.readouterr().err
+    assert "vggt-ft fit: error: " in err
+    assert "NVSLoss(perceptual_weight=0.5) needs LPIPS" in err
+    assert "perceptual_weight=0) for an MSE-only loss" in err
     assert not (tmp_path / "run" / "checkpoints").exists(), "training started before the LPIPS check"
 
 

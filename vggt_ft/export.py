@@ -12,32 +12,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import tempfile
 from pathlib import Path
 
-from safetensors.torch import save_file
-
 from vggt_ft.backbone.weights import read_state_dict
-
-
-def _save_safetensors_atomic(tensors: dict, path: Path, metadata: dict[str, str]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        save_file({k: v.contiguous() for k, v in tensors.items()}, tmp, metadata=metadata)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def _write_text_atomic(text: str, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
+from vggt_ft.io import save_safetensors_atomic, write_text_atomic
 
 
 def load_task(checkpoint: str | Path, map_location: str = "cpu"):
@@ -64,14 +42,14 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path) -> dict[str, Path
         base = read_state_dict(backbone.weights_path)
         tensors = {**base, **tensors}
     metadata = {"format": "pt", "source_checkpoint": str(checkpoint), "base_weights": str(backbone.weights or "")}
-    _save_safetensors_atomic(tensors, out, metadata)
+    save_safetensors_atomic(out, tensors, metadata)
     written = {"vggt": out}
     config = out.with_name(out.stem + ".config.json")
-    _write_text_atomic(json.dumps(dataclasses.asdict(backbone.config), indent=2), config)
+    write_text_atomic(config, json.dumps(dataclasses.asdict(backbone.config), indent=2))
     written["config"] = config
     task_tensors = task.task_state_dict()
     if task_tensors:
         task_out = out.with_name(out.stem + ".task.safetensors")
-        _save_safetensors_atomic(task_tensors, task_out, {"format": "pt", "task": type(task).__qualname__})
+        save_safetensors_atomic(task_out, task_tensors, {"format": "pt", "task": type(task).__qualname__})
         written["task"] = task_out
     return written

@@ -8,6 +8,7 @@ are parse errors that name the key path and exit with status 2 (jsonargparse's b
 from __future__ import annotations
 
 import importlib
+import sys
 
 from lightning.pytorch import LightningDataModule
 from lightning.pytorch.cli import LightningCLI
@@ -23,9 +24,33 @@ def import_tasks() -> None:
         importlib.import_module(name)
 
 
+def user_error(err: BaseException) -> BaseException | None:
+    """The error a user should read, if ``err`` is (or wraps) one of ours: jsonargparse wraps exceptions raised
+    while instantiating recipe classes in its own ``ValueError``s, burying the message that says what to fix."""
+    from vggt_ft.backbone.weights import CheckpointMismatchError
+    from vggt_ft.tasks.nvs.data import NVSDataError
+    from vggt_ft.tasks.nvs.metrics import LPIPSUnavailableError
+
+    ours = (CheckpointMismatchError, NVSDataError, LPIPSUnavailableError, FileNotFoundError)
+    seen = set()
+    while err is not None and id(err) not in seen:
+        seen.add(id(err))
+        if isinstance(err, ours):
+            return err
+        err = err.__cause__ or err.__context__
+    return None
+
+
 def run_lightning(argv: list[str]) -> int:
-    """Run LightningCLI on ``argv`` (``[subcommand, --config, recipe.yaml, ...]``)."""
+    """Run LightningCLI on ``argv`` (``[subcommand, --config, recipe.yaml, ...]``); 2 on a user error."""
     import_tasks()
-    LightningCLI(TaskModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
-                 args=argv, seed_everything_default=0, save_config_kwargs={"overwrite": True})
+    try:
+        LightningCLI(TaskModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
+                     args=argv, seed_everything_default=0, save_config_kwargs={"overwrite": True})
+    except Exception as err:  # noqa: BLE001 - re-raised unless it is one of ours
+        cause = user_error(err)
+        if cause is None:
+            raise
+        print(f"vggt-ft {argv[0]}: error: {cause}", file=sys.stderr)
+        return 2
     return 0

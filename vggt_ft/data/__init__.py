@@ -2,8 +2,9 @@
 (:class:`SceneDataModule`, :class:`FrameBudgetBatchSampler`) every scene task shares."""
 
 from .batching import FrameBudgetBatchSampler, ResumableDataLoader
+from .folder import ImageFolders
 from .module import SceneDataModule
 from .synthetic import SceneConfig, SyntheticScenes, project_fisheye, render_scene, unproject_fisheye
 
-__all__ = ["FrameBudgetBatchSampler", "ResumableDataLoader", "SceneConfig", "SceneDataModule", "SyntheticScenes",
+__all__ = ["FrameBudgetBatchSampler", "ImageFolders", "ResumableDataLoader", "SceneConfig", "SceneDataModule", "SyntheticScenes",
            "project_fisheye", "render_scene", "unproject_fisheye"]

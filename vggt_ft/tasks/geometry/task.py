@@ -9,13 +9,17 @@ VGGT predicts.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import torch
+from lightning.pytorch.callbacks import BasePredictionWriter
 from torch import Tensor, nn
 
 from vggt_ft.backbone.geometry import pose_encoding_to_extri_intri
 from vggt_ft.backbone.module import VGGTBackbone
+from vggt_ft.io import save_npz_atomic
 from vggt_ft.loggers import colorize, log_images, to_uint8
 from vggt_ft.tasks.base import TaskModule
 
@@ -54,7 +58,12 @@ class GeometryTask(TaskModule):
         take = lambda x: torch.gather(x, 2, order[:, None, :, None].expand(-1, x.shape[1], -1, x.shape[-1]))  # noqa: E731
         tracks = take(tracks)
         visible = take(visible[..., None])[..., 0]
-        return tracks[:, 0], {**batch, "tracks": tracks, "track_visibility": visible}
+        # Scenes with fewer visible tracks fill up with unsupervised ones (the loss masks them); their frame-0
+        # positions may lie outside the image, so clamp the queries into it.
+        H, W = batch["images"].shape[-2:]
+        limit = torch.tensor([W - 1, H - 1], dtype=tracks.dtype, device=tracks.device)
+        queries = torch.minimum(tracks[:, 0].clamp_min(0), limit)
+        return queries, {**batch, "tracks": tracks, "track_visibility": visible}
 
     def forward(self, images: Tensor, query_points: Tensor | None = None) -> dict:
         return self.backbone(images, query_points)
@@ -100,7 +109,31 @@ class GeometryTask(TaskModule):
             log_images(self, "val/cameras", images[1:], caption="camera centres from above: gt green, predicted red")
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
-        return self(batch["images"])
+        """Cameras, depth and points of each scene (and ``name`` when the batch has it)."""
+        images = batch["images"]
+        pred = self(images)
+        out = {k: v for k, v in pred.items() if isinstance(v, Tensor) and k != "images"}
+        if "pose_enc" in pred:
+            out["extrinsics"], out["intrinsics"] = pose_encoding_to_extri_intri(pred["pose_enc"], images.shape[-2:])
+        out["names"] = list(batch.get("name", [f"scene{batch_idx:05d}_{i}" for i in range(images.shape[0])]))
+        return out
+
+
+class GeometryPredictionWriter(BasePredictionWriter):
+    """Writes each predicted scene to ``<output_dir>/<name>.npz`` (atomically): extrinsics (OpenCV
+    camera-from-world, frame 0's coordinates), intrinsics, pose_enc, depth, depth_conf, world_points, ...
+    """
+
+    def __init__(self, output_dir: str = "runs/geometry/predictions") -> None:
+        super().__init__(write_interval="batch")
+        self.output_dir = Path(output_dir)
+
+    def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx,
+                           dataloader_idx=0) -> None:
+        names = prediction.pop("names")
+        for i, name in enumerate(names):
+            arrays = {k: v[i].float().cpu().numpy() for k, v in prediction.items()}
+            save_npz_atomic(self.output_dir / f"{name}.npz", arrays)
 
 
 def camera_top_view(pred_extrinsics: Tensor, gt_extrinsics: Tensor, size: int = 256) -> np.ndarray:

@@ -1,0 +1,42 @@
+# The reference trainer's fine-tuning setup (facebookresearch/vggt, training/config/default.yaml), layered on
+# recipes/geometry.yaml:
+#
+#   vggt-ft fit geometry configs/data/co3d.yaml configs/paper/geometry-finetune.yaml --trainer.devices 8
+#
+# VGGT-1B weights, aggregator frozen (kept in eval mode), camera + depth heads trained (the reference turns the
+# point head off), AdamW lr 5e-5 / weight decay 0.05, 5 % linear warm-up then cosine to 1e-8, each module's
+# gradient clipped at norm 1.0, bf16 autocast, 2-24 frames per scene under 48 images per GPU, 518 px,
+# 20 epochs of 800 steps.
+model:
+  init_args:
+    backbone:
+      init_args:
+        config: vggt-1b
+        weights: facebook/VGGT-1B      # or a local model.safetensors
+        heads: [camera, depth]
+        trainable: frozen
+    loss:
+      init_args: {camera_weight: 5.0, depth_weight: 1.0, point_weight: 0.0}
+    optimizer:
+      class_path: torch.optim.AdamW
+      init_args: {lr: 5.0e-5, weight_decay: 0.05, betas: [0.9, 0.999]}
+    lr_scheduler:
+      class_path: vggt_ft.optim.WarmupCosine
+      init_args: {warmup_steps: 800, min_lr_ratio: 2.0e-4}   # 5 % of 16000 steps; 5e-5 -> 1e-8
+    grad_clip:
+      backbone.model.aggregator: 1.0
+      backbone.model.camera_head: 1.0
+      backbone.model.depth_head: 1.0
+
+data:
+  init_args:
+    frames: [2, 24]
+    max_images: 48
+    num_workers: 8
+
+trainer:
+  max_steps: 16000
+  val_check_interval: 800
+  precision: bf16-mixed
+  accelerator: gpu
+  default_root_dir: runs/geometry-vggt1b
