@@ -103,3 +103,23 @@ def test_missing_recipe_exits_2(capsys):
     assert main(["fit", "no-such-recipe"]) == 2
     assert "no-such-recipe" in capsys.readouterr().err
     assert main(["fit", "missing/file.yaml"]) == 2
+
+
+PRESETS = sorted(p for p in (REPO / "configs").rglob("*.yaml") if p.parent.name != "backbone")
+
+
+def _usage(preset):
+    """The recipe a preset documents itself with: its first ``vggt-ft fit <recipe> ...`` comment line."""
+    for line in preset.read_text().splitlines():
+        words = line.lstrip("# ").split()
+        if words[:2] == ["vggt-ft", "fit"] and len(words) > 2:
+            return words[2]
+    raise AssertionError(f"{preset} has no '# vggt-ft fit <recipe> ...' usage line")
+
+
+@pytest.mark.parametrize("preset", PRESETS, ids=lambda p: f"{p.parent.name}/{p.stem}")
+def test_presets_layer_over_their_recipe(preset, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", _usage(preset), str(preset), "--print_config"])
+    assert exit_info.value.code in (0, None)
+    assert yaml.safe_load(capsys.readouterr().out)["model"]["class_path"].startswith("vggt_ft.tasks.")
