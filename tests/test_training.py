@@ -276,3 +276,33 @@ def test_ddp_on_two_cpu_processes(tmp_path):
     assert result.returncode == 0, result.stderr[-3000:]
     assert (tmp_path / "run" / "checkpoints" / "last.ckpt").is_file()
     assert "distributed_backend=gloo" in result.stderr + result.stdout
+
+
+# -- precision and logging -------------------------------------------------------------------------------------
+def test_bf16_mixed_training_step_runs_on_cpu(tmp_path):
+    task = GeometryTask(VGGTBackbone("tiny", trainable="full", verbose=False))
+    before = {k: v.clone() for k, v in task.state_dict().items()}
+    trainer(tmp_path, max_steps=1, precision="bf16-mixed").fit(task, datamodule=small_data())
+    after = task.state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+    assert all(v.dtype == before[k].dtype for k, v in after.items()), "weights stay float32 under bf16 autocast"
+
+
+@pytest.mark.parametrize("env,offline", [({}, True), ({"WANDB_API_KEY": "x"}, False), ({"WANDB_MODE": "online"}, False),
+                                         ({"WANDB_MODE": "offline", "WANDB_API_KEY": "x"}, True)])
+def test_wandb_is_offline_unless_the_environment_says_otherwise(env, offline, monkeypatch):
+    from vggt_ft.loggers import _offline_by_default
+
+    for key in ("WANDB_MODE", "WANDB_API_KEY"):
+        monkeypatch.delenv(key, raising=False)
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    assert _offline_by_default() is offline
+
+
+def test_ckpt_path_last_finds_the_recipe_checkpoint(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    overrides = fast_overrides(tmp_path, steps=2)
+    assert main(["fit", "geometry", overrides]) == 0
+    assert main(["fit", "geometry", overrides, "--trainer.max_steps=3", "--ckpt_path=last"]) == 0
+    assert torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", weights_only=False)["global_step"] == 3
