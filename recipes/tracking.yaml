@@ -1,0 +1,106 @@
+# Dynamic point tracking: CoTracker2 on VGGT's tracking features (the paper's Table 8), trained end to end.
+#
+# As it is, this runs on a fresh machine in a few minutes on a CPU: synthetic dynamic scenes with exact tracks
+# (no download), the `tiny` backbone from random init, a small CoTracker2 (one time and one space block), trained
+# fully. For the paper setup (VGGT-1B weights, CoTracker2 initialisation, Kubric MOVi-F training, TAP-Vid
+# evaluation, CoTracker2's optimiser, bf16) add `configs/paper/tracking-kubric.yaml` and set its paths.
+#
+#   vggt-ft fit tracking
+#   vggt-ft fit tracking configs/paper/tracking-kubric.yaml --trainer.devices 8
+#   vggt-ft test tracking configs/paper/tracking-kubric.yaml --ckpt_path runs/tracking/checkpoints/last.ckpt
+#   vggt-ft predict tracking --ckpt_path runs/tracking/checkpoints/last.ckpt   # tracks (.npz) + MP4s
+
+seed_everything: 0
+
+model:
+  class_path: vggt_ft.tasks.tracking.TrackingTask
+  init_args:
+    backbone:
+      class_path: vggt_ft.backbone.VGGTBackbone
+      init_args:
+        config: tiny               # a preset (tiny, small, vggt-1b) or a config file
+        weights: null              # or a .safetensors / .pt file, a folder, or a Hub id (facebook/VGGT-1B)
+        heads: [track_features]    # the track head's DPT feature extractor alone: CoTracker's fnet
+        trainable: full            # frozen | full | last_k | patterns | lora (the paper fine-tunes everything)
+        grad_checkpointing: false
+    tracker:                       # CoTrackerConfig fields; omitted ones are the released CoTracker2's
+      window_len: 8
+      stride: 4
+      model_resolution: [112, 112] # (H, W) the tracker runs at; videos of another size are resized to it
+      num_virtual_tracks: 16
+      hidden_size: 96
+      num_heads: 4
+      space_depth: 1
+      time_depth: 1
+      latent_dim: 128
+    tracker_weights: null          # a released CoTracker2 checkpoint (everything but its fnet loads)
+    train_iters: 4                 # tracker updates per window (CoTracker2: 4 in training, 6 in evaluation)
+    eval_iters: 6
+    query_mode: first              # TAP-Vid evaluation mode: queries at each track's first visible frame
+    max_frames_per_chunk: null     # frames per VGGT pass; later chunks repeat frame 0 as their reference
+    optimizer:
+      class_path: torch.optim.AdamW
+      init_args:
+        lr: 1.0e-3                 # from scratch; CoTracker2 fine-tuning uses 5e-4 (the paper preset)
+        weight_decay: 1.0e-5
+    lr_scheduler:
+      class_path: vggt_ft.optim.WarmupCosine
+      init_args:
+        warmup_steps: 20
+        min_lr_ratio: 0.01
+    grad_clip:                     # max gradient norm (CoTracker2 clips all parameters together at 10)
+      "*": 10.0
+
+data:
+  class_path: vggt_ft.data.SceneDataModule
+  init_args:
+    train:
+      class_path: vggt_ft.tasks.tracking.SyntheticTracks
+      init_args:
+        num_scenes: 256
+        num_frames: 8
+        height: 112
+        width: 112
+        num_tracks: 64
+        motion: rigid              # objects translate and rotate while the camera moves
+        seed: 0
+    val:
+      class_path: vggt_ft.tasks.tracking.SyntheticTracks
+      init_args:
+        num_scenes: 8
+        num_frames: 8
+        height: 112
+        width: 112
+        num_tracks: 64
+        motion: rigid
+        seed: 100000               # scenes never seen in training
+    predict:                       # `vggt-ft predict`: tracks a grid of points; VideoQueries reads your videos
+      class_path: vggt_ft.tasks.tracking.SyntheticTracks
+      init_args: {num_scenes: 2, num_frames: 8, height: 112, width: 112, num_tracks: 64, motion: rigid, seed: 200000}
+    frames: null                   # fixed-length clips: batch_size clips per batch
+    batch_size: 2
+    num_workers: 0
+
+trainer:
+  max_steps: 300
+  val_check_interval: 100
+  check_val_every_n_epoch: null
+  log_every_n_steps: 10
+  precision: 32-true               # bf16-mixed on GPUs (the paper preset)
+  accelerator: auto
+  devices: 1
+  use_distributed_sampler: false   # SceneDataModule splits batches across ranks itself (same count on every rank)
+  default_root_dir: runs/tracking
+  logger:
+    - class_path: vggt_ft.loggers.WandbLogger      # offline unless WANDB_MODE=online or WANDB_API_KEY is set
+      init_args: {save_dir: runs/tracking, name: tracking}
+    - class_path: lightning.pytorch.loggers.CSVLogger
+      init_args: {save_dir: runs/tracking, name: csv}
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args: {dirpath: runs/tracking/checkpoints, save_last: true, every_n_train_steps: 100, save_top_k: 1,
+                  monitor: val/AJ, mode: max}
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args: {logging_interval: step}
+    - class_path: vggt_ft.tasks.tracking.TrackWriter             # used by `vggt-ft predict` only
+      init_args: {out_dir: runs/tracking/predictions, fps: 8}

@@ -1,0 +1,260 @@
+"""TrackingTask and VGGT as CoTracker's fnet: shapes, chunking, the official calling convention, trainable
+policies, the predict path (npz + mp4) and a learning check against the "points do not move" baseline."""
+
+from __future__ import annotations
+
+from functools import partial
+
+import cv2
+import lightning as L
+import numpy as np
+import pytest
+import torch
+import yaml
+from torch.utils.data import Dataset, default_collate
+
+from conftest import REPO
+from vggt_ft.backbone import VGGTBackbone
+from vggt_ft.backbone.trainable import LoRAConfig
+from vggt_ft.cli import main
+from vggt_ft.data import SceneDataModule
+from vggt_ft.optim import WarmupCosine
+from vggt_ft.tasks.tracking import (
+    CoTracker2Tracker, CoTrackerConfig, CoTrackerFnetAdapter, SyntheticTracks, TapVidMetrics, TrackingTask,
+    VGGTTrackingFeatures, write_mp4,
+)
+from vggt_ft.tasks.tracking.features import chunk_frame_indices
+
+SMALL_TRACKER = dict(window_len=4, model_resolution=(56, 56), num_virtual_tracks=8, hidden_size=64, num_heads=4,
+                     space_depth=1, time_depth=1, latent_dim=32)
+
+
+def tiny_backbone(**kwargs) -> VGGTBackbone:
+    return VGGTBackbone("tiny", heads=["track_features"], verbose=False, **{"trainable": "full", **kwargs})
+
+
+@pytest.fixture(scope="module")
+def features() -> VGGTTrackingFeatures:
+    torch.manual_seed(0)
+    return VGGTTrackingFeatures(tiny_backbone(), latent_dim=128, stride=4).eval()
+
+
+# ----------------------------------------------------------------------------------------------- features
+
+def test_features_shapes_at_sizes_not_multiple_of_14(features):
+    video = torch.rand(2, 3, 3, 50, 66)
+    with torch.no_grad():
+        out = features(video)
+    assert out.shape == (2, 3, 128, 50 // 4, 66 // 4)
+    assert features.vggt_input_size((50, 66)) == (56, 70)
+    assert features.vggt_input_size((384, 512)) == (378, 518)
+    assert features.feature_dim == 32  # tiny's track-head features, projected to 128
+
+
+def test_adapter_starts_as_identity_when_channels_match():
+    feats = VGGTTrackingFeatures(tiny_backbone(), latent_dim=32)
+    assert torch.equal(feats.proj.weight[:, :, 0, 0], torch.eye(32)) and not feats.proj.bias.any()
+
+
+def test_bad_arguments_name_the_field():
+    with pytest.raises(ValueError, match="vggt_size"):
+        VGGTTrackingFeatures(tiny_backbone(), vggt_size=(50, 66))
+    with pytest.raises(ValueError, match="track_features"):
+        VGGTTrackingFeatures(VGGTBackbone("tiny", heads=["depth"], verbose=False))
+    with pytest.raises(ValueError, match="video"):
+        VGGTTrackingFeatures(tiny_backbone())(torch.rand(3, 3, 56, 56))
+
+
+def test_chunk_indices_share_frame_zero():
+    assert chunk_frame_indices(7, None) == [list(range(7))]
+    assert chunk_frame_indices(7, 7) == [list(range(7))]
+    assert chunk_frame_indices(7, 3) == [[0, 1, 2], [0, 3, 4], [0, 5, 6]]
+    assert chunk_frame_indices(6, 3) == [[0, 1, 2], [0, 3, 4], [0, 5]]
+
+
+def test_chunking_matches_one_chunk_and_runs_when_split(features):
+    video = torch.rand(1, 7, 3, 56, 56)
+    with torch.no_grad():
+        whole = features(video)
+        features.max_frames_per_chunk = 7  # one chunk holding the clip: the same computation
+        same = features(video)
+        features.max_frames_per_chunk = 3
+        split = features(video)
+        first = features(video[:, :3])
+        second = features(video[:, [0, 3, 4]])
+    features.max_frames_per_chunk = None
+    assert torch.equal(whole, same)
+    assert split.shape == whole.shape and torch.isfinite(split).all()
+    # Each chunk is VGGT on frame 0 plus its own frames; frame 0's features come from the first chunk.
+    torch.testing.assert_close(split[:, :3], first, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(split[:, 3:5], second[:, 1:], rtol=1e-5, atol=1e-5)
+
+
+def test_used_as_fnet_of_our_cotracker(features):
+    tracker = CoTracker2Tracker(CoTrackerConfig(**{**SMALL_TRACKER, "latent_dim": 128})).eval()
+    video = torch.rand(1, 6, 3, 56, 56)
+    queries = torch.tensor([[[0.0, 10.0, 12.0], [2.0, 30.0, 40.0]]])
+    with torch.no_grad():
+        tracks, vis = tracker(video, queries, fnet=features)
+    assert tracks.shape == (1, 6, 2, 2) and vis.shape == (1, 6, 2)
+    assert torch.isfinite(tracks).all() and ((vis >= 0) & (vis <= 1)).all()
+
+
+def test_cotracker_fnet_adapter_calling_convention(features):
+    B, T, H, W = 2, 4, 56, 56
+    video = torch.rand(B, T, 3, H, W)
+    signed = 2 * video - 1  # the official code's 2 * (video / 255) - 1
+    with torch.no_grad():
+        # What the official CoTracker2 does: fnet(video.reshape(-1, C, H, W)).reshape(B, -1, 128, H//4, W//4)
+        out = CoTrackerFnetAdapter(features, num_clips=B)(signed.reshape(-1, 3, H, W))
+        by_len = CoTrackerFnetAdapter(features, clip_len=T)(signed.reshape(-1, 3, H, W))
+        expected = torch.cat([features(video[:1]), features(video[1:])], dim=1)  # each clip seen whole
+    assert out.shape == (B * T, 128, H // 4, W // 4)
+    torch.testing.assert_close(out.reshape(B, T, 128, H // 4, W // 4), expected.reshape(B, T, 128, 14, 14),
+                               rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(by_len, out)
+    with pytest.raises(ValueError, match="clip_len=3"):
+        CoTrackerFnetAdapter(features, clip_len=3)(signed.reshape(-1, 3, H, W))
+    with pytest.raises(ValueError, match="frames"):
+        CoTrackerFnetAdapter(features)(video)
+
+
+# -------------------------------------------------------------------------------------------------- task
+
+def _task(**kwargs) -> TrackingTask:
+    return TrackingTask(tiny_backbone(**kwargs.pop("backbone", {})), tracker=dict(SMALL_TRACKER), **kwargs)
+
+
+@pytest.mark.parametrize("policy", ["frozen", "lora"])
+def test_trainable_policies(policy):
+    task = _task(backbone={"trainable": policy, **({"lora": LoRAConfig(rank=2)} if policy == "lora" else {})})
+    named = dict(task.named_parameters())
+    assert not any(k.startswith("features.backbone") for k in task.state_dict()), "backbone registered twice"
+    agg = {k: p for k, p in named.items() if k.startswith("backbone.model.aggregator.")}
+    trainable_agg = sorted(k for k, p in agg.items() if p.requires_grad)
+    if policy == "frozen":
+        assert not trainable_agg
+    else:
+        assert trainable_agg and all(".lora_" in k for k in trainable_agg)
+    for prefix in ("backbone.model.track_head.feature_extractor.", "features.proj.", "tracker."):
+        params = [p for k, p in named.items() if k.startswith(prefix)]
+        assert params and all(p.requires_grad for p in params), prefix
+    batch = default_collate([SyntheticTracks(1, num_frames=4, height=56, width=56, num_tracks=8)[0]])
+    losses, _ = task.compute_loss(batch, "train")
+    losses["loss"].backward()
+    assert all(p.grad is None for k, p in agg.items() if not p.requires_grad)
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for k, p in agg.items() if p.requires_grad) \
+        or policy == "frozen"
+
+
+def test_task_rescales_videos_to_the_model_resolution():
+    task = _task().eval()
+    video = torch.rand(1, 4, 3, 42, 70)  # not the tracker's 56x56
+    queries = torch.tensor([[[0.0, 69.0, 41.0], [0.0, 0.0, 0.0]]])
+    with torch.no_grad():
+        tracks, vis = task(video, queries)
+    assert tracks.shape == (1, 4, 2, 2) and vis.shape == (1, 4, 2)
+    scale = task._scale((42, 70), "cpu")
+    torch.testing.assert_close(scale, torch.tensor([55 / 69, 55 / 41]))
+
+
+# ------------------------------------------------------------------------------------------------ predict
+
+def _small_overrides(tmp_path, extra: dict) -> str:
+    """The tracking recipe made small (56x56, few tracks), a few steps, logs under ``tmp_path``."""
+    run = tmp_path / "run"
+    synth = lambda seed, n: {"class_path": "vggt_ft.tasks.tracking.SyntheticTracks",  # noqa: E731
+                             "init_args": {"num_scenes": n, "num_frames": 4, "height": 56, "width": 56,
+                                           "num_tracks": 8, "motion": "rigid", "seed": seed}}
+    config = {
+        "model": {"init_args": {"tracker": dict(SMALL_TRACKER, model_resolution=[56, 56])}},
+        "data": {"init_args": {"train": synth(0, 4), "val": synth(100, 2)}},
+        "trainer": {"max_steps": 2, "val_check_interval": 2, "limit_val_batches": 1, "log_every_n_steps": 1,
+                    "enable_progress_bar": False, "default_root_dir": str(run),
+                    "logger": [{"class_path": "lightning.pytorch.loggers.CSVLogger",
+                                "init_args": {"save_dir": str(run), "name": "csv"}}],
+                    "callbacks": [{"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+                                   "init_args": {"dirpath": str(run / "checkpoints"), "save_last": True}}]},
+    }
+    for key, value in extra.items():
+        node = config
+        *parents, leaf = key.split(".")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    path = tmp_path / f"small{len(list(tmp_path.glob('small*.yaml')))}.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return str(path)
+
+
+def test_predict_writes_npz_and_mp4(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    recipe = str(REPO / "recipes" / "tracking.yaml")
+    assert main(["fit", recipe, _small_overrides(tmp_path, {})]) == 0
+    ckpt = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    assert ckpt.is_file()
+
+    # A user video: an MP4 at another size than the tracker's, tracked on a 3x3 query grid.
+    frames = (np.random.default_rng(0).random((5, 48, 64, 3)) * 255).astype(np.uint8)
+    write_mp4(tmp_path / "clip.mp4", frames, fps=5)
+    out = tmp_path / "pred"
+    predict = {"data.init_args.predict": {"class_path": "vggt_ft.tasks.tracking.VideoQueries",
+                                          "init_args": {"paths": str(tmp_path / "clip.mp4"), "grid_size": 3}},
+               "trainer.callbacks": [{"class_path": "vggt_ft.tasks.tracking.TrackWriter",
+                                      "init_args": {"out_dir": str(out), "fps": 5}}]}
+    assert main(["predict", recipe, _small_overrides(tmp_path, predict), "--ckpt_path", str(ckpt)]) == 0
+    arrays = np.load(out / "clip.npz")
+    assert arrays["tracks"].shape == (5, 9, 2) and arrays["visibility"].shape == (5, 9)
+    assert arrays["queries"].shape == (9, 3) and np.isfinite(arrays["tracks"]).all()
+    cap = cv2.VideoCapture(str(out / "clip.mp4"))
+    count = 0
+    while cap.read()[0]:
+        count += 1
+    assert count == 5 and cap.get(cv2.CAP_PROP_FRAME_WIDTH) >= 64
+
+
+# ------------------------------------------------------------------------------------------ learning check
+
+class _Cached(Dataset):
+    """A fixed, pre-rendered list of samples."""
+
+    def __init__(self, dataset) -> None:
+        self.items = [dataset[i] for i in range(len(dataset))]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, index: int) -> dict:
+        return self.items[index]
+
+
+def _static_baseline(dataset: _Cached, image_hw) -> dict:
+    """TAP-Vid metrics of "points do not move": each query's position copied to every frame."""
+    metric = TapVidMetrics("first")
+    for s in dataset.items:
+        keep = s["valid"].any(0)
+        q, T = s["queries"][keep][None], s["tracks"].shape[0]
+        metric.update(q, s["tracks"][:, keep][None], (s["visibility"] & s["valid"])[:, keep][None],
+                      q[:, None, :, 1:].expand(1, T, -1, -1), torch.ones(1, T, int(keep.sum())), image_size=image_hw)
+    return {k: float(v) for k, v in metric.compute().items()}
+
+
+@pytest.mark.slow
+def test_learning_beats_points_do_not_move(tmp_path):
+    L.seed_everything(0)
+    data = _Cached(SyntheticTracks(8, num_frames=8, height=56, width=56, num_tracks=16, motion="rigid", seed=0))
+    baseline = _static_baseline(data, (56, 56))
+    task = TrackingTask(tiny_backbone(), tracker=dict(SMALL_TRACKER, window_len=8), vis_weight=1.0,
+                        optimizer=partial(torch.optim.AdamW, lr=2e-3, weight_decay=1e-5),
+                        lr_scheduler=partial(WarmupCosine, warmup_steps=10, min_lr_ratio=0.05),
+                        grad_clip={"*": 10.0}, log_images_every_n_epochs=0)
+    dm = SceneDataModule(train=data, val=data, test=data, frames=None, batch_size=2)
+    trainer = L.Trainer(max_steps=250, accelerator="cpu", logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0,
+                        num_sanity_val_steps=0, default_root_dir=str(tmp_path))
+    trainer.fit(task, dm)
+    (result,) = trainer.test(task, datamodule=dm, verbose=False)
+    assert {"test/AJ", "test/delta_avg", "test/OA"} <= set(result)
+    print(f"learning check: delta_avg {result['test/delta_avg']:.3f} (static {baseline['delta_avg']:.3f}), "
+          f"AJ {result['test/AJ']:.3f} (static {baseline['AJ']:.3f}), OA {result['test/OA']:.3f}")
+    assert result["test/delta_avg"] > baseline["delta_avg"] + 0.02, (result, baseline)

@@ -1,0 +1,279 @@
+"""What comes in and goes out of ``vggt-ft predict`` for tracking: videos with query grids in, tracks drawn on the
+frames (MP4 via OpenCV) and ``.npz`` files out.
+
+- :class:`VideoQueries`: a video file or a folder of frames, with a grid of query points on one frame.
+- :class:`TrackWriter`: a Lightning prediction writer; per video ``<name>.npz`` and ``<name>.mp4``.
+- :func:`draw_tracks`, :func:`compare_tracks`, :func:`write_mp4`: the drawing and the video writing.
+
+Pixels follow the toolkit's convention (``(x, y)``, pixel centres at integers); frames are RGB.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import BasePredictionWriter
+from torch.utils.data import Dataset
+
+from vggt_ft.cli import save_npz_atomic
+from vggt_ft.loggers import to_uint8
+
+__all__ = ["TrackWriter", "VideoQueries", "compare_tracks", "draw_tracks", "grid_queries", "read_video",
+           "track_colors", "write_mp4"]
+
+_IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+_GT, _PRED = (40, 220, 40), (235, 40, 40)  # RGB
+
+
+# ----------------------------------------------------------------------------------------------------- drawing
+
+
+def track_colors(num_tracks: int) -> np.ndarray:
+    """``[N, 3]`` uint8 RGB: one hue per track, spread around the colour wheel."""
+    hue = (np.arange(num_tracks) * 180 // max(num_tracks, 1)).astype(np.uint8)
+    hsv = np.stack([hue, np.full_like(hue, 230), np.full_like(hue, 255)], axis=-1)[None]
+    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0]
+
+
+def _as_uint8_frames(frames: np.ndarray | torch.Tensor) -> np.ndarray:
+    """``[T, 3, H, W]`` / ``[T, H, W, 3]`` float in [0, 1] or uint8 -> ``[T, H, W, 3]`` uint8 RGB."""
+    if isinstance(frames, torch.Tensor):
+        frames = frames.detach().float().cpu().numpy()
+    frames = np.asarray(frames)
+    if frames.dtype == np.uint8:
+        return frames if frames.shape[-1] == 3 else frames.transpose(0, 2, 3, 1)
+    return np.stack([to_uint8(f) for f in frames])
+
+
+def _pt(xy: np.ndarray, scale: float) -> tuple[int, int]:
+    # Pixel centre (x, y) -> the centre of the scaled pixel block, rounded for OpenCV.
+    return int(round((xy[0] + 0.5) * scale - 0.5)), int(round((xy[1] + 0.5) * scale - 0.5))
+
+
+def draw_tracks(frames: np.ndarray | torch.Tensor, tracks: np.ndarray, visibility: np.ndarray | None = None,
+                trail: int = 8, scale: float = 1.0, radius: int = 3) -> np.ndarray:
+    """Tracks drawn on every frame: the last ``trail`` positions as a line, the current one as a dot
+    (filled where visible, a ring where occluded).
+
+    Args:
+        frames: ``[T, 3, H, W]`` float in [0, 1] or ``[T, H, W, 3]`` uint8 RGB.
+        tracks: ``[T, N, 2]`` pixels; visibility: ``[T, N]`` bool or probabilities (> 0.5 visible).
+        scale: upscale factor of the output (small frames are hard to read).
+
+    Returns:
+        ``[T, H * scale, W * scale, 3]`` uint8 RGB.
+    """
+    frames = _as_uint8_frames(frames)
+    tracks = np.asarray(tracks, dtype=np.float64)
+    T, N = tracks.shape[:2]
+    if frames.shape[0] != T:
+        raise ValueError(f"tracks: expected [T={frames.shape[0]}, N, 2] for {frames.shape[0]} frames, got "
+                         f"{tracks.shape}")
+    vis = np.ones((T, N), bool) if visibility is None else np.asarray(visibility) > 0.5
+    colors = [tuple(int(c) for c in rgb) for rgb in track_colors(N)]
+    out = []
+    for t in range(T):
+        img = frames[t]
+        if scale != 1.0:
+            img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+        img = np.ascontiguousarray(img)
+        for n in range(N):
+            if not np.isfinite(tracks[t, n]).all():
+                continue
+            for s in range(max(0, t - trail), t):
+                if vis[s, n] and vis[s + 1, n]:
+                    cv2.line(img, _pt(tracks[s, n], scale), _pt(tracks[s + 1, n], scale), colors[n], 1, cv2.LINE_AA)
+            cv2.circle(img, _pt(tracks[t, n], scale), radius, colors[n], -1 if vis[t, n] else 1, cv2.LINE_AA)
+        out.append(img)
+    return np.stack(out)
+
+
+def compare_tracks(frames: np.ndarray | torch.Tensor, pred: np.ndarray, gt: np.ndarray, gt_visible: np.ndarray,
+                   pred_visible: np.ndarray | None = None, num_frames: int = 4, scale: float = 1.0) -> np.ndarray:
+    """Predicted (red) vs ground-truth (green) positions on ``num_frames`` evenly spaced frames, side by side.
+
+    A grey line joins each visible ground-truth point to its prediction; predictions judged occluded are rings.
+    ``frames`` as :func:`draw_tracks`, ``pred`` / ``gt`` ``[T, N, 2]`` pixels, ``gt_visible`` ``[T, N]`` bool.
+    Returns ``[H * scale, k * W * scale, 3]`` uint8 RGB.
+    """
+    frames = _as_uint8_frames(frames)
+    T = frames.shape[0]
+    pv = np.ones(gt_visible.shape, bool) if pred_visible is None else np.asarray(pred_visible) > 0.5
+    tiles = []
+    for t in np.unique(np.linspace(0, T - 1, min(num_frames, T)).round().astype(int)):
+        img = frames[t]
+        if scale != 1.0:
+            img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+        img = np.ascontiguousarray(img)
+        for n in np.flatnonzero(np.asarray(gt_visible[t]) > 0.5):
+            g, p = _pt(gt[t, n], scale), _pt(pred[t, n], scale)
+            cv2.line(img, g, p, (160, 160, 160), 1, cv2.LINE_AA)
+            cv2.circle(img, g, 3, _GT, -1, cv2.LINE_AA)
+            cv2.circle(img, p, 2, _PRED, -1 if pv[t, n] else 1, cv2.LINE_AA)
+        tiles.append(img)
+    return np.concatenate(tiles, axis=1)
+
+
+def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float = 10.0) -> Path:
+    """Write ``[T, H, W, 3]`` uint8 RGB frames as an MP4 (OpenCV, ``mp4v``) through a temporary file."""
+    path = Path(path)
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise ValueError(f"frames: expected uint8 [T, H, W, 3], got {frames.dtype} {frames.shape}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # OpenCV picks the container from the extension, so the temporary name ends in .mp4 too.
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp.mp4")
+    os.close(fd)
+    H, W = frames.shape[1:3]
+    writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (W, H))
+    try:
+        if not writer.isOpened():
+            raise RuntimeError(f"{path}: OpenCV could not open an MP4 writer (is its FFmpeg backend missing?)")
+        for frame in frames:
+            writer.write(np.ascontiguousarray(frame[..., ::-1]))
+        writer.release()
+        os.replace(tmp, path)
+    finally:
+        writer.release()
+        Path(tmp).unlink(missing_ok=True)
+    return path
+
+
+# ------------------------------------------------------------------------------------------------------ inputs
+
+
+def read_video(path: str | os.PathLike, max_frames: int | None = None) -> np.ndarray:
+    """``[T, H, W, 3]`` uint8 RGB frames of a video file (OpenCV) or a folder of images (sorted by name)."""
+    path = Path(path)
+    frames = []
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.suffix.lower() in _IMAGE_EXTS)
+        if not files:
+            raise FileNotFoundError(f"{path}: no image files ({', '.join(_IMAGE_EXTS)})")
+        for f in files[:max_frames]:
+            img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+            if img is None:
+                raise ValueError(f"{f}: OpenCV could not read this image")
+            frames.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+    elif path.is_file():
+        cap = cv2.VideoCapture(str(path))
+        while max_frames is None or len(frames) < max_frames:
+            ok, img = cap.read()
+            if not ok:
+                break
+            frames.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+        cap.release()
+        if not frames:
+            raise ValueError(f"{path}: OpenCV read no frame from this video")
+    else:
+        raise FileNotFoundError(f"video not found: {path} (expected a video file or a folder of frames)")
+    if len({f.shape for f in frames}) > 1:
+        raise ValueError(f"{path}: frames differ in size")
+    return np.stack(frames)
+
+
+def grid_queries(grid_size: int, image_hw: tuple[int, int], frame: int = 0) -> torch.Tensor:
+    """``[grid_size**2, 3]`` queries ``(t, x, y)``: the centres of a ``grid_size x grid_size`` grid of cells."""
+    H, W = image_hw
+    centres = lambda n: (torch.arange(grid_size, dtype=torch.float32) + 0.5) * n / grid_size - 0.5  # noqa: E731
+    ys, xs = torch.meshgrid(centres(H), centres(W), indexing="ij")
+    t = torch.full_like(xs, float(frame))
+    return torch.stack([t, xs, ys], dim=-1).reshape(-1, 3)
+
+
+class VideoQueries(Dataset):
+    """Videos to track, each with a grid of query points: ``{"video": [T, 3, H, W] in [0, 1], "queries":
+    [grid_size**2, 3], "name"}`` (the tracking sample's keys, without ground truth).
+
+    Args:
+        paths: a video file or a folder of frames, or a list of them.
+        grid_size: queries per side, on frame ``query_frame``.
+        resize: ``(H, W)`` to resize the frames to (``None``: as read); the tracker's model resolution is
+            applied inside the task, so this only bounds memory.
+        max_frames: read at most this many frames.
+    """
+
+    def __init__(self, paths: str | Sequence[str], grid_size: int = 10, resize: Sequence[int] | None = None,
+                 max_frames: int | None = None, query_frame: int = 0) -> None:
+        self.paths = [Path(paths)] if isinstance(paths, (str, os.PathLike)) else [Path(p) for p in paths]
+        if not self.paths:
+            raise ValueError("paths: expected at least one video file or frames folder")
+        if grid_size < 1:
+            raise ValueError(f"grid_size must be >= 1, got {grid_size}")
+        self.grid_size, self.max_frames, self.query_frame = int(grid_size), max_frames, int(query_frame)
+        self.resize = None if resize is None else (int(resize[0]), int(resize[1]))
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        path = self.paths[index]
+        frames = read_video(path, self.max_frames)
+        if not 0 <= self.query_frame < len(frames):
+            raise ValueError(f"query_frame {self.query_frame} is outside {path}'s {len(frames)} frames")
+        if self.resize is not None and frames.shape[1:3] != self.resize:
+            h, w = self.resize
+            shrink = h < frames.shape[1] or w < frames.shape[2]
+            frames = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+                               for f in frames])
+        video = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
+        return {"video": video, "queries": grid_queries(self.grid_size, frames.shape[1:3], self.query_frame),
+                "name": path.stem}
+
+
+# ----------------------------------------------------------------------------------------------------- outputs
+
+
+def _safe_name(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", str(name)) or "video"
+
+
+class TrackWriter(BasePredictionWriter):
+    """Writes each predicted video as ``<out_dir>/<name>.npz`` (``tracks [T, N, 2]`` pixels, ``visibility [T, N]``
+    probabilities, ``queries [N, 3]``, plus ``gt_tracks`` / ``gt_visibility`` when the batch has ground truth)
+    and ``<out_dir>/<name>.mp4`` (the tracks drawn on the frames).
+
+    Args:
+        out_dir: output folder.
+        fps: frame rate of the MP4.
+        write_video: also write the MP4.
+        scale: upscale factor of the MP4 frames (``None``: at least 256 pixels high).
+        trail: frames of track history drawn.
+    """
+
+    def __init__(self, out_dir: str = "predictions", fps: float = 10.0, write_video: bool = True,
+                 scale: float | None = None, trail: int = 8) -> None:
+        super().__init__(write_interval="batch")
+        self.out_dir = Path(out_dir)
+        self.fps, self.write_video, self.scale, self.trail = float(fps), bool(write_video), scale, int(trail)
+        self.written: list[Path] = []
+
+    def write_on_batch_end(self, trainer, pl_module, prediction: dict, batch_indices, batch: dict, batch_idx: int,
+                           dataloader_idx: int = 0) -> None:
+        # Every rank writes the videos of its own batches (the predict loader splits them across ranks).
+        names = batch.get("name") or [f"video_{batch_idx:05d}_{b}" for b in range(len(prediction["tracks"]))]
+        names = [names] if isinstance(names, str) else list(names)
+        for b, name in enumerate(names):
+            stem = self.out_dir / _safe_name(name)
+            arrays = {"tracks": prediction["tracks"][b], "visibility": prediction["visibility"][b],
+                      "queries": batch["queries"][b]}
+            if "tracks" in batch:
+                arrays.update(gt_tracks=batch["tracks"][b], gt_visibility=batch["visibility"][b])
+            arrays = {k: v.detach().float().cpu().numpy() if v.dtype != torch.bool else v.cpu().numpy()
+                      for k, v in arrays.items()}
+            save_npz_atomic(stem.with_suffix(".npz"), arrays)
+            self.written.append(stem.with_suffix(".npz"))
+            if self.write_video:
+                H = batch["video"].shape[-2]
+                scale = self.scale if self.scale is not None else max(1.0, float(np.ceil(256 / H)))
+                frames = draw_tracks(batch["video"][b], arrays["tracks"], arrays["visibility"], trail=self.trail,
+                                     scale=scale)
+                self.written.append(write_mp4(stem.with_suffix(".mp4"), frames, self.fps))

@@ -1,0 +1,168 @@
+"""``TrackingTask``: CoTracker2 on VGGT's tracking features, fine-tuned end to end (the paper's Table 8).
+
+Batches are tracking samples (:mod:`vggt_ft.tasks.tracking.data`), batched: ``video [B, T, 3, H, W]`` in [0, 1],
+``tracks [B, T, N, 2]`` pixels, ``visibility`` / ``valid [B, T, N]`` bool, ``queries [B, N, 3]`` ``(t, x, y)``
+and ``name``. Prediction batches need only ``video`` and ``queries`` (:class:`~.render.VideoQueries`).
+
+The tracker runs at its ``model_resolution`` (its position embedding is built for it): other videos are resized
+to it and the tracks scaled back, with CoTracker's evaluation convention (``x' = x (W' - 1) / (W - 1)``, bilinear
+with corners aligned). Losses are computed at the model resolution (Kubric crops are already 384x512), metrics at
+the video's own (TAP-Vid: 256x256, the protocol's grid).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from vggt_ft.backbone.module import VGGTBackbone
+from vggt_ft.loggers import log_images
+from vggt_ft.tasks.base import TaskModule
+
+from .cotracker import CoTracker2Tracker, CoTrackerConfig, load_cotracker2_weights
+from .features import VGGTTrackingFeatures
+from .losses import cotracker2_losses
+from .metrics import TapVidMetrics
+from .render import compare_tracks
+
+
+class TrackingTask(TaskModule):
+    """Args:
+        backbone: a :class:`VGGTBackbone` built with ``heads: [track_features]`` (its trainable policy applies;
+            the paper fine-tunes everything).
+        tracker: the CoTracker2 architecture (:class:`CoTrackerConfig` fields; ``None``: the released model).
+        tracker_weights: a released CoTracker2 checkpoint (``cotracker2.pth``): everything but its ``fnet``
+            loads, strictly; ``None``: random init.
+        train_iters, eval_iters: tracker updates per window in training / evaluation and prediction (CoTracker2:
+            4 and 6).
+        query_mode: TAP-Vid evaluation mode of the metrics, ``"first"`` or ``"strided"`` (it must match how the
+            evaluation dataset built its queries).
+        gamma: iteration weighting of the coordinate loss.
+        vis_weight: weight of the visibility loss (CoTracker2: 10).
+        vggt_size, max_frames_per_chunk: see :class:`VGGTTrackingFeatures`.
+        zero_init_updates: without ``tracker_weights``, start the update head's coordinate outputs at zero, so
+            that an untrained tracker predicts "points do not move". With PyTorch's default init the first
+            updates move points by tens of pixels, and training from scratch first spends its steps undoing that.
+        num_example_frames: frames shown in the logged example image.
+        **kwargs: :class:`TaskModule`'s optimiser, schedule, clipping and logging options.
+
+    Test and validation metrics are logged as ``<stage>/AJ``, ``<stage>/delta_avg`` (the paper's
+    delta_avg^vis) and ``<stage>/OA``, with the per-threshold values beside them.
+    """
+
+    def __init__(self, backbone: VGGTBackbone, tracker: CoTrackerConfig | dict | None = None,
+                 tracker_weights: str | None = None, train_iters: int = 4, eval_iters: int = 6,
+                 query_mode: str = "first", gamma: float = 0.8, vis_weight: float = 10.0,
+                 vggt_size: tuple[int, int] | None = None, max_frames_per_chunk: int | None = None,
+                 zero_init_updates: bool = True, num_example_frames: int = 4, **kwargs) -> None:
+        super().__init__(backbone, **kwargs)
+        if isinstance(tracker, CoTrackerConfig):
+            config = tracker
+        else:
+            config = CoTrackerConfig.from_dict(dict(tracker or {}), source="model.init_args.tracker")
+        if train_iters < 1 or eval_iters < 1:
+            raise ValueError(f"train_iters and eval_iters must be >= 1, got {train_iters}, {eval_iters}")
+        self.tracker_config = config
+        self.tracker = CoTracker2Tracker(config)
+        self.tracker_weights = tracker_weights or None
+        if self.tracker_weights:
+            load_cotracker2_weights(self.tracker, self.tracker_weights)
+        elif zero_init_updates:
+            head = self.tracker.updateformer.flow_head  # outputs (dx, dy, feature update); zero the first two
+            with torch.no_grad():
+                head.weight[:2].zero_()
+                head.bias[:2].zero_()
+        # The backbone is registered once, as ``backbone`` (TaskModule's); the features module only borrows it.
+        self.features = VGGTTrackingFeatures(backbone, latent_dim=config.latent_dim, stride=config.stride,
+                                             vggt_size=vggt_size, max_frames_per_chunk=max_frames_per_chunk,
+                                             register_backbone=False)
+        self.train_iters, self.eval_iters = int(train_iters), int(eval_iters)
+        self.query_mode = query_mode
+        self.gamma, self.vis_weight = float(gamma), float(vis_weight)
+        self.num_example_frames = int(num_example_frames)
+        self.metrics = nn.ModuleDict({stage: TapVidMetrics(query_mode) for stage in ("val", "test")})
+
+    # ------------------------------------------------------------------------------------------------
+    def _scale(self, image_hw: tuple[int, int], device) -> Tensor:
+        """``[2]`` factors (x, y) from the video's pixels to the model resolution's (corners aligned)."""
+        (H, W), (h, w) = image_hw, self.tracker_config.model_resolution
+        return torch.tensor([(w - 1) / max(W - 1, 1), (h - 1) / max(H - 1, 1)], device=device)
+
+    def _check_batch(self, batch: dict, keys: tuple[str, ...]) -> None:
+        missing = [k for k in keys if k not in batch]
+        if missing:
+            raise ValueError(f"batch: missing {missing} (got {sorted(batch)}); tracking batches come from the "
+                             "tracking datasets (video, queries, tracks, visibility, valid)")
+        video = batch["video"]
+        if video.ndim != 5 or video.shape[2] != 3:
+            raise ValueError(f"batch['video']: expected [B, T, 3, H, W] in [0, 1], got {tuple(video.shape)}")
+
+    def forward(self, video: Tensor, queries: Tensor, iters: int | None = None, return_all: bool = False):
+        """Track ``queries`` ``[B, N, 3]`` (t, x, y pixels of ``video``) through ``video`` ``[B, T, 3, H, W]``.
+
+        Returns ``(tracks [B, T, N, 2] pixels of video, visibility [B, T, N] probabilities)``, plus the tracker's
+        :class:`WindowPredictions` (at the model resolution) when ``return_all``.
+        """
+        H, W = video.shape[-2:]
+        iters = self.eval_iters if iters is None else iters
+        scale = self._scale((H, W), video.device).to(queries.dtype)
+        size = self.tracker_config.model_resolution
+        if (H, W) != size:
+            B, T = video.shape[:2]
+            video = F.interpolate(video.flatten(0, 1), size=size, mode="bilinear",
+                                  align_corners=True).unflatten(0, (B, T))
+        queries = torch.cat([queries[..., :1], queries[..., 1:] * scale], dim=-1)
+        # Float32 feature maps: the tracker keeps its coordinates in their dtype, and bf16 pixels (8 bits of
+        # mantissa) would round positions of a 512-pixel frame to 2-4 pixels under bf16-mixed.
+        out = self.tracker(video, queries, lambda v: self.features(v).float(), iters=iters, return_all=return_all)
+        tracks = out[0] / scale.to(out[0].dtype)
+        return (tracks, *out[1:])
+
+    def compute_loss(self, batch: dict, stage: str) -> tuple[dict[str, Tensor], dict]:
+        self._check_batch(batch, ("video", "queries", "tracks", "visibility", "valid"))
+        iters = self.train_iters if stage == "train" else self.eval_iters
+        tracks, visibility, record = self(batch["video"], batch["queries"], iters=iters, return_all=True)
+        scale = self._scale(tuple(batch["video"].shape[-2:]), tracks.device)
+        gt = batch["tracks"].to(tracks.dtype) * scale.to(tracks.dtype)
+        # Visibility logits (a proper BCE), where CoTracker2 feeds sigmoids into its logit formula.
+        vis_logits = [v.float() for v in record.vis_logits]
+        terms = cotracker2_losses(record.coords, vis_logits, gt, batch["visibility"], batch["valid"],
+                                  batch["queries"][..., 0], self.tracker_config.window_len, gamma=self.gamma,
+                                  vis_weight=self.vis_weight, vis_from_logits=True)
+        losses = {"loss": terms["total"], "flow": terms["flow"], "visibility": terms["visibility"]}
+        return losses, {"tracks": tracks, "visibility": visibility}
+
+    def update_metrics(self, batch: dict, outputs: dict, stage: str) -> None:
+        metric = self.metrics[stage]
+        H, W = batch["video"].shape[-2:]
+        valid = batch["valid"].bool()
+        # Video by video: padded tracks (never valid) are dropped, and where ground truth is missing a point
+        # counts as occluded.
+        for b in range(valid.shape[0]):
+            keep = valid[b].any(dim=0)
+            if not keep.any():
+                continue
+            metric.update(batch["queries"][b:b + 1, keep], batch["tracks"][b:b + 1, :, keep],
+                          (batch["visibility"][b] & valid[b])[None][:, :, keep],
+                          outputs["tracks"][b:b + 1, :, keep].float(), outputs["visibility"][b:b + 1, :, keep],
+                          image_size=(H, W))
+
+    # ------------------------------------------------------------------------------------------------
+    def log_examples(self, batch: dict, outputs: dict, batch_idx: int) -> None:
+        """Video 0: predicted (red) vs ground-truth (green) points on a few frames."""
+        valid = batch["valid"][0].bool()
+        keep = valid.any(dim=0)
+        H = batch["video"].shape[-2]
+        image = compare_tracks(batch["video"][0], outputs["tracks"][0][:, keep].float().cpu().numpy(),
+                               batch["tracks"][0][:, keep].float().cpu().numpy(),
+                               (batch["visibility"][0] & valid)[:, keep].cpu().numpy(),
+                               outputs["visibility"][0][:, keep].float().cpu().numpy(),
+                               num_frames=self.num_example_frames, scale=max(1.0, float(-(-128 // H))))
+        log_images(self, "val/tracks", [image], caption="ground truth green, prediction red (ring: predicted occluded)")
+
+    def predict_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> dict:
+        """``{"tracks": [B, T, N, 2] pixels, "visibility": [B, T, N] probabilities}`` for the batch's queries."""
+        self._check_batch(batch, ("video", "queries"))
+        tracks, visibility = self(batch["video"], batch["queries"], iters=self.eval_iters)
+        return {"tracks": tracks, "visibility": visibility}
