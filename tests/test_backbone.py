@@ -306,6 +306,7 @@ def test_no_weight_decay_names_exist():
 
 def test_readme_example_runs(capsys):
     readme = (REPO / "README.md").read_text()
-    code = readme.split("```python\n", 1)[1].split("```", 1)[0]
+    section = readme.split("## The backbone in ten lines", 1)[1]
+    code = section.split("```python\n", 1)[1].split("```", 1)[0]
     exec(compile(code, "README.md", "exec"), {"__name__": "__readme__"})
     assert "depth" in capsys.readouterr().out
