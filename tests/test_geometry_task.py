@@ -47,7 +47,7 @@ def test_learning_check_depth_error_falls_and_pose_auc_rises():
     before = L.Trainer(**QUIET).validate(task, datamodule=data, verbose=False)[0]
     L.Trainer(max_steps=100, limit_val_batches=0, **QUIET).fit(task, datamodule=data)
     after = L.Trainer(**QUIET).validate(task, datamodule=data, verbose=False)[0]
-    # Measured on this machine: AbsRel 0.46 -> 0.12, AUC@30 0.04 -> 0.51 after 150 steps.
+    # Measured here (100 steps): AbsRel 0.46 -> 0.18, AUC@30 0.04 -> 0.34, point accuracy 0.215 -> 0.086.
     assert after["val/abs_rel"] < 0.6 * before["val/abs_rel"], (before, after)
     assert after["val/auc@30"] > before["val/auc@30"] + 0.15, (before, after)
     assert after["val/accuracy"] < before["val/accuracy"], (before, after)
