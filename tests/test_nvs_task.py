@@ -163,6 +163,12 @@ def test_predict_images_from_a_cameras_json(tmp_path):
     torch.testing.assert_close(item["target_extrinsics"][0, :, 3], torch.tensor([-2 / 3, 0.0, 0.0]))
     k = item["target_intrinsics"][0]
     assert k[0, 0] == pytest.approx(50 * 28 / 40) and k[0, 2] == pytest.approx(13.5, abs=1e-4)
+    # The training data's scale mode applies: "max" takes the farthest context camera (4 units) as the unit.
+    item = NVSPredictImages(str(tmp_path / "imgs"), cameras_json=str(tmp_path / "cams.json"), image_size=28,
+                            scale_mode="max")[0]
+    torch.testing.assert_close(item["target_extrinsics"][0, :, 3], torch.tensor([-0.5, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="scale_mode"):
+        NVSPredictImages(str(tmp_path / "imgs"), scale_mode="median")
 
 
 def fast_yaml(tmp_path, steps=2, **extra) -> str:

@@ -11,11 +11,14 @@ from pathlib import Path
 import numpy as np
 
 
-def atomic_write(path: str | Path, write: Callable[[str], None]) -> Path:
-    """Call ``write(tmp_path)``, then move the result to ``path``; on any error, remove the temporary file."""
+def atomic_write(path: str | Path, write: Callable[[str], None], suffix: str = ".tmp") -> Path:
+    """Call ``write(tmp_path)``, then move the result to ``path``; on any error, remove the temporary file.
+
+    ``suffix`` ends the temporary name: writers that pick the format from the extension (OpenCV) need the real one.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
     os.close(fd)
     try:
         write(tmp)
@@ -43,3 +46,36 @@ def save_safetensors_atomic(path: str | Path, tensors: dict, metadata: dict[str,
 
 def write_text_atomic(path: str | Path, text: str) -> Path:
     return atomic_write(path, lambda tmp: Path(tmp).write_text(text))
+
+
+def write_png(path: str | Path, rgb: np.ndarray) -> Path:
+    """``[H, W, 3]`` uint8 RGB -> PNG (OpenCV)."""
+    import cv2
+
+    def write(tmp: str) -> None:
+        if not cv2.imwrite(tmp, np.ascontiguousarray(np.asarray(rgb)[..., ::-1])):
+            raise OSError(f"{path}: OpenCV could not write the PNG")
+
+    return atomic_write(path, write, suffix=".tmp.png")
+
+
+def write_mp4(path: str | Path, frames: np.ndarray, fps: float = 10.0) -> Path:
+    """``[T, H, W, 3]`` uint8 RGB frames -> MP4 (OpenCV ``VideoWriter``, ``mp4v``)."""
+    import cv2
+
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+        raise ValueError(f"{path}: frames must be uint8 [T, H, W, 3], got {frames.dtype} {list(frames.shape)}")
+
+    def write(tmp: str) -> None:
+        h, w = frames.shape[1:3]
+        writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+        try:
+            if not writer.isOpened():
+                raise RuntimeError(f"{path}: OpenCV could not open an mp4v writer (is its FFmpeg backend missing?)")
+            for frame in frames:
+                writer.write(np.ascontiguousarray(frame[..., ::-1]))
+        finally:
+            writer.release()
+
+    return atomic_write(path, write, suffix=".tmp.mp4")

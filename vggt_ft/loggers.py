@@ -14,6 +14,8 @@ import cv2
 import numpy as np
 from lightning.pytorch.loggers import WandbLogger as _LightningWandbLogger
 
+from vggt_ft.io import write_png
+
 __all__ = ["WandbLogger", "log_images", "colorize", "to_uint8"]
 
 
@@ -70,11 +72,8 @@ def log_images(module, key: str, images: list[np.ndarray], caption: str | None =
     written = []
     if trainer.is_global_zero:
         root = Path(trainer.default_root_dir) / "images" / key.replace("/", "_")
-        root.mkdir(parents=True, exist_ok=True)
         for i, image in enumerate(images):
-            path = root / f"step{step:07d}_{i}.png"
-            cv2.imwrite(str(path), np.ascontiguousarray(image[..., ::-1]))
-            written.append(path)
+            written.append(write_png(root / f"step{step:07d}_{i}.png", image))
     for logger in trainer.loggers:
         if isinstance(logger, _LightningWandbLogger):
             logger.log_image(key=key, images=list(images), step=step,

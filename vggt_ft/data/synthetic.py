@@ -311,7 +311,7 @@ def _cast(origin: torch.Tensor, dirs: torch.Tensor, R: torch.Tensor, c: torch.Te
     Returns hit distance ``t [P]`` (inf on a miss), entity index ``idx [P]`` (-1 on a miss), canonical surface
     coordinates ``q [P, 3]`` and unit world normals ``n [P, 3]`` facing the ray.
     """
-    P, E = dirs.shape[0], c.shape[0]
+    P = dirs.shape[0]
     o_obj = ((origin - c)[:, None, :] @ R).squeeze(1)  # [E, 3] = R^T (o - c)
     d_obj = dirs[None] @ R  # [E, P, 3]
     on = o_obj / scale  # canonical (unit sphere / unit cube) coordinates

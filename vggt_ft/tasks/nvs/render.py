@@ -4,9 +4,9 @@
 callback (the ``nvs`` recipe lists it) writes, per scene, ``<output_dir>/<name>/frame_0000.png ...`` and
 ``<output_dir>/<name>.mp4``.
 
-Camera frame of the targets: view 0's OpenCV camera frame (x right, y down, z forward), lengths in units of the mean
-distance of the input cameras to camera 0 (:func:`~vggt_ft.tasks.nvs.rays.normalize_cameras`, ``"mean"``), the frame
-the model was trained in.
+Camera frame of the targets: view 0's OpenCV camera frame (x right, y down, z forward), lengths normalised by
+:func:`~vggt_ft.tasks.nvs.rays.normalize_cameras` with ``scale_mode`` (default ``"mean"``: the mean distance of the
+input cameras to camera 0), which must be the mode the model was trained with (the datasets' ``scale_mode``).
 
 The orbit without input cameras (nothing tells where the object is): it assumes the object sits on camera 0's
 optical axis at ``orbit_distance`` normalised units (camera 0 at the origin, so the centre is ``(0, 0, d)``), and
@@ -24,7 +24,6 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
@@ -32,9 +31,10 @@ from torch.utils.data import Dataset
 
 from vggt_ft.backbone.images import IMAGE_EXTENSIONS
 from vggt_ft.data.transforms import resize_crop
+from vggt_ft.io import write_mp4, write_png
 
 from .data import NVSDataError, load_rgb
-from .rays import normalize_cameras
+from .rays import SCALE_MODES, normalize_cameras
 
 __all__ = ["NVSPredictImages", "NVSVideoWriter", "orbit_cameras", "pinhole_intrinsics", "write_frames"]
 
@@ -89,12 +89,17 @@ class NVSPredictImages(Dataset):
         principal_point_origin: ``"corner"`` (default: ``cx = w / 2`` is the centre, as the dataset JSONs) or
             ``"centre"`` (vggt-ft's convention) for the JSON's ``cx, cy``.
         name: the scene's name (output folder); default the folder's name.
+        scale_mode: how given context cameras set the scale (:data:`~vggt_ft.tasks.nvs.rays.SCALE_MODES`): the
+            ``scale_mode`` of the dataset the model was trained on.
     """
 
     def __init__(self, images: str | Sequence[str], cameras_json: str | None = None, orbit_frames: int = 60,
                  orbit_distance: float = 1.0, orbit_degrees: float = 360.0, fov_deg: float = 50.0,
                  image_size: int | Sequence[int] = 224, principal_point_origin: str = "corner",
-                 name: str | None = None) -> None:
+                 name: str | None = None, scale_mode: str = "mean") -> None:
+        if scale_mode not in SCALE_MODES:
+            raise ValueError(f"scale_mode must be one of {SCALE_MODES} (the training data's), got {scale_mode!r}")
+        self.scale_mode = scale_mode
         self.paths = _image_paths(images)
         hw = (image_size, image_size) if isinstance(image_size, int) else tuple(int(v) for v in image_size)
         if len(hw) != 2 or min(hw) <= 0 or any(v % 14 for v in hw):
@@ -144,7 +149,7 @@ class NVSPredictImages(Dataset):
         intrinsics = torch.stack([k for _, k in targets])
         if context is not None:
             ctx = torch.stack([self._camera(c, path, f"context[{i}]")[0] for i, c in enumerate(context)])
-            both, _ = normalize_cameras(torch.cat([ctx, extrinsics]), 0, "mean", scale_views=len(ctx))
+            both, _ = normalize_cameras(torch.cat([ctx, extrinsics]), 0, self.scale_mode, scale_views=len(ctx))
             extrinsics = both[len(ctx):]
         return extrinsics, intrinsics
 
@@ -184,25 +189,10 @@ def write_frames(frames: torch.Tensor, folder: str | Path, video: str | Path | N
     """Write ``[N, 3, H, W]`` RGB in [0, 1] as ``folder/frame_0000.png ...`` and, if ``video`` is given, an MP4
     (OpenCV ``VideoWriter``, ``mp4v``). Returns the written paths (PNGs, then the video)."""
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     pixels = (frames.detach().float().clamp(0, 1) * 255 + 0.5).to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
-    written = []
-    for i, rgb in enumerate(pixels):
-        path = folder / f"frame_{i:04d}.png"
-        cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1]))
-        written.append(path)
+    written = [write_png(folder / f"frame_{i:04d}.png", rgb) for i, rgb in enumerate(pixels)]
     if video is not None:
-        video = Path(video)
-        h, w = pixels.shape[1:3]
-        writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
-        if not writer.isOpened():
-            raise RuntimeError(f"OpenCV cannot open an mp4v video writer for {video} (is OpenCV built with FFmpeg?)")
-        try:
-            for rgb in pixels:
-                writer.write(np.ascontiguousarray(rgb[..., ::-1]))
-        finally:
-            writer.release()
-        written.append(video)
+        written.append(write_mp4(video, pixels, fps))
     return written
 
 

@@ -3,7 +3,7 @@ frames (MP4 via OpenCV) and ``.npz`` files out.
 
 - :class:`VideoQueries`: a video file or a folder of frames, with a grid of query points on one frame.
 - :class:`TrackWriter`: a Lightning prediction writer; per video ``<name>.npz`` and ``<name>.mp4``.
-- :func:`draw_tracks`, :func:`compare_tracks`, :func:`write_mp4`: the drawing and the video writing.
+- :func:`draw_tracks`, :func:`compare_tracks`: the drawing (videos go out through :func:`vggt_ft.io.write_mp4`).
 
 Pixels follow the toolkit's convention (``(x, y)``, pixel centres at integers); frames are RGB.
 """
@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -23,7 +22,7 @@ import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
 from torch.utils.data import Dataset
 
-from vggt_ft.cli import save_npz_atomic
+from vggt_ft.io import save_npz_atomic, write_mp4
 from vggt_ft.loggers import to_uint8
 
 __all__ = ["TrackWriter", "VideoQueries", "compare_tracks", "draw_tracks", "grid_queries", "read_video",
@@ -120,31 +119,6 @@ def compare_tracks(frames: np.ndarray | torch.Tensor, pred: np.ndarray, gt: np.n
             cv2.circle(img, p, 2, _PRED, -1 if pv[t, n] else 1, cv2.LINE_AA)
         tiles.append(img)
     return np.concatenate(tiles, axis=1)
-
-
-def write_mp4(path: str | os.PathLike, frames: np.ndarray, fps: float = 10.0) -> Path:
-    """Write ``[T, H, W, 3]`` uint8 RGB frames as an MP4 (OpenCV, ``mp4v``) through a temporary file."""
-    path = Path(path)
-    frames = np.asarray(frames)
-    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
-        raise ValueError(f"frames: expected uint8 [T, H, W, 3], got {frames.dtype} {frames.shape}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # OpenCV picks the container from the extension, so the temporary name ends in .mp4 too.
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".tmp.mp4")
-    os.close(fd)
-    H, W = frames.shape[1:3]
-    writer = cv2.VideoWriter(tmp, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (W, H))
-    try:
-        if not writer.isOpened():
-            raise RuntimeError(f"{path}: OpenCV could not open an MP4 writer (is its FFmpeg backend missing?)")
-        for frame in frames:
-            writer.write(np.ascontiguousarray(frame[..., ::-1]))
-        writer.release()
-        os.replace(tmp, path)
-    finally:
-        writer.release()
-        Path(tmp).unlink(missing_ok=True)
-    return path
 
 
 # ------------------------------------------------------------------------------------------------------ inputs
