@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import importlib
 import io
 import os
 import pickle
+import pickletools
+import struct
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -148,3 +154,235 @@ def test_malicious_npy_is_refused_without_side_effect(tmp_path, payload_cls):
     # The unsafe loader really would run it: the fixture is a genuine attack.
     np.load(path, allow_pickle=True)
     assert marker.exists()
+
+
+# --- Crafted pickles that forge numpy dtype state (security review) -------------------------------------------------
+#
+# pickle's BUILD used to call ``numpy.dtype.__setstate__``, whose ``flags`` field is taken as given: an object dtype
+# (or a structured dtype with an object field) with ``flags=0`` makes numpy accept raw bytes as item contents that
+# are later read as ``PyObject*``. Each payload is loaded in a child process, so that a segfault shows up as a failing
+# return code rather than killing pytest; the child exits 0 only when the loader refused the file.
+
+_REPO = Path(__file__).resolve().parents[1]
+_POINTER = struct.pack("<Q", 0x4141414141414140)  # a pointer the attacker chose
+_CORE = "numpy._core" if hasattr(np, "_core") else "numpy.core"
+# The child loads safe_pickle.py by path (it needs only numpy): importing the vggt_ft.data package would pull in
+# torch for every child.
+_CHILD = """
+import importlib.util, pickle, sys
+spec = importlib.util.spec_from_file_location("safe_pickle_under_test", sys.argv[3])
+mod = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(mod)
+loader = mod.safe_load_npy_pickle if sys.argv[1] == "npy" else mod.safe_load_pickle
+try:
+    out = loader(sys.argv[2])
+except (pickle.UnpicklingError, ValueError) as exc:
+    print("REFUSED:", exc)
+    sys.exit(0)
+print("LOADED:", repr(out)[:200])  # touch what came back (the crash would be here or at exit)
+sys.exit(3)
+"""
+
+
+def _run_child(kind: str, path) -> subprocess.CompletedProcess:
+    module = _REPO / "vggt_ft" / "data" / "safe_pickle.py"
+    return subprocess.run([sys.executable, "-c", _CHILD, kind, str(path), str(module)], capture_output=True,
+                          text=True, timeout=120, cwd=_REPO)
+
+
+def _global(module: str, name: str):
+    mod = importlib.import_module(module)
+    return getattr(mod, name)
+
+
+class _ForgedDtype:
+    """Pickles as ``numpy.dtype(spec)`` + BUILD with a version-3 state claiming ``flags``."""
+
+    def __init__(self, spec, fields=None, elsize=-1, flags=0):
+        self.spec, self.fields, self.elsize, self.flags = spec, fields, elsize, flags
+
+    def __reduce__(self):
+        names = tuple(self.fields) if self.fields else None
+        order = "|" if self.spec[0] in "OV" else "<"
+        return (np.dtype, (self.spec, False, True),
+                (3, order, None, names, self.fields, self.elsize, 1 if self.fields else -1, self.flags))
+
+
+class _RawArray:
+    """Pickles as ``_reconstruct`` + BUILD with (shape, dtype, raw data), like ndarray.__reduce__."""
+
+    def __init__(self, dtype, shape, data):
+        self.dtype, self.shape, self.data = dtype, shape, data
+
+    def __reduce__(self):
+        return (_global(f"{_CORE}.multiarray", "_reconstruct"), (np.ndarray, (0,), b"b"),
+                (1, self.shape, self.dtype, False, self.data))
+
+
+class _Scalar:
+    def __init__(self, dtype, data):
+        self.dtype, self.data = dtype, data
+
+    def __reduce__(self):
+        return (_global(f"{_CORE}.multiarray", "scalar"), (self.dtype, self.data))
+
+
+class _FromBuffer:
+    def __init__(self, dtype, data, shape):
+        self.dtype, self.data, self.shape = dtype, data, shape
+
+    def __reduce__(self):
+        return (_global(f"{_CORE}.numeric", "_frombuffer"), (self.data, self.dtype, self.shape, "C"))
+
+
+def _stripped_object():
+    return _ForgedDtype("O8", flags=0)
+
+
+def _struct_with_object(fields=("a",)):
+    layout = {"a": (np.dtype("O"), 0), "b": (np.dtype("<f8"), 8)}
+    fields = {name: layout[name] for name in fields}
+    return _ForgedDtype(f"V{8 * len(fields)}", fields=fields, elsize=8 * len(fields))
+
+
+def _tapvid(points):
+    t = 2
+    return {"v": {"video": np.zeros((t, 8, 8, 3), np.uint8), "points": points, "occluded": np.zeros((1, t), bool)}}
+
+
+_PKL_PAYLOADS = {
+    # craft3: TAP-Vid "points" built from raw bytes with an object dtype whose flags say it holds no objects.
+    "reconstruct_object_flags0": (lambda: _tapvid(_RawArray(_stripped_object(), (1, 2, 2), _POINTER * 4)), "O8"),
+    # craft5: a numpy scalar of that dtype, read as a PyObject* inside the loader itself.
+    "scalar_object_flags0": (lambda: {"x": _Scalar(_stripped_object(), _POINTER)}, "O8"),
+    # craft / craft2: a structured dtype with an object field, flags 0.
+    "structured_object_field": (lambda: {"points": _RawArray(_struct_with_object(), (1,), _POINTER)}, "V8"),
+    "structured_object_and_float": (
+        lambda: _tapvid(_RawArray(_struct_with_object(("a", "b")), (1, 2, 2), (_POINTER + bytes(8)) * 4)), "V16"),
+    # protocol-5 style array from a buffer, with the flag-stripped object dtype.
+    "frombuffer_object_flags0": (lambda: {"points": _FromBuffer(_stripped_object(), _POINTER * 4, (4,))}, "O8"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(_PKL_PAYLOADS))
+@pytest.mark.parametrize("protocol", [2, 4])
+def test_forged_dtype_pickle_is_refused_in_subprocess(tmp_path, name, protocol):
+    build, spec = _PKL_PAYLOADS[name]
+    path = tmp_path / f"{name}.pkl"
+    path.write_bytes(pickle.dumps(build(), protocol=protocol))
+    proc = _run_child("pkl", path)
+    assert proc.returncode == 0, f"child exited {proc.returncode}\nstdout: {proc.stdout}\nstderr: {proc.stderr}"
+    assert proc.stdout.startswith("REFUSED:")
+    assert str(path) in proc.stdout and repr(spec) in proc.stdout  # the file and the refused spec are named
+
+
+def _write_npy_object_holder(path, payload_blob: bytes) -> None:
+    """A ``.npy`` whose header says 0-d object array, followed by an arbitrary pickle."""
+    with open(path, "wb") as f:
+        np.lib.format.write_array_header_1_0(f, {"descr": "|O", "fortran_order": False, "shape": ()})
+        f.write(payload_blob)
+
+
+_NPY_PAYLOADS = {
+    # the 0-d holder itself, made of raw bytes with a flag-stripped object dtype (O is allowed in .npy payloads)
+    "holder_raw_bytes": lambda: _RawArray(_stripped_object(), (), _POINTER),
+    # a genuine-looking holder dict whose "coords" is such an array
+    "dict_with_raw_object_array": lambda: _RawArray(
+        np.dtype("O"), (), [{"coords": _RawArray(_stripped_object(), (2, 2), _POINTER * 4)}]),
+    "dict_with_object_scalar": lambda: {"coords": _Scalar(_stripped_object(), _POINTER)},
+    "dict_with_frombuffer_object": lambda: {"coords": _FromBuffer(_stripped_object(), _POINTER * 2, (2,))},
+    "dict_with_structured_object_field": lambda: {"coords": _RawArray(_struct_with_object(), (1,), _POINTER)},
+    # a correctly flagged object array whose list is shorter than its shape: numpy copies without a bounds check
+    "object_list_shorter_than_shape": lambda: _RawArray(np.dtype("O"), (100_000,), [{"coords": 1}]),
+    # object dtype with raw bytes but honest flags (numpy itself refuses; so must we)
+    "object_honest_flags_raw_bytes": lambda: _RawArray(np.dtype("O"), (), _POINTER),
+}
+
+
+@pytest.mark.parametrize("name", sorted(_NPY_PAYLOADS))
+def test_forged_npy_payload_is_refused_in_subprocess(tmp_path, name):
+    path = tmp_path / f"{name}.npy"
+    _write_npy_object_holder(path, pickle.dumps(_NPY_PAYLOADS[name](), protocol=3))  # np.save uses protocol 3
+    proc = _run_child("npy", path)
+    assert proc.returncode == 0, f"child exited {proc.returncode}\nstdout: {proc.stdout}\nstderr: {proc.stderr}"
+    assert proc.stdout.startswith("REFUSED:") and str(path) in proc.stdout
+
+
+def test_forged_flags_on_plain_dtype_are_ignored_in_subprocess(tmp_path):
+    # craft4: f8 whose state claims ITEM_REFCOUNT; numpy would DECREF the raw doubles when the array is freed.
+    # The flags field is never applied, so the array is an ordinary float64 array.
+    path = tmp_path / "drop.pkl"
+    path.write_bytes(pickle.dumps([_RawArray(_ForgedDtype("f8", flags=1), (4,), _POINTER * 4), 1], protocol=2))
+    proc = _run_child("pkl", path)
+    assert proc.returncode == 3 and "LOADED" in proc.stdout, proc.stderr  # loaded, and the child exited cleanly
+    arr, _ = safe_load_pickle(path)
+    assert arr.dtype == np.float64 and arr.dtype.flags == np.dtype("f8").flags and not arr.dtype.hasobject
+
+
+def _array_pickle_with_second_build(arr) -> bytes:
+    # BUILD applied twice to the same array would free its data under any view taken in between.
+    blob = pickle.dumps(arr, protocol=2)
+    ops = list(pickletools.genops(blob))
+    state_put = [arg for op, arg, _ in ops if op.name == "BINPUT"][-1]  # the state tuple, memoized before BUILD
+    assert blob.endswith(b"b.")
+    return blob[:-1] + b"h" + bytes([state_put]) + b"b."
+
+
+def test_second_build_on_array_is_refused_in_subprocess(tmp_path):
+    path = tmp_path / "twice.pkl"
+    path.write_bytes(_array_pickle_with_second_build(np.arange(4.0)))
+    proc = _run_child("pkl", path)
+    assert proc.returncode == 0, proc.stderr
+    assert "built twice" in proc.stdout
+
+
+def test_array_data_must_match_its_shape():
+    blob = pickle.dumps({"points": _RawArray(np.dtype("<f4"), (10,), bytes(8))}, protocol=2)
+    with pytest.raises(pickle.UnpicklingError, match="expected 40 bytes"):
+        safe_load_pickle(io.BytesIO(blob))
+
+
+class _CallsNdarray:
+    def __reduce__(self):
+        return (np.ndarray, ((1,), np.dtype("f8"), b"\x00" * 8))
+
+
+def test_reduce_may_only_call_allowed_constructors():
+    # numpy.ndarray is allowed as _reconstruct's argument, not as something REDUCE may call.
+    with pytest.raises(pickle.UnpicklingError, match="REDUCE may not call"):
+        safe_load_pickle(io.BytesIO(pickle.dumps([_CallsNdarray()], protocol=2)))
+
+
+def test_object_spec_refused_outside_npy_holder():
+    blob = pickle.dumps({"points": np.array([1, "a"], dtype=object)}, protocol=4)
+    with pytest.raises(pickle.UnpicklingError, match="object dtype spec 'O8'"):
+        safe_load_pickle(io.BytesIO(blob))
+
+
+def test_non_native_dtypes_shared_through_memo_match_the_c_unpickler():
+    # BUILD replaces a non-native dtype by its byte-swapped copy (it does not mutate it in place as
+    # dtype.__setstate__ would): memo references to it must see the copy. The arrays and dtypes must come back as
+    # the C unpickler (plain pickle.loads) gives them: same values, same dtype strings.
+    swapped = ">" if sys.byteorder == "little" else "<"
+    dt = np.dtype(f"{swapped}f8")
+    data = {"a": np.arange(3, dtype=dt), "b": np.arange(4, dtype=dt), "dts": [dt, dt],
+            "u": np.array(["ab"], f"{swapped}U3"), "i": np.array([1, 2], f"{swapped}i4")[0]}
+    for protocol in (2, 3, 4, 5):
+        blob = pickle.dumps(data, protocol=protocol)
+        assert blob.count(b"f8") == 1  # the dtype is pickled once, then referenced through the memo
+        out, ref = safe_load_pickle(io.BytesIO(blob)), pickle.loads(blob)
+        for key in ("a", "b", "u", "i"):
+            np.testing.assert_array_equal(out[key], data[key])
+            assert out[key].dtype.str == ref[key].dtype.str
+        assert [d.str for d in out["dts"]] == [d.str for d in ref["dts"]] == [dt.str, dt.str]
+
+
+def test_empty_and_zero_d_arrays_round_trip():
+    data = {"empty": np.zeros((0, 3), np.float32), "zero_d": np.array(2.5), "s": np.array([b"ab", b""]),
+            "empty_bytes": b""}
+    for protocol in (2, 3, 4, 5):
+        out = safe_load_pickle(io.BytesIO(pickle.dumps(data, protocol=protocol)))
+        for key in ("empty", "zero_d", "s"):
+            np.testing.assert_array_equal(out[key], data[key])
+            assert out[key].shape == data[key].shape and out[key].dtype == data[key].dtype
+        assert out["empty_bytes"] == b""
