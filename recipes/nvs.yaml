@@ -96,9 +96,10 @@ trainer:
     - class_path: lightning.pytorch.loggers.CSVLogger
       init_args: {save_dir: runs/nvs, name: csv}
   callbacks:
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {dirpath: runs/nvs/checkpoints, save_last: true, every_n_train_steps: 100, save_top_k: 1,
-                  monitor: val/psnr, mode: max}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # the best so far, judged at each validation
+      init_args: {dirpath: runs/nvs/checkpoints, filename: "best-{step}", monitor: val/psnr, mode: max, save_top_k: 1}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # last.ckpt every 100 steps: --ckpt_path last
+      init_args: {dirpath: runs/nvs/checkpoints, save_last: true, save_top_k: 0, every_n_train_steps: 100}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}
     - class_path: vggt_ft.tasks.nvs.NVSVideoWriter # acts in `vggt-ft predict` only

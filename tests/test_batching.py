@@ -88,3 +88,24 @@ def test_datamodule_needs_the_split_it_is_asked_for():
     dm = SceneDataModule(train=_Echo())
     with pytest.raises(ValueError, match="data.init_args.val"):
         dm.val_dataloader()
+
+
+def test_eval_loaders_limit_scenes_fix_frames_and_shard_without_repeats():
+    class Ranked:  # what the data module reads of the trainer
+        def __init__(self, world, rank):
+            self.world_size, self.global_rank = world, rank
+
+    dm = SceneDataModule(train=_Echo(), val=_Echo(), eval_frames=3, limit_val_scenes=7, batch_size=2)
+    seen = [int(i) for b in dm.val_dataloader() for i in b["index"]]
+    assert seen == list(range(7))
+    assert all(int(f) == 3 for b in dm.val_dataloader() for f in b["frames"])
+    shards = []
+    for rank in range(3):
+        dm.trainer = Ranked(3, rank)
+        shards.append([int(i) for b in dm.val_dataloader() for i in b["index"]])
+    assert sorted(sum(shards, [])) == list(range(7)), "each scene once over all ranks"
+
+
+def test_predict_batches_hold_one_scene_each():
+    dm = SceneDataModule(predict=_Echo(), eval_frames=2, batch_size=4)
+    assert all(b["index"].shape == (1,) for b in dm.predict_dataloader())

@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import lightning as L
 import pytest
@@ -17,6 +18,7 @@ from conftest import REPO
 from test_recipes import fast_overrides
 from vggt_ft.backbone import VGGT, VGGTBackbone
 from vggt_ft.backbone.trainable import LoRAConfig
+from vggt_ft.backbone.weights import read_state_dict
 from vggt_ft.checkpointing import SLIM_KEY, AtomicCheckpointIO
 from vggt_ft.cli import main
 from vggt_ft.data import SceneConfig, SceneDataModule, SyntheticScenes
@@ -116,6 +118,12 @@ def test_frozen_backbone_checkpoints_leave_out_the_weights_file(tmp_path):
 
     with pytest.raises(ValueError, match="weights"):
         GeometryTask.load_from_checkpoint(path, backbone=VGGTBackbone("tiny", verbose=False))
+    other = tmp_path / "other" / "tiny.safetensors"  # same architecture, same size, other values
+    other.parent.mkdir()
+    save_file(VGGT("tiny").state_dict(), str(other))
+    assert other.stat().st_size == Path(weights).stat().st_size
+    with pytest.raises(ValueError, match="sha256"):
+        GeometryTask.load_from_checkpoint(path, backbone=VGGTBackbone("tiny", weights=str(other), verbose=False))
 
 
 def test_atomic_checkpoint_io_keeps_the_old_file_when_a_save_fails(tmp_path, monkeypatch):
@@ -209,7 +217,9 @@ def test_parameter_groups_exclude_norms_biases_and_tokens_from_decay():
     no_decay = {names[id(p)] for g in ("backbone_no_decay", "heads_no_decay") for p in groups[g]["params"]}
     assert "backbone.model.aggregator.camera_token" in no_decay
     assert "backbone.model.aggregator.patch_embed.pos_embed" in no_decay
-    assert all(n.endswith(("bias", "token", "tokens", "pos_embed", "gamma", "weight")) for n in no_decay)
+    params = dict(task.named_parameters())
+    tokens = ("camera_token", "register_token", "pos_embed", "cls_token", "register_tokens", "empty_pose_tokens")
+    assert all(params[n].ndim < 2 or n.endswith(tokens) for n in no_decay), "a matrix escaped weight decay"
     assert all(groups[g]["weight_decay"] == 0.0 for g in ("backbone_no_decay", "heads_no_decay"))
     assert groups["backbone"]["lr_mult"] == 0.1 and groups["heads"]["lr_mult"] == 1.0
     decayed = {names[id(p)] for g in ("backbone", "heads") for p in groups[g]["params"]}
@@ -238,30 +248,56 @@ def test_grad_clip_prefix_that_selects_nothing_fails_before_training(tmp_path):
 
 # -- export ----------------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("policy", ["lora", "full"])
-def test_export_round_trips_into_from_pretrained(policy, tmp_path):
+def test_export_round_trips_into_from_pretrained(policy, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     weights = tiny_weights(tmp_path)
-    lora = LoRAConfig(rank=2) if policy == "lora" else None
-    task = GeometryTask(VGGTBackbone("tiny", weights=weights, trainable=policy, lora=lora, verbose=False))
-    task.save_hyperparameters({"backbone": {"class_path": "vggt_ft.backbone.VGGTBackbone", "init_args": {
-        "config": "tiny", "weights": weights, "trainable": policy,
-        "lora": {"rank": 2} if lora else None}}, "_class_path": "vggt_ft.tasks.geometry.GeometryTask",
-        "_instantiator": "lightning.pytorch.cli.instantiate_module"})
-    t = trainer(tmp_path, max_steps=2)
-    t.fit(task, datamodule=small_data())
-    ckpt = tmp_path / "task.ckpt"
-    t.save_checkpoint(ckpt)
+    flags = [f"--model.init_args.backbone.init_args.weights={weights}",
+             f"--model.init_args.backbone.init_args.trainable={policy}"]
+    if policy == "lora":
+        flags.append("--model.init_args.backbone.init_args.lora={rank: 2, targets: [qkv, mlp]}")
+    assert main(["fit", "geometry", fast_overrides(tmp_path), *flags]) == 0
+    ckpt = tmp_path / "run" / "checkpoints" / "last.ckpt"
     out = tmp_path / "export" / "model.safetensors"
     assert main(["export", str(ckpt), "--out", str(out)]) == 0
     exported = VGGT.from_pretrained(out, config=out.with_name("model.config.json"))
     assert set(exported.state_dict()) == set(VGGT("tiny").state_dict()), "not the reference's names"
+    from vggt_ft.export import load_task
+
+    task = load_task(ckpt).eval()
+    assert task.backbone.trainable_policy == policy
     images = default_collate([SyntheticScenes(1, SceneConfig(num_frames=2, **SMALL_SCENES))[0]])["images"]
-    task.eval()
     exported.eval()
     with torch.no_grad():
         ours = task.backbone(images)
         theirs = exported(images)
     for key in ("pose_enc", "depth", "world_points"):
         torch.testing.assert_close(theirs[key], ours[key], rtol=1e-5, atol=1e-5)
+    fresh = VGGT("tiny").eval()
+    fresh.load_state_dict(read_state_dict(weights))
+    with torch.no_grad():
+        assert not torch.allclose(fresh(images)["depth"], theirs["depth"]), "the export holds no fine-tuning"
+
+
+def test_export_of_a_checkpoint_without_a_recipe_says_so(tmp_path, capsys):
+    task = GeometryTask(VGGTBackbone("tiny", verbose=False))
+    t = trainer(tmp_path, max_steps=1)
+    t.fit(task, datamodule=small_data())
+    t.save_checkpoint(tmp_path / "python-api.ckpt")
+    assert main(["export", str(tmp_path / "python-api.ckpt"), "--out", str(tmp_path / "m.safetensors")]) == 2
+    assert "vggt-ft fit" in capsys.readouterr().err
+
+
+def test_the_paper_preset_fits_on_cpu_with_tiny_weights(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    weights = tiny_weights(tmp_path)
+    preset = REPO / "configs" / "paper" / "geometry-finetune.yaml"
+    assert main(["fit", "geometry", str(preset), fast_overrides(tmp_path, steps=1),
+                 "--model.init_args.backbone.init_args.config=tiny",
+                 f"--model.init_args.backbone.init_args.weights={weights}",
+                 "--data.init_args.frames=[2, 3]", "--data.init_args.max_images=4", "--data.init_args.num_workers=0",
+                 "--trainer.accelerator=cpu", "--trainer.devices=1"]) == 0
+    ckpt = torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", weights_only=False)
+    assert SLIM_KEY in ckpt, "a frozen VGGT-1B-style backbone should not be copied into checkpoints"
 
 
 # -- DDP -------------------------------------------------------------------------------------------------------

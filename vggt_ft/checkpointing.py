@@ -1,7 +1,8 @@
 """Checkpoint writing: atomic files, and slim checkpoints that leave out a frozen backbone's weights.
 
 A checkpoint of a task whose backbone weights come from a file does not copy the frozen tensors (5 GB for
-VGGT-1B) every save: it records where they come from (path and size) and loading takes them from there again.
+VGGT-1B) every save: it records where they come from (path, size and SHA-256) and loading takes them from there
+again, after checking that the file is the same.
 Trainable tensors, LoRA adapters and anything not from that file are always saved.
 """
 
@@ -53,9 +54,8 @@ def slim_state_dict(state_dict: dict[str, torch.Tensor], backbone, prefix: str =
     fingerprint = backbone.weights_fingerprint()
     if fingerprint is None:
         return state_dict, None
-    frozen = {f"{prefix}model.{n}" for n, p in backbone.model.named_parameters() if not p.requires_grad
-              and "lora_" not in n.rsplit(".", 1)[-1]}
-    # LoRA wraps keep the base weight's name, and the base weight is the file's: those drop too.
+    # LoRA keeps each adapted layer's base weight under its reference name: frozen and from the file, it drops too.
+    frozen = {f"{prefix}model.{n}" for n, p in backbone.model.named_parameters() if not p.requires_grad}
     kept = {k: v for k, v in state_dict.items() if k not in frozen}
     dropped = sorted(set(state_dict) - set(kept))
     if not dropped:
@@ -72,9 +72,10 @@ def fill_slim_state_dict(checkpoint: dict, backbone, source: str = "checkpoint")
     if current is None:
         raise ValueError(f"{source} leaves out the frozen backbone tensors, which come from {record['path']}; "
                          "build the backbone with those weights (backbone.init_args.weights) to load it")
-    if "bytes" in record and current.get("bytes") != record["bytes"]:
-        raise ValueError(f"{source} was saved against backbone weights {record['path']} ({record['bytes']} bytes), "
-                         f"but the backbone now loads {current['path']} ({current.get('bytes')} bytes)")
+    if current.get("sha256") != record.get("sha256"):
+        raise ValueError(f"{source} was saved against backbone weights {record['path']} (sha256 "
+                         f"{record.get('sha256', '?')[:12]}...), but the backbone now loads {current['path']} (sha256 "
+                         f"{current['sha256'][:12]}...): the frozen tensors it leaves out would come from another file")
     prefix = record["prefix"]
     own = backbone.model.state_dict()
     missing = []

@@ -19,37 +19,43 @@ from vggt_ft.io import save_safetensors_atomic, write_text_atomic
 
 
 def load_task(checkpoint: str | Path, map_location: str = "cpu"):
-    """The task module a ``vggt-ft fit`` checkpoint was written by, rebuilt from its hyper-parameters."""
+    """The task module a ``vggt-ft fit`` checkpoint was written by, rebuilt from the recipe config inside it."""
+    import torch
+
     from vggt_ft.lightning_cli import import_tasks
     from vggt_ft.tasks.base import TaskModule
 
     checkpoint = Path(checkpoint)
     if not checkpoint.is_file():
         raise FileNotFoundError(f"checkpoint not found: {checkpoint}")
+    hparams = torch.load(checkpoint, map_location="cpu", weights_only=False).get("hyper_parameters") or {}
+    if "_class_path" not in hparams:
+        raise ValueError(f"{checkpoint} holds no recipe config (it was not written by `vggt-ft fit`): load it with "
+                         "YourTask.load_from_checkpoint(path, backbone=...) and call vggt_ft.export.export_task")
     import_tasks()
     return TaskModule.load_from_checkpoint(checkpoint, map_location=map_location, weights_only=False)
 
 
 def export_checkpoint(checkpoint: str | Path, out: str | Path) -> dict[str, Path]:
-    """Write the VGGT of ``checkpoint`` to ``out`` (.safetensors); returns the files written by kind."""
+    """Write the VGGT of a ``vggt-ft fit`` checkpoint to ``out`` (.safetensors); returns the files by kind."""
+    return export_task(load_task(checkpoint), out, source=str(checkpoint))
+
+
+def export_task(task, out: str | Path, source: str = "") -> dict[str, Path]:
+    """Write ``task``'s VGGT to ``out`` (.safetensors), task-only heads and the config beside it."""
     out = Path(out)
     if out.suffix != ".safetensors":
         raise ValueError(f"--out must end in .safetensors, got {out}")
-    task = load_task(checkpoint)
     backbone = task.backbone
     tensors = backbone.reference_state_dict()
-    if backbone.weights_path is not None and backbone.weights_path.is_file():
-        base = read_state_dict(backbone.weights_path)
-        tensors = {**base, **tensors}
-    metadata = {"format": "pt", "source_checkpoint": str(checkpoint), "base_weights": str(backbone.weights or "")}
-    save_safetensors_atomic(out, tensors, metadata)
-    written = {"vggt": out}
-    config = out.with_name(out.stem + ".config.json")
-    write_text_atomic(config, json.dumps(dataclasses.asdict(backbone.config), indent=2))
-    written["config"] = config
+    if backbone.weights_path is not None:
+        tensors = {**read_state_dict(backbone.weights_path), **tensors}
+    metadata = {"format": "pt", "source_checkpoint": source, "base_weights": str(backbone.weights or "")}
+    written = {"vggt": save_safetensors_atomic(out, tensors, metadata)}
+    written["config"] = write_text_atomic(out.with_name(out.stem + ".config.json"),
+                                          json.dumps(dataclasses.asdict(backbone.config), indent=2))
     task_tensors = task.task_state_dict()
     if task_tensors:
-        task_out = out.with_name(out.stem + ".task.safetensors")
-        save_safetensors_atomic(task_out, task_tensors, {"format": "pt", "task": type(task).__qualname__})
-        written["task"] = task_out
+        written["task"] = save_safetensors_atomic(out.with_name(out.stem + ".task.safetensors"), task_tensors,
+                                                  {"format": "pt", "task": type(task).__qualname__})
     return written

@@ -51,10 +51,12 @@ def param_groups(module: nn.Module, *, backbone_prefix: str = "backbone.",
 
 
 class WarmupCosine(LambdaLR):
-    """Linear warm-up from 0 over ``warmup_steps``, then cosine decay to ``min_lr_ratio`` x lr at ``total_steps``.
+    """Linear warm-up (lr / warmup_steps at step 0, the full lr at step ``warmup_steps``), then cosine decay to
+    ``min_lr_ratio`` x lr at ``total_steps``.
 
     Each parameter group's lr is its ``initial_lr`` times ``lr_mult`` (from :func:`param_groups`) times the
-    schedule. ``total_steps=None`` is filled in by the task from the trainer's estimated optimiser steps.
+    schedule. ``total_steps=None`` is filled in by the task from the trainer's estimated optimiser steps, also on
+    resume (so a resumed run with a larger ``max_steps`` stretches the cosine to the new horizon).
     Stepped once per optimiser step.
     """
 
@@ -66,6 +68,7 @@ class WarmupCosine(LambdaLR):
             raise ValueError(f"min_lr_ratio must be in [0, 1], got {min_lr_ratio}")
         self.warmup_steps = int(warmup_steps)
         self.total_steps = total_steps
+        self.horizon_from_trainer = total_steps is None
         self.min_lr_ratio = float(min_lr_ratio)
         mults = [g.get("lr_mult", 1.0) for g in optimizer.param_groups]
         super().__init__(optimizer, [lambda step, m=m: m * self.factor(step) for m in mults])
@@ -86,8 +89,11 @@ class WarmupCosine(LambdaLR):
             group["lr"] = base * lr_lambda(self.last_epoch)
 
     def state_dict(self) -> dict:
-        # LambdaLR would try to pickle the lambdas; our state is plain numbers.
+        # The lambdas are closures over this object: the state is the plain numbers beside them.
         return {k: v for k, v in self.__dict__.items() if k not in ("optimizer", "lr_lambdas")}
 
     def load_state_dict(self, state_dict: dict) -> None:
-        self.__dict__.update(state_dict)
+        state = dict(state_dict)
+        if self.horizon_from_trainer and state.get("horizon_from_trainer", True):
+            state.pop("total_steps", None)  # keep the horizon estimated for this run
+        self.__dict__.update(state)

@@ -6,7 +6,8 @@
 # VGGT-1B weights, aggregator frozen (kept in eval mode), camera + depth heads trained (the reference turns the
 # point head off), AdamW lr 5e-5 / weight decay 0.05, 5 % linear warm-up then cosine to 1e-8, each module's
 # gradient clipped at norm 1.0, bf16 autocast, 2-24 frames per scene under 48 images per GPU, 518 px,
-# 20 epochs of 800 steps.
+# 20 epochs of 800 steps. One deviation: the reference decays every parameter; vggt-ft's parameter groups never
+# decay norms, biases and tokens (timm's convention), which only touches the heads here.
 model:
   init_args:
     backbone:
@@ -23,8 +24,7 @@ model:
     lr_scheduler:
       class_path: vggt_ft.optim.WarmupCosine
       init_args: {warmup_steps: 800, min_lr_ratio: 2.0e-4}   # 5 % of 16000 steps; 5e-5 -> 1e-8
-    grad_clip:
-      backbone.model.aggregator: 1.0
+    grad_clip:                         # the reference clips aggregator, camera and depth at 1.0; the aggregator is frozen here
       backbone.model.camera_head: 1.0
       backbone.model.depth_head: 1.0
 
@@ -40,3 +40,18 @@ trainer:
   precision: bf16-mixed
   accelerator: gpu
   default_root_dir: runs/geometry-vggt1b
+  logger:
+    - class_path: vggt_ft.loggers.WandbLogger
+      init_args: {save_dir: runs/geometry-vggt1b, name: geometry-vggt1b}
+    - class_path: lightning.pytorch.loggers.CSVLogger
+      init_args: {save_dir: runs/geometry-vggt1b, name: csv}
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # the best so far, judged at each validation
+      init_args: {dirpath: runs/geometry-vggt1b/checkpoints, filename: "best-{step}", monitor: val/auc@30, mode: max,
+                  save_top_k: 1}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # last.ckpt every 800 steps: --ckpt_path last
+      init_args: {dirpath: runs/geometry-vggt1b/checkpoints, save_last: true, save_top_k: 0, every_n_train_steps: 800}
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args: {logging_interval: step}
+    - class_path: vggt_ft.tasks.geometry.GeometryPredictionWriter
+      init_args: {output_dir: runs/geometry-vggt1b/predictions}

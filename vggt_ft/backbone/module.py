@@ -7,6 +7,8 @@ exports back to a plain VGGT checkpoint (:meth:`reference_state_dict`).
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
@@ -21,7 +23,7 @@ from .trainable import LoRAConfig, Policy, TrainableSummary, set_trainable
 from .weights import load_into, read_state_dict, resolve_weights
 
 BACKBONE_HEADS = ("camera", "depth", "point", "track", "track_features")
-_TRACKER_PREFIX = "track_head.tracker."
+_HEAD_PREFIXES = ("camera_head.", "depth_head.", "point_head.", "track_head.")
 
 
 class VGGTBackbone(nn.Module):
@@ -59,26 +61,18 @@ class VGGTBackbone(nn.Module):
                       enable_point="point" in heads,
                       enable_track="track" in heads or "track_features" in heads,
                       frames_chunk_size=frames_chunk_size)
-        if self.weights is None:
+        features_only = "track_features" in heads and "track" not in heads
+        self.weights_path: Path | None = None if self.weights is None else resolve_weights(self.weights)
+        with torch.device("meta" if self.weights_path is not None else "cpu"):
             self.model = VGGT(config, **kwargs)
-            self.weights_path: Path | None = None
-        else:
-            self.weights_path = resolve_weights(self.weights)
-            state_dict = read_state_dict(self.weights_path)
-            with torch.device("meta"):
-                self.model = VGGT(config, **kwargs)
-            if "track" not in heads and "track_features" in heads:
-                self.model.track_head.tracker = None
-            built = self.model.state_dict().keys()
-            # Tensors of heads we did not build are dropped; a missing or misshapen tensor still fails.
-            prefixes = tuple(f"{h}_head." for h in ("camera", "depth", "point", "track")
-                             if not any(k.startswith(f"{h}_head.") for k in built))
-            if self.model.track_head is not None and self.model.track_head.tracker is None:
-                prefixes += (_TRACKER_PREFIX,)
-            state_dict = {k: v for k, v in state_dict.items() if not (prefixes and k.startswith(prefixes))}
+        if features_only:
+            self.model.track_head.tracker = None  # the feature extractor alone: a tracker of your own reads it
+        if self.weights_path is not None:
+            built = set(self.model.state_dict())
+            # Tensors of heads (or the tracker) not built here are dropped; a missing or misshapen tensor fails.
+            state_dict = {k: v for k, v in read_state_dict(self.weights_path).items()
+                          if k in built or not k.startswith(_HEAD_PREFIXES)}
             load_into(self.model, state_dict, source=str(self.weights_path), assign=True)
-        if self.model.track_head is not None and "track" not in heads and self.model.track_head.tracker is not None:
-            self.model.track_head.tracker = None
         self.config: VGGTConfig = self.model.config
 
         # Heads first, so that a ``patterns`` policy may still pick head parameters and LoRA may freeze the
@@ -89,8 +83,6 @@ class VGGTBackbone(nn.Module):
         self.summary: TrainableSummary = set_trainable(self.model, trainable, last_k=last_k, patterns=patterns,
                                                        lora=lora)
         self.trainable_policy = trainable
-        self._frozen_modules = [n for n, m in self.model.named_children()
-                                if any(True for _ in m.parameters()) and not any(p.requires_grad for p in m.parameters())]
         self.model.set_grad_checkpointing(grad_checkpointing)
         self.train(self.training)  # put the frozen modules in eval mode now; train() keeps them there
         if verbose:
@@ -107,20 +99,18 @@ class VGGTBackbone(nn.Module):
     @property
     def frozen_modules(self) -> list[str]:
         """Top-level VGGT modules with no trainable parameter: kept in eval mode (no dropout, fixed stats)."""
-        return list(self._frozen_modules)
+        return [n for n, m in self.model.named_children()
+                if any(True for _ in m.parameters()) and not any(p.requires_grad for p in m.parameters())]
 
     def train(self, mode: bool = True) -> "VGGTBackbone":
         super().train(mode)
-        for name in self._frozen_modules:
+        for name in self.frozen_modules:
             getattr(self.model, name).eval()
         return self
 
     # timm-style contract ----------------------------------------------------------------------------
     def set_grad_checkpointing(self, enable: bool = True) -> None:
         self.model.set_grad_checkpointing(enable)
-
-    def no_weight_decay(self) -> set[str]:
-        return {f"model.{n}" for n in self.model.no_weight_decay()}
 
     # entry points -----------------------------------------------------------------------------------
     @property
@@ -168,10 +158,27 @@ class VGGTBackbone(nn.Module):
         return out
 
     def weights_fingerprint(self) -> dict | None:
-        """What identifies the weights file the frozen tensors come from (path and size), or ``None``."""
+        """What identifies the weights file the frozen tensors come from (path, size, SHA-256), or ``None``.
+
+        The hash reads the whole file once per process (seconds for VGGT-1B's 5 GB): a size alone cannot tell two
+        checkpoints of the same architecture apart.
+        """
         if self.weights_path is None:
             return None
-        path = self.weights_path
-        if path.is_dir():
-            return {"source": self.weights, "path": str(path)}
-        return {"source": self.weights, "path": str(path), "bytes": os.path.getsize(path)}
+        return {"source": self.weights, "path": str(self.weights_path), "bytes": os.path.getsize(self.weights_path),
+                "sha256": file_sha256(self.weights_path)}
+
+
+@functools.lru_cache(maxsize=8)
+def _sha256(path: str, size: int, mtime_ns: int) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 24), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def file_sha256(path: str | Path) -> str:
+    """SHA-256 of a file's bytes, memoised per (path, size, mtime)."""
+    stat = os.stat(path)
+    return _sha256(str(path), stat.st_size, stat.st_mtime_ns)

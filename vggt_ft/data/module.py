@@ -9,7 +9,7 @@ batches have a fixed size (and ``eval_frames`` frames per scene when given), so 
 from __future__ import annotations
 
 import lightning as L
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
+from torch.utils.data import DataLoader, Dataset, Subset
 
 from .batching import FrameBudgetBatchSampler, ResumableDataLoader
 
@@ -74,27 +74,27 @@ class SceneDataModule(L.LightningDataModule):
                                           num_batches=self.num_batches, num_replicas=world, rank=rank)
         return ResumableDataLoader(dataset, batch_sampler=sampler, **common)
 
-    def _eval_loader(self, dataset: Dataset) -> DataLoader:
+    def _eval_loader(self, dataset: Dataset, batch_size: int | None = None, limit: int | None = None) -> DataLoader:
         if self.eval_frames is not None:
             dataset = _WithFrames(dataset, self.eval_frames)
+        count = len(dataset) if limit is None else min(limit, len(dataset))
         world, rank = self._rank()
-        # Recipes set trainer.use_distributed_sampler=false for the training sampler, so split evaluation here
-        # (DistributedSampler repeats a few scenes to even out the ranks).
-        sampler = DistributedSampler(dataset, world, rank, shuffle=False) if world > 1 else None
-        return DataLoader(dataset, batch_size=self.batch_size, shuffle=False, sampler=sampler,
+        # Each rank evaluates every world-th scene, none twice, so metrics do not depend on the number of ranks.
+        # (Recipes set trainer.use_distributed_sampler=false for the training sampler; eval shards here too.)
+        if world > 1 or count < len(dataset):
+            dataset = Subset(dataset, range(rank, count, world))
+        return DataLoader(dataset, batch_size=batch_size or self.batch_size, shuffle=False,
                           num_workers=self.num_workers)
 
     def val_dataloader(self) -> DataLoader:
-        dataset = self._require(self.val_set, "val")
-        if self.limit_val_scenes is not None:
-            dataset = Subset(dataset, range(min(self.limit_val_scenes, len(dataset))))
-        return self._eval_loader(dataset)
+        return self._eval_loader(self._require(self.val_set, "val"), limit=self.limit_val_scenes)
 
     def test_dataloader(self) -> DataLoader:
         return self._eval_loader(self._require(self.test_set, "test"))
 
     def predict_dataloader(self) -> DataLoader:
-        return self._eval_loader(self._require(self.predict_set, "predict"))
+        # One scene per batch: user scenes (folders of photos) differ in frame count and size.
+        return self._eval_loader(self._require(self.predict_set, "predict"), batch_size=1)
 
 
 class _PlainIndices(Dataset):

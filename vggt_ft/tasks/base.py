@@ -19,7 +19,10 @@ from collections.abc import Iterable
 import lightning as L
 import torch
 from lightning.pytorch.cli import LRSchedulerCallable, OptimizerCallable
+# Lightning's only record of "this module is being built by LightningCLI"; save_hyperparameters reads it too.
+from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
 from lightning.pytorch.plugins.io import TorchCheckpointIO
+from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 
 from vggt_ft.backbone.module import VGGTBackbone
@@ -28,8 +31,8 @@ from vggt_ft.optim import WarmupCosine, param_groups
 
 
 def default_optimizer(params: Iterable) -> torch.optim.Optimizer:
-    """AdamW at the reference fine-tuning's learning rate (5e-5), betas (0.9, 0.95), weight decay 0.05."""
-    return torch.optim.AdamW(params, lr=5e-5, betas=(0.9, 0.95), weight_decay=0.05)
+    """AdamW as the reference fine-tuning sets it: lr 5e-5, weight decay 0.05, torch's default betas."""
+    return torch.optim.AdamW(params, lr=5e-5, weight_decay=0.05)
 
 
 def default_scheduler(optimizer: torch.optim.Optimizer) -> WarmupCosine:
@@ -51,8 +54,8 @@ class TaskModule(L.LightningModule):
             ``total_steps`` gets the trainer's estimated number of steps.
         backbone_lr_mult: learning-rate multiplier of the backbone (aggregator and LoRA) groups.
         grad_clip: max gradient norm per module, by parameter-name prefix (e.g. ``{"backbone.model.aggregator":
-            1.0, "head": 1.0}``; ``"*"`` for all trainable parameters together). A prefix that selects no
-            trainable parameter is an error.
+            1.0, "backbone.model.depth_head": 1.0}``; ``"*"`` for all trainable parameters together). A prefix that
+            names no parameter is an error (a typo); one whose parameters are all frozen is skipped with a warning.
         max_nonfinite_steps: a non-finite loss skips its step; this many in a row stop the run.
         log_images_every_n_epochs: validation batches 0 logs example images every this many epochs (0: never).
     """
@@ -62,6 +65,10 @@ class TaskModule(L.LightningModule):
                  grad_clip: dict[str, float] | None = None, max_nonfinite_steps: int = 5,
                  log_images_every_n_epochs: int = 1) -> None:
         super().__init__()
+        if _given_hyperparameters.get() is not None:
+            # Built by LightningCLI from a recipe: keep that config (class paths and arguments) in every
+            # checkpoint, so load_from_checkpoint and `vggt-ft export` rebuild the same task.
+            self.save_hyperparameters()
         self.backbone = backbone
         self.optimizer_factory = optimizer
         self.scheduler_factory = lr_scheduler
@@ -173,14 +180,19 @@ class TaskModule(L.LightningModule):
         return int(steps)
 
     def _clip_groups(self) -> dict[str, list[nn.Parameter]]:
-        named = [(n, p) for n, p in self.named_parameters() if p.requires_grad]
+        named = list(self.named_parameters())
         groups = {}
         for prefix in self.grad_clip:
-            params = [p for n, p in named if prefix == "*" or n == prefix or n.startswith(prefix + ".")]
-            if not params:
-                raise ValueError(f"grad_clip prefix {prefix!r} selects no trainable parameter; trainable names "
-                                 f"start with {sorted({n.split('.')[0] for n, _ in named})}")
-            groups[prefix] = params
+            selected = [(n, p) for n, p in named if prefix == "*" or n == prefix or n.startswith(prefix + ".")]
+            if not selected:
+                modules = sorted({".".join(n.split(".")[:3]) for n, p in named if p.requires_grad})
+                raise ValueError(f"grad_clip prefix {prefix!r} names no parameter; modules with trainable "
+                                 f"parameters: {modules}")
+            params = [p for _, p in selected if p.requires_grad]
+            if params:
+                groups[prefix] = params
+            else:
+                rank_zero_warn(f"grad_clip prefix {prefix!r}: all its parameters are frozen, nothing to clip")
         return groups
 
     def setup(self, stage: str) -> None:
@@ -193,6 +205,8 @@ class TaskModule(L.LightningModule):
 
     def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None) -> None:
         for prefix, params in getattr(self, "_clip_params", {}).items():
+            if all(p.grad is None for p in params):
+                continue  # a skipped (non-finite) step: nothing to clip or log
             norm = torch.nn.utils.clip_grad_norm_(params, self.grad_clip[prefix])
             self.log(f"grad_norm/{prefix}", norm, rank_zero_only=True)
         if gradient_clip_val:
@@ -203,9 +217,12 @@ class TaskModule(L.LightningModule):
         checkpoint["state_dict"], record = slim_state_dict(checkpoint["state_dict"], self.backbone)
         if record is not None:
             checkpoint[SLIM_KEY] = record
-        checkpoint["vggt_ft_counters"] = {"nonfinite_total": self.nonfinite_total}
+        checkpoint["vggt_ft_counters"] = {"nonfinite_total": self.nonfinite_total,
+                                          "nonfinite_in_row": self.nonfinite_in_row}
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         fill_slim_state_dict(checkpoint, self.backbone)
-        self.nonfinite_total = checkpoint.get("vggt_ft_counters", {}).get("nonfinite_total", 0)
+        counters = checkpoint.get("vggt_ft_counters", {})
+        self.nonfinite_total = counters.get("nonfinite_total", 0)
+        self.nonfinite_in_row = counters.get("nonfinite_in_row", 0)
 

@@ -139,8 +139,9 @@ class GeometryPredictionWriter(BasePredictionWriter):
 def camera_top_view(pred_extrinsics: Tensor, gt_extrinsics: Tensor, size: int = 256) -> np.ndarray:
     """Camera centres (x, z of frame 0's camera) seen from above: ground truth green, predicted red, linked."""
     def centres(e: Tensor) -> np.ndarray:
+        e = e.detach().float().cpu().numpy()  # numpy: no autocast reaches this
         R, t = e[:, :, :3], e[:, :, 3]
-        return (-(R.transpose(1, 2) @ t[..., None])[..., 0])[:, [0, 2]].numpy()
+        return (-(R.transpose(0, 2, 1) @ t[..., None])[..., 0])[:, [0, 2]]
 
     p, g = centres(pred_extrinsics), centres(gt_extrinsics)
     both = np.concatenate([p, g])
