@@ -36,7 +36,10 @@ model:
     tracker_weights: null          # a released CoTracker2 checkpoint (everything but its fnet loads)
     train_iters: 4                 # tracker updates per window (CoTracker2: 4 in training, 6 in evaluation)
     eval_iters: 6
-    query_mode: first              # TAP-Vid evaluation mode: queries at each track's first visible frame
+    query_mode: first              # TAP-Vid evaluation mode: queries at each track's first visible frame; or
+                                   # strided (every 5th frame, earlier frames tracked backward, as CoTracker);
+                                   # must equal the evaluation data's query_mode (checked per batch)
+    visibility_threshold: 0.9      # visible where p > 0.9 in the metrics: CoTracker2's TAP-Vid evaluator's thr
     max_frames_per_chunk: null     # frames per VGGT pass; later chunks repeat frame 0 as their reference
     optimizer:
       class_path: torch.optim.AdamW
@@ -97,9 +100,10 @@ trainer:
     - class_path: lightning.pytorch.loggers.CSVLogger
       init_args: {save_dir: runs/tracking, name: csv}
   callbacks:
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {dirpath: runs/tracking/checkpoints, save_last: true, every_n_train_steps: 100, save_top_k: 1,
-                  monitor: val/AJ, mode: max}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # the best so far, judged at each validation
+      init_args: {dirpath: runs/tracking/checkpoints, filename: "best-{step}", monitor: val/AJ, mode: max, save_top_k: 1}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # last.ckpt every 100 steps: --ckpt_path last
+      init_args: {dirpath: runs/tracking/checkpoints, save_last: true, save_top_k: 0, every_n_train_steps: 100}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}
     - class_path: vggt_ft.tasks.tracking.TrackWriter             # used by `vggt-ft predict` only

@@ -123,7 +123,7 @@ def test_torchmetrics_wrapper_rescales_and_averages_videos(mode, expected):
     case = _case()
     metric = TapVidMetrics(query_mode=mode, image_size=(512, 512))
     queries, gt, gt_vis, pred, pred_vis = _to_toolkit(*case, scale=2.0)  # 512x512 pixels: 6 px and 40 px errors
-    metric.update(queries, gt, gt_vis, pred, pred_vis.float() * 0.9 + 0.05)  # probabilities, thresholded at 0.5
+    metric.update(queries, gt, gt_vis, pred, pred_vis.float() * 0.9 + 0.05)  # probabilities 0.95 / 0.05 (> 0.9)
     metric.update(queries, gt, gt_vis, gt, gt_vis)  # a perfect second video
     out = metric.compute()
     for key, value in expected.items():
@@ -148,3 +148,28 @@ def test_torchmetrics_wrapper_per_call_size_and_empty_video():
     metric.reset()
     with pytest.warns(UserWarning, match="before the ``update``"):
         assert torch.isnan(metric.compute()["AJ"])
+
+
+def test_visibility_threshold_defaults_to_cotracker2s_0_9():
+    # CoTracker2's TAP-Vid evaluator (co-tracker, cotracker2v1_release, evaluation/core/evaluator.py) counts a
+    # point visible where p > 0.9: a 0.7 is occluded by default, visible at threshold 0.5.
+    case = _case()
+    queries, gt, gt_vis, pred, pred_vis = _to_toolkit(*case, scale=1.0)
+    probs = torch.where(pred_vis, torch.tensor(0.7), torch.tensor(0.05))
+    default = TapVidMetrics("first")
+    assert default.visibility_threshold == 0.9
+    default.update(queries, gt, gt_vis, pred, probs)
+    everything_occluded = compute_tapvid_metrics(case[0], case[1], case[2], np.ones_like(case[3]), case[4], "first")
+    out = default.compute()
+    assert out["OA"].item() == pytest.approx(everything_occluded["occlusion_accuracy"][0])
+    assert out["AJ"].item() == 0.0  # no predicted-visible point: no true positive
+    half = TapVidMetrics("first", visibility_threshold=0.5)
+    half.update(queries, gt, gt_vis, pred, probs)
+    assert half.compute()["AJ"].item() == pytest.approx(FIRST["average_jaccard"])
+    # Exactly at the threshold is not visible (strictly above, as the evaluator's ``>``).
+    at = TapVidMetrics("first", visibility_threshold=0.7)
+    at.update(queries, gt, gt_vis, pred, probs)
+    assert at.compute()["AJ"].item() == 0.0
+    for bad in (1.0, -0.1):
+        with pytest.raises(ValueError, match="visibility_threshold"):
+            TapVidMetrics("first", visibility_threshold=bad)

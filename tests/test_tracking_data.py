@@ -57,6 +57,7 @@ def _check_sample(sample, T, N, H, W):
     assert sample["valid"].shape == (T, N) and sample["valid"].dtype == torch.bool
     assert sample["queries"].shape == (N, 3) and sample["queries"].dtype == torch.float32
     assert isinstance(sample["name"], str)
+    assert sample["query_mode"] in ("first", "strided")
     # Every valid track is queried at a frame where it is visible, at its position there.
     q = sample["queries"]
     for j in torch.nonzero(sample["valid"][0]).flatten().tolist():
@@ -145,6 +146,25 @@ def test_kubric_pads_with_invalid_tracks(kubric_root):
     assert (s["valid"].all(0) | ~s["valid"].any(0)).all()  # valid per track, not per frame
 
 
+def test_kubric_padded_sample_queries_a_quarter_of_its_tracks_at_random_frames(kubric_root):
+    # Too few tracks for traj_per_sample=64: a quarter of the k drawn tracks (k // 4, not min(64 // 4, k)) are
+    # queried at a random visible frame, the rest at their first visible frame.
+    randomised = 0
+    for epoch in range(3):
+        ds = KubricMovifDataset(kubric_root, seq_len=KT, traj_per_sample=64, crop_size=(KH, KW), augment=False)
+        ds.set_epoch(epoch)
+        for index in range(len(ds)):
+            s = ds[index]
+            assert s["query_mode"] == "first"
+            k = int(s["valid"][0].sum())
+            assert 8 <= k < 64
+            q = s["queries"][:k, 0].long()
+            first = torch.argmax(s["visibility"][:, :k].int(), dim=0)
+            assert torch.equal(q[k // 4:], first[k // 4:]), (epoch, index, k)
+            randomised += int((q[: k // 4] != first[: k // 4]).sum())
+    assert randomised > 0  # the quarter does get later visible frames
+
+
 def test_kubric_split(kubric_root):
     assert KubricMovifDataset(kubric_root, split="train", val_size=1).seq_names == ["seq_a", "seq_b"]
     val = KubricMovifDataset(kubric_root, split="val", val_size=1)
@@ -231,6 +251,8 @@ def test_tapvid_strided_and_point_scales(tapvid_files):
     _check_sample(s, VT, n_queries, VH, VW)
     assert s["name"] == "1"
     assert set(s["queries"][:, 0].tolist()) <= {0.0, 5.0}
+    assert s["query_mode"] == "strided"
+    assert TapVidDataset(path, "rgb_stacking", "first", resize=None)[1]["query_mode"] == "first"
     assert (s["queries"][:, 0].diff() >= 0).all()  # ordered by query frame
     p = src["points"][1, 2]
     for scale, expected in (("cotracker", p * [VW - 1, VH - 1]), ("tapnet", p * [VW, VH]),

@@ -158,6 +158,124 @@ def test_task_rescales_videos_to_the_model_resolution():
     torch.testing.assert_close(scale, torch.tensor([55 / 69, 55 / 41]))
 
 
+def test_visibility_threshold_passes_to_the_metrics():
+    assert all(m.visibility_threshold == 0.9 for m in _task().metrics.values())  # CoTracker2's evaluator
+    assert all(m.visibility_threshold == 0.5 for m in _task(visibility_threshold=0.5).metrics.values())
+
+
+def _moving_task() -> TrackingTask:
+    """An untrained tracker whose updates move points (not the zero-initialised "do not move" head)."""
+    torch.manual_seed(0)
+    return _task(zero_init_updates=False).eval()
+
+
+def test_padded_tracks_do_not_change_real_tracks():
+    task = _moving_task()
+    torch.manual_seed(1)
+    video = torch.rand(2, 6, 3, 56, 56)
+    real = torch.tensor([[[0.0, 10.0, 12.0], [1.0, 30.0, 40.0], [3.0, 44.0, 20.0]],
+                         [[0.0, 20.0, 22.0], [2.0, 15.0, 35.0], [0.0, 50.0, 5.0]]])
+    padded = torch.cat([real, torch.zeros(2, 2, 3)], dim=1)  # the datasets' padding: query (0, 0, 0)
+    with torch.no_grad():
+        alone = [task(video[b:b + 1], real[b:b + 1]) for b in range(2)]
+        # The same padding in every video (one tracker call) and different padding per video (one per video).
+        same = task(video, padded, track_valid=torch.tensor([[True] * 3 + [False] * 2] * 2))
+        mixed_q = torch.cat([padded[:1], torch.cat([real[1:], real[1:, :2]], dim=1)])
+        mixed = task(video, mixed_q, track_valid=torch.tensor([[True] * 3 + [False] * 2, [True] * 5]))
+        phantom = task(video, padded)  # what the tracker did before: padded queries attended to
+    for b in range(2):
+        torch.testing.assert_close(same[0][b:b + 1, :, :3], alone[b][0], rtol=1e-5, atol=1e-4)
+        torch.testing.assert_close(same[1][b:b + 1, :, :3], alone[b][1], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(mixed[0][:1, :, :3], alone[0][0], rtol=1e-5, atol=1e-4)
+    with torch.no_grad():
+        torch.testing.assert_close(mixed[0][1:], task(video[1:], mixed_q[1:])[0], rtol=1e-5, atol=1e-4)
+    # Padded tracks come back at their query position, invisible.
+    assert (same[0][:, :, 3:] == 0).all() and (same[1][:, :, 3:] == 0).all()
+    # The test has teeth: phantom corner points do move the real tracks when they take part in attention.
+    assert (phantom[0][:, :, :3] - same[0][:, :, :3]).abs().max() > 1e-3
+
+    # Training: the losses of a batch with padded tracks are those of the batch without them, up to CoTracker2's
+    # division by the number of tracks N (padded ones included).
+    sample = SyntheticTracks(2, num_frames=6, height=56, width=56, num_tracks=5, seed=3)
+    batch = default_collate([sample[0], sample[1]])
+    k = int(batch["valid"].any(1).sum(-1).min())
+    keys = ("tracks", "visibility", "valid")
+    trimmed = {**batch, "queries": batch["queries"][:, :k - 1], **{key: batch[key][:, :, :k - 1] for key in keys}}
+    extra = {**batch, "queries": torch.cat([trimmed["queries"], torch.zeros(2, 3, 3)], dim=1),
+             **{key: torch.cat([trimmed[key], torch.zeros_like(batch[key][:, :, :3])], dim=2) for key in keys}}
+    with torch.no_grad():
+        l_trim, _ = task.compute_loss(trimmed, "train")
+        l_pad, _ = task.compute_loss(extra, "train")
+    for key in ("loss", "flow", "visibility"):
+        torch.testing.assert_close(l_pad[key] * (k + 2), l_trim[key] * (k - 1), rtol=1e-5, atol=1e-5)
+
+
+class _FrameIdFeatures(torch.nn.Module):
+    """A stub fnet: every feature of frame t is the frame's (constant) pixel value."""
+
+    def forward(self, video):
+        B, T = video.shape[:2]
+        return video.mean(dim=(2, 3, 4)).reshape(B, T, 1, 1, 1).expand(B, T, 32, 14, 14)
+
+
+def test_strided_backward_tracking_bookkeeping(monkeypatch):
+    # A stub tracker: x = the frame's id as its features show it, y = the query frame it was given, visibility
+    # 0.5 on the forward pass and 0.25 on the backward one (told apart by the first frame's id).
+    task = _task(query_mode="strided").eval()
+    T = 7
+    video = (torch.arange(T, dtype=torch.float32) / 10).reshape(1, T, 1, 1, 1).expand(1, T, 3, 56, 56)
+
+    def stub(fmaps, queries, num_frames, iters=None, return_all=False):
+        frame_id = torch.round(fmaps[:, :num_frames, 0, 0, 0] * 10)  # [B, T]
+        B, N = queries.shape[:2]
+        x = frame_id[:, :, None].expand(B, num_frames, N)
+        y = queries[:, None, :, 0].expand(B, num_frames, N)
+        backward = frame_id[:, :1, None] > 0
+        vis = torch.where(backward, 0.25, 0.5).expand(B, num_frames, N)
+        return torch.stack([x, y], dim=-1), vis
+
+    task.features = _FrameIdFeatures()
+    monkeypatch.setattr(task.tracker, "forward_fmaps", stub)
+    queries = torch.tensor([[[0.0, 5.0, 5.0], [3.0, 5.0, 5.0], [5.0, 5.0, 5.0], [6.0, 5.0, 5.0]]])
+    tracks, vis = task(video, queries, backward_tracking=True)
+    forward, _ = task(video, queries)
+    t = torch.arange(T, dtype=torch.float32)[:, None]
+    q = queries[0, :, 0][None]
+    before = t < q
+    # Re-reversed: every frame's prediction is the one made at that frame (x = its id) ...
+    torch.testing.assert_close(tracks[0, :, :, 0], t.expand(T, 4))
+    # ... from the backward pass (queried at T - 1 - t) strictly before the query frame, the forward one after.
+    torch.testing.assert_close(tracks[0, :, :, 1], torch.where(before, T - 1 - q, q))
+    torch.testing.assert_close(vis[0], torch.where(before, 0.25, 0.5))
+    assert torch.equal(forward[0, :, :, 1], q.expand(T, 4))  # without it, the forward pass everywhere
+
+
+def test_strided_evaluation_tracks_backward_and_checks_the_query_mode():
+    task = _moving_task()
+    task.query_mode = "strided"
+    sample = SyntheticTracks(1, num_frames=8, height=56, width=56, num_tracks=6, seed=4, motion="rigid")[0]
+    sample["query_mode"] = "strided"
+    # Strided-style queries: every track queried at frame 4, where it is (assumed) seen.
+    sample["queries"] = torch.cat([torch.full((6, 1), 4.0), sample["tracks"][4]], dim=1)
+    batch = default_collate([sample])
+    with torch.no_grad():
+        _, out = task.compute_loss(batch, "test")
+        forward = task(batch["video"], batch["queries"])
+        inv_q = torch.cat([7 - batch["queries"][..., :1], batch["queries"][..., 1:]], dim=-1)
+        backward = task(batch["video"].flip(1), inv_q)
+    torch.testing.assert_close(out["tracks"][:, 4:], forward[0][:, 4:])
+    torch.testing.assert_close(out["tracks"][:, :4], backward[0].flip(1)[:, :4])
+    torch.testing.assert_close(out["visibility"][:, :4], backward[1].flip(1)[:, :4])
+    # Frames before the query are tracked (they move), not the query position copied, nor the forward pass's.
+    query_xy = batch["queries"][:, None, :, 1:]
+    assert (out["tracks"][:, :4] - query_xy).abs().max() > 0.1
+    assert (out["tracks"][:, :4] - forward[0][:, :4]).abs().max() > 0.1
+    # The dataset's query mode must be the task's: an error naming both.
+    with pytest.raises(ValueError, match=r"query_mode.*'first'.*'strided'"):
+        task.compute_loss({**batch, "query_mode": ["first"]}, "val")
+    task.compute_loss({**batch, "query_mode": ["first"]}, "train")  # training batches are not evaluated
+
+
 # ------------------------------------------------------------------------------------------------ predict
 
 def _small_overrides(tmp_path, extra: dict) -> str:
@@ -241,20 +359,28 @@ def _static_baseline(dataset: _Cached, image_hw) -> dict:
 
 @pytest.mark.slow
 def test_learning_beats_points_do_not_move(tmp_path):
+    """The issue's check: on a fixed synthetic set, delta_avg^vis after training beats "points do not move".
+
+    Scored on the 8 scenes it trains on: this shows the whole pipeline (features, tracker, losses, optimiser)
+    learns, not that it generalises. On held-out scenes (another seed) the tiny model trained for a CPU test
+    does not yet beat the baseline (measured: delta_avg 0.211 vs 0.203 with rigid motion and 64 training scenes,
+    0.286 vs 0.291 with camera motion only).
+    """
     L.seed_everything(0)
-    data = _Cached(SyntheticTracks(8, num_frames=8, height=56, width=56, num_tracks=16, motion="rigid", seed=0))
-    baseline = _static_baseline(data, (56, 56))
+    scenes = _Cached(SyntheticTracks(8, num_frames=8, height=56, width=56, num_tracks=16, motion="rigid", seed=0))
+    baseline = _static_baseline(scenes, (56, 56))
     task = TrackingTask(tiny_backbone(), tracker=dict(SMALL_TRACKER, window_len=8), vis_weight=1.0,
                         optimizer=partial(torch.optim.AdamW, lr=2e-3, weight_decay=1e-5),
                         lr_scheduler=partial(WarmupCosine, warmup_steps=10, min_lr_ratio=0.05),
                         grad_clip={"*": 10.0}, log_images_every_n_epochs=0)
-    dm = SceneDataModule(train=data, val=data, test=data, frames=None, batch_size=2)
+    dm = SceneDataModule(train=scenes, val=scenes, test=scenes, frames=None, batch_size=2)
     trainer = L.Trainer(max_steps=250, accelerator="cpu", logger=False, enable_checkpointing=False,
                         enable_progress_bar=False, enable_model_summary=False, limit_val_batches=0,
                         num_sanity_val_steps=0, default_root_dir=str(tmp_path))
     trainer.fit(task, dm)
     (result,) = trainer.test(task, datamodule=dm, verbose=False)
     assert {"test/AJ", "test/delta_avg", "test/OA"} <= set(result)
-    print(f"learning check: delta_avg {result['test/delta_avg']:.3f} (static {baseline['delta_avg']:.3f}), "
-          f"AJ {result['test/AJ']:.3f} (static {baseline['AJ']:.3f}), OA {result['test/OA']:.3f}")
+    print(f"learning check (fixed set): delta_avg {result['test/delta_avg']:.3f} "
+          f"(static {baseline['delta_avg']:.3f}), AJ {result['test/AJ']:.3f} (static {baseline['AJ']:.3f}), "
+          f"OA {result['test/OA']:.3f} (static {baseline['OA']:.3f})")
     assert result["test/delta_avg"] > baseline["delta_avg"] + 0.02, (result, baseline)

@@ -32,7 +32,8 @@ model:
     tracker_weights: checkpoints/cotracker2.pth  # SET ME: the released CoTracker2 checkpoint (its fnet is unused)
     train_iters: 4
     eval_iters: 6
-    query_mode: first              # must match data.val / data.test query_mode
+    query_mode: first              # must match data.val / data.test query_mode (checked per batch); strided
+                                   # also tracks backward from each query, as CoTracker's backward_tracking
     vggt_size: null                # 384x512 clips run through VGGT at 378x518 (nearest multiples of 14)
     max_frames_per_chunk: 48       # TAP-Vid videos run to ~250 frames; Kubric's 24-frame clips are one chunk
     optimizer:
@@ -40,6 +41,11 @@ model:
       init_args: {lr: 5.0e-4, weight_decay: 1.0e-5, eps: 1.0e-8}
     lr_scheduler:                  # CoTracker2's one-cycle schedule; called with the optimiser only, hence total_steps
       class_path: torch.optim.lr_scheduler.OneCycleLR
+      # A scalar max_lr sets EVERY parameter group's peak (OneCycleLR overwrites each group's lr and ignores the
+      # groups' lr_mult), so model.init_args.backbone_lr_mult has NO effect under this schedule: backbone and
+      # tracker share one learning rate, as in CoTracker2 (one group). A per-group max_lr list would need the
+      # number and order of the task's groups (2 to 4, by trainable policy), which this file cannot know; for a
+      # backbone multiplier use vggt_ft.optim.WarmupCosine, which applies each group's lr_mult.
       init_args: {max_lr: 5.0e-4, total_steps: 50100, pct_start: 0.05, cycle_momentum: false,
                   anneal_strategy: linear}   # total_steps = trainer.max_steps + 100, as CoTracker2 sets it
     grad_clip: {"*": 10.0}         # one norm over all trainable parameters, as CoTracker2 clips
@@ -89,9 +95,10 @@ trainer:
     - class_path: lightning.pytorch.loggers.CSVLogger
       init_args: {save_dir: runs/tracking-kubric, name: csv}
   callbacks:
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {dirpath: runs/tracking-kubric/checkpoints, save_last: true, every_n_train_steps: 1000,
-                  save_top_k: 1, monitor: val/AJ, mode: max}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # the best so far, judged at each validation
+      init_args: {dirpath: runs/tracking-kubric/checkpoints, filename: "best-{step}", monitor: val/AJ, mode: max, save_top_k: 1}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # last.ckpt every 1000 steps: --ckpt_path last
+      init_args: {dirpath: runs/tracking-kubric/checkpoints, save_last: true, save_top_k: 0, every_n_train_steps: 1000}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}
     - class_path: vggt_ft.tasks.tracking.TrackWriter

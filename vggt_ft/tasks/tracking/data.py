@@ -7,7 +7,11 @@ Every dataset returns the same sample, a dict:
 - ``visibility``: bool ``[T, N]``, True = visible (Kubric's and TAP-Vid's files store *occlusion*: flipped here);
 - ``valid``: bool ``[T, N]``, ground truth exists (False on padded tracks);
 - ``queries``: float32 ``[N, 3]`` ``(t, x, y)``: frame index and pixels, at a visible frame of the track;
-- ``name``: str (the sequence / video name).
+- ``name``: str (the sequence / video name);
+- ``query_mode``: str, the TAP-Vid query mode the queries follow, what :class:`TrackingTask` checks against its
+  own ``query_mode`` in evaluation: :class:`TapVidDataset` its ``query_mode``; :class:`SyntheticTracks` and
+  :class:`KubricMovifDataset` ``"first"`` (queries at a visible frame, scored on the frames after it; Kubric
+  queries a quarter of its tracks at a random visible frame rather than the first).
 
 :class:`KubricMovifDataset` and :class:`SyntheticTracks` have a fixed ``T`` and ``N`` per config, so the default
 collate stacks them. :class:`TapVidDataset` keeps whole videos (``T`` and ``N`` vary per video): batch size 1.
@@ -289,7 +293,10 @@ def _gather_queries(tracks: np.ndarray, frames_idx: np.ndarray) -> np.ndarray:
 
 
 def _pad_tracks(n: int, tracks: np.ndarray, visible: np.ndarray, queries: np.ndarray):
-    """Pad to ``n`` tracks with zero tracks, invisible, invalid, queries ``(0, 0, 0)``; returns ``valid`` too."""
+    """Pad to ``n`` tracks with zero tracks, invisible, invalid, queries ``(0, 0, 0)``; returns ``valid`` too.
+
+    The padded queries are placeholders: :class:`~vggt_ft.tasks.tracking.TrackingTask` leaves tracks that are
+    never ``valid`` out of the tracker (a query at frame 0 would take part in every window's attention)."""
     T, k = visible.shape
     valid = np.zeros((T, n), dtype=bool)
     valid[:, :k] = True
@@ -301,7 +308,7 @@ def _pad_tracks(n: int, tracks: np.ndarray, visible: np.ndarray, queries: np.nda
 
 
 def _sample(video: torch.Tensor, tracks: np.ndarray, visible: np.ndarray, valid: np.ndarray, queries: np.ndarray,
-            name: str) -> dict[str, Any]:
+            name: str, query_mode: str = "first") -> dict[str, Any]:
     return {
         "video": video,
         "tracks": torch.from_numpy(np.ascontiguousarray(tracks, dtype=np.float32)),
@@ -309,6 +316,7 @@ def _sample(video: torch.Tensor, tracks: np.ndarray, visible: np.ndarray, valid:
         "valid": torch.from_numpy(np.ascontiguousarray(valid, dtype=bool)),
         "queries": torch.from_numpy(np.ascontiguousarray(queries, dtype=np.float32)),
         "name": name,
+        "query_mode": query_mode,
     }
 
 
@@ -333,8 +341,9 @@ class KubricMovifDataset(Dataset):
        random ``crop_size`` crop;
     3. points outside the crop become invisible; candidates are the tracks visible at frame 0 or (unless
        ``sample_vis_first_frame``) at frame ``seq_len // 2``; ``traj_per_sample`` of them in a random order;
-    4. queries (CoTracker2 builds them in its training step): the first ``N // 4`` tracks at a random visible
-       frame, the others at their first visible frame.
+    4. queries (CoTracker2 builds them in its training step): the first quarter of the drawn tracks
+       (``len(drawn) // 4``, ``traj_per_sample // 4`` when there are enough) at a random visible frame, the
+       others at their first visible frame.
 
     Deviations from ``cotracker2v1_release``, all deliberate: candidates are a union (v2 concatenates the two
     index lists, so a track can be drawn twice); with too few candidates the sample is padded with
@@ -448,7 +457,9 @@ class KubricMovifDataset(Dataset):
         q_frames = _first_visible(visible)
         # A quarter of the tracks are queried at a random visible frame, so that the model sees points that
         # are visible before their query and must not be tracked yet.
-        for j in range(min(self.traj_per_sample // 4, len(chosen))):
+        # A quarter of the tracks actually drawn (not of traj_per_sample: a sample padded for want of tracks
+        # still gets a quarter of its real tracks queried at random visible frames).
+        for j in range(len(chosen) // 4):
             q_frames[j] = rng.choice(np.flatnonzero(visible[:, j]))
         queries = _gather_queries(tracks, q_frames)
         tracks, visible, valid, queries = _pad_tracks(self.traj_per_sample, tracks, visible, queries)
@@ -604,7 +615,8 @@ class TapVidDataset(Dataset):
             queries, points, occluded = queries_strided(occluded, points, self.query_stride)
         tracks = points.transpose(1, 0, 2)
         visible = ~occluded.T
-        return _sample(_to_video_tensor(frames), tracks, visible, np.ones_like(visible), queries, name)
+        return _sample(_to_video_tensor(frames), tracks, visible, np.ones_like(visible), queries, name,
+                       self.query_mode)
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -18,9 +18,10 @@ features that enter the rest of CoTracker2 unchanged. :class:`VGGTTrackingFeatur
 3. **Long clips.** ``max_frames_per_chunk`` bounds the frames one aggregator pass sees (global attention is
    quadratic in frames x patches). Chunk 0 holds frames ``0 .. m-1``; every later chunk is frame 0 followed by the
    next ``m - 1`` frames, and frame 0's output is used from chunk 0 only. Frame 0 is repeated because VGGT treats
-   the first frame of its input as the reference (its camera token and coordinate frame): sharing it keeps every
-   chunk's features in the same reference, and the query points of "first" mode live on it. With one chunk
-   holding the whole clip the result is exactly the unchunked one.
+   the first frame of its input as the reference (its camera token and coordinate frame): frame 0 is shared so
+   that every chunk has the same reference frame (queries may be on any frame; in TAP-Vid's "first" mode each
+   track is queried at its own first visible frame, not at frame 0). With one chunk holding the whole clip the
+   result is exactly the unchunked one.
 
 The backbone is a :class:`~vggt_ft.backbone.module.VGGTBackbone` (built with ``heads`` including
 ``track_features``), so its trainable policies apply: ``full`` (what the paper does), ``frozen`` (aggregator fixed,

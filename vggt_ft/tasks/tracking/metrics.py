@@ -14,6 +14,10 @@ Protocol facts:
   positive where ground truth and prediction are both visible and the point is within delta, a false positive
   where the prediction is visible but ground truth is occluded or the point is too far.
 - Scores are per video (means over that video's evaluated points); the benchmark averages videos.
+- Predicted visibility probabilities count as visible above ``visibility_threshold``, 0.9 by default: the value
+  CoTracker2's TAP-Vid evaluator uses (github facebookresearch/co-tracker, branch ``cotracker2v1_release``,
+  ``cotracker/evaluation/core/evaluator.py``, ``Evaluator.compute_metrics``: ``thr = 0.9``,
+  ``pred_visibility > thr``).
 """
 
 from __future__ import annotations
@@ -24,11 +28,14 @@ import numpy as np
 import torch
 from torchmetrics import Metric
 
-__all__ = ["THRESHOLDS", "TAPVID_SIZE", "TapVidMetrics", "compute_tapvid_metrics", "summarize"]
+__all__ = ["DEFAULT_VISIBILITY_THRESHOLD", "THRESHOLDS", "TAPVID_SIZE", "TapVidMetrics", "compute_tapvid_metrics", "summarize"]
 
 THRESHOLDS = (1, 2, 4, 8, 16)  # pixels, in the 256x256 grid
 TAPVID_SIZE = (256, 256)  # (H, W) of the evaluation protocol
 _QUERY_MODES = ("first", "strided")
+# CoTracker2's TAP-Vid evaluator thresholds visibility probabilities at 0.9 (github facebookresearch/co-tracker,
+# branch cotracker2v1_release, cotracker/evaluation/core/evaluator.py: `thr = 0.9`, `pred_visibility > thr`).
+DEFAULT_VISIBILITY_THRESHOLD = 0.9
 
 
 def _eval_frames(query_frame: np.ndarray, num_frames: int, query_mode: str) -> np.ndarray:
@@ -129,16 +136,25 @@ class TapVidMetrics(Metric):
     Args:
         query_mode: ``"first"`` or ``"strided"``.
         image_size: default ``(H, W)`` of the input pixel grid; ``update`` may override it per call.
+        visibility_threshold: a predicted visibility probability ``p`` counts as visible where ``p >
+            visibility_threshold`` (boolean predictions are taken as they are). Default 0.9, CoTracker2's TAP-Vid
+            evaluator's ``thr`` (co-tracker, branch ``cotracker2v1_release``,
+            ``cotracker/evaluation/core/evaluator.py``); must lie in [0, 1).
     """
 
     full_state_update = False
     higher_is_better = True
 
-    def __init__(self, query_mode: str = "first", image_size: Sequence[int] = TAPVID_SIZE, **kwargs) -> None:
+    def __init__(self, query_mode: str = "first", image_size: Sequence[int] = TAPVID_SIZE,
+                 visibility_threshold: float = DEFAULT_VISIBILITY_THRESHOLD, **kwargs) -> None:
         super().__init__(**kwargs)
         if query_mode not in _QUERY_MODES:
             raise ValueError(f"query_mode must be one of {_QUERY_MODES}, got {query_mode!r}")
+        if not 0.0 <= float(visibility_threshold) < 1.0:
+            raise ValueError(f"visibility_threshold must lie in [0, 1) (a probability above it counts as visible), "
+                             f"got {visibility_threshold!r}")
         self.query_mode = query_mode
+        self.visibility_threshold = float(visibility_threshold)
         self.image_size = (int(image_size[0]), int(image_size[1]))
         for key in _KEYS:
             self.add_state(key, default=[], dist_reduce_fx="cat")
@@ -153,7 +169,7 @@ class TapVidMetrics(Metric):
             queries: ``[B, N, 3]`` ``(t, x, y)``, t a frame index, x/y pixels.
             gt_tracks, pred_tracks: ``[B, T, N, 2]`` pixels ``(x, y)`` in an ``image_size`` grid.
             gt_visible: ``[B, T, N]`` bool (True = visible).
-            pred_visible: ``[B, T, N]`` bool, or probabilities thresholded at 0.5.
+            pred_visible: ``[B, T, N]`` bool, or probabilities: visible where ``> visibility_threshold``.
             image_size: ``(H, W)`` of the pixel grid (default: the constructor's).
         """
         H, W = image_size if image_size is not None else self.image_size
@@ -166,7 +182,7 @@ class TapVidMetrics(Metric):
                 raise ValueError(f"{name} must have shape {shape} (from gt_tracks [B, T, N, 2]), got "
                                  f"{tuple(x.shape)}")
         scale = np.array([TAPVID_SIZE[1] / W, TAPVID_SIZE[0] / H])
-        pred_vis = pred_visible if pred_visible.dtype == torch.bool else pred_visible > 0.5
+        pred_vis = pred_visible if pred_visible.dtype == torch.bool else pred_visible > self.visibility_threshold
         to_np = lambda x: x.detach().cpu().double().numpy()  # noqa: E731
         result = compute_tapvid_metrics(
             query_points=to_np(queries)[..., [0, 2, 1]],  # (t, x, y) -> TAP-Vid's (t, y, x)

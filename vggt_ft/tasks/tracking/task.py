@@ -20,10 +20,12 @@ from vggt_ft.backbone.module import VGGTBackbone
 from vggt_ft.loggers import log_images
 from vggt_ft.tasks.base import TaskModule
 
-from .cotracker import CoTracker2Tracker, CoTrackerConfig, load_cotracker2_weights
+from .cotracker import (
+    VIS_INIT_LOGIT, CoTracker2Tracker, CoTrackerConfig, WindowPredictions, load_cotracker2_weights,
+)
 from .features import VGGTTrackingFeatures
 from .losses import cotracker2_losses
-from .metrics import TapVidMetrics
+from .metrics import DEFAULT_VISIBILITY_THRESHOLD, TapVidMetrics
 from .render import compare_tracks
 
 
@@ -36,8 +38,15 @@ class TrackingTask(TaskModule):
             loads, strictly; ``None``: random init.
         train_iters, eval_iters: tracker updates per window in training / evaluation and prediction (CoTracker2:
             4 and 6).
-        query_mode: TAP-Vid evaluation mode of the metrics, ``"first"`` or ``"strided"`` (it must match how the
-            evaluation dataset built its queries).
+        query_mode: TAP-Vid evaluation mode of the metrics, ``"first"`` or ``"strided"``. It must match how the
+            evaluation dataset built its queries: samples carry their dataset's ``query_mode`` and validation /
+            test batches whose mode differs are an error (samples without the key are not checked). In
+            ``"strided"`` mode, where TAP-Vid also scores the frames before each query, validation and test run
+            CoTracker's ``backward_tracking`` (``CoTrackerPredictor._compute_backward_tracks``): the tracker also
+            runs on the time-reversed clip with queries at ``T - 1 - t``, and its re-reversed predictions are
+            used on the frames before each query's frame.
+        visibility_threshold: predicted visibility probabilities above it count as visible in the TAP-Vid metrics
+            (default 0.9, CoTracker2's TAP-Vid evaluator; see :class:`TapVidMetrics`).
         gamma: iteration weighting of the coordinate loss.
         vis_weight: weight of the visibility loss (CoTracker2: 10).
         vggt_size, max_frames_per_chunk: see :class:`VGGTTrackingFeatures`.
@@ -47,13 +56,20 @@ class TrackingTask(TaskModule):
         num_example_frames: frames shown in the logged example image.
         **kwargs: :class:`TaskModule`'s optimiser, schedule, clipping and logging options.
 
+    Padded tracks (``valid`` False on every frame; the datasets add them when a sample has too few tracks) are
+    left out of the tracker: CoTracker2's attention mask admits every track queried by a window's end, so a padded
+    query ``(0, 0, 0)`` would be a phantom point at the image corner that real tracks attend to, and no in-range
+    query frame excludes a track from every window (``t = T`` is refused by the tracker). Their predictions are
+    their query position, invisible.
+
     Test and validation metrics are logged as ``<stage>/AJ``, ``<stage>/delta_avg`` (the paper's
     delta_avg^vis) and ``<stage>/OA``, with the per-threshold values beside them.
     """
 
     def __init__(self, backbone: VGGTBackbone, tracker: CoTrackerConfig | dict | None = None,
                  tracker_weights: str | None = None, train_iters: int = 4, eval_iters: int = 6,
-                 query_mode: str = "first", gamma: float = 0.8, vis_weight: float = 10.0,
+                 query_mode: str = "first", visibility_threshold: float = DEFAULT_VISIBILITY_THRESHOLD,
+                 gamma: float = 0.8, vis_weight: float = 10.0,
                  vggt_size: tuple[int, int] | None = None, max_frames_per_chunk: int | None = None,
                  zero_init_updates: bool = True, num_example_frames: int = 4, **kwargs) -> None:
         super().__init__(backbone, **kwargs)
@@ -79,9 +95,11 @@ class TrackingTask(TaskModule):
                                              register_backbone=False)
         self.train_iters, self.eval_iters = int(train_iters), int(eval_iters)
         self.query_mode = query_mode
+        self.visibility_threshold = float(visibility_threshold)
         self.gamma, self.vis_weight = float(gamma), float(vis_weight)
         self.num_example_frames = int(num_example_frames)
-        self.metrics = nn.ModuleDict({stage: TapVidMetrics(query_mode) for stage in ("val", "test")})
+        self.metrics = nn.ModuleDict({stage: TapVidMetrics(query_mode, visibility_threshold=visibility_threshold)
+                                      for stage in ("val", "test")})
 
     # ------------------------------------------------------------------------------------------------
     def _scale(self, image_hw: tuple[int, int], device) -> Tensor:
@@ -98,8 +116,80 @@ class TrackingTask(TaskModule):
         if video.ndim != 5 or video.shape[2] != 3:
             raise ValueError(f"batch['video']: expected [B, T, 3, H, W] in [0, 1], got {tuple(video.shape)}")
 
-    def forward(self, video: Tensor, queries: Tensor, iters: int | None = None, return_all: bool = False):
+    def _check_query_mode(self, batch: dict) -> None:
+        """The evaluation dataset's ``query_mode`` (carried by its samples) must be the task's."""
+        modes = batch.get("query_mode")
+        if modes is None:
+            return
+        modes = sorted({modes} if isinstance(modes, str) else {str(m) for m in modes})
+        if modes != [self.query_mode]:
+            raise ValueError(f"query_mode: the evaluation dataset built its queries in query_mode "
+                             f"{modes[0] if len(modes) == 1 else modes!r}, but TrackingTask evaluates with "
+                             f"query_mode={self.query_mode!r} (model.init_args.query_mode); set both to the same "
+                             "mode")
+
+    def _track(self, video: Tensor, queries: Tensor, iters: int, return_all: bool, keep: Tensor | None):
+        """The tracker at the model resolution on the tracks ``keep`` ``[B, N]`` marks (None: all).
+
+        Feature maps are computed once for the batch; the tracker runs on the kept tracks only (one call when
+        every video keeps the same tracks, else one per video). Dropped tracks get their query position and
+        visibility 0 (logit ``-VIS_INIT_LOGIT`` in the record); ``video`` and ``queries`` are at the model
+        resolution already.
+        """
+        B, T = video.shape[:2]
+        pad = self.tracker.padded_length(T) - T
+        padded = torch.cat([video, video[:, -1:].expand(-1, pad, -1, -1, -1)], dim=1) if pad else video
+        # Float32 feature maps: the tracker keeps its coordinates in their dtype, and bf16 pixels (8 bits of
+        # mantissa) would round positions of a 512-pixel frame to 2-4 pixels under bf16-mixed.
+        fmaps = self.features(padded).float()
+        if keep is None or bool(keep.all()):
+            return self.tracker.forward_fmaps(fmaps, queries, T, iters=iters, return_all=return_all)
+
+        N = queries.shape[1]
+        dtype = fmaps.dtype
+        tracks = queries[:, None, :, 1:].to(dtype).expand(B, T, N, 2).clone()
+        vis = torch.zeros((B, T, N), device=video.device, dtype=dtype)
+        record = WindowPredictions() if return_all else None
+        if bool((keep == keep[:1]).all()):
+            groups = [(slice(0, B), keep[0].nonzero().flatten())]
+        else:
+            groups = [(slice(b, b + 1), keep[b].nonzero().flatten()) for b in range(B)]
+        for rows, cols in groups:
+            if cols.numel() == 0:
+                continue
+            out = self.tracker.forward_fmaps(fmaps[rows], queries[rows][:, cols], T, iters=iters,
+                                             return_all=return_all)
+            tracks[rows, :, cols] = out[0]
+            vis[rows, :, cols] = out[1]
+            if record is None:
+                continue
+            part: WindowPredictions = out[2]
+            if not record.starts:  # the windows depend on T only: the same for every group
+                filler = queries[:, None, :, 1:].detach().to(dtype)  # dropped tracks: their query position
+                record.starts = list(part.starts)
+                record.coords = [[filler.expand(B, v.shape[1], N, 2).clone() for _ in window]
+                                 for window, v in zip(part.coords, part.vis_logits)]
+                record.vis_logits = [torch.full((B, v.shape[1], N), -VIS_INIT_LOGIT, device=video.device,
+                                                dtype=v.dtype) for v in part.vis_logits]
+            for w, window in enumerate(part.coords):
+                for i, coords in enumerate(window):
+                    record.coords[w][i][rows, :, cols] = coords
+                record.vis_logits[w][rows, :, cols] = part.vis_logits[w]
+        if record is None:
+            return tracks, vis
+        record.valid = (queries[:, None, :, 0].long() <= torch.arange(T, device=video.device)[None, :, None]) \
+            & keep[:, None, :]
+        return tracks, vis, record
+
+    def forward(self, video: Tensor, queries: Tensor, iters: int | None = None, return_all: bool = False,
+                track_valid: Tensor | None = None, backward_tracking: bool = False):
         """Track ``queries`` ``[B, N, 3]`` (t, x, y pixels of ``video``) through ``video`` ``[B, T, 3, H, W]``.
+
+        ``track_valid`` ``[B, N]`` bool marks real tracks (None: all): the others (padding) are not tracked and
+        come back at their query position, visibility 0. ``backward_tracking``: CoTracker's
+        ``backward_tracking``; frames before each query's frame take the re-reversed predictions of the
+        time-reversed clip with queries at ``T - 1 - t`` (the :class:`WindowPredictions` of ``return_all`` are
+        the forward pass's).
 
         Returns ``(tracks [B, T, N, 2] pixels of video, visibility [B, T, N] probabilities)``, plus the tracker's
         :class:`WindowPredictions` (at the model resolution) when ``return_all``.
@@ -113,16 +203,37 @@ class TrackingTask(TaskModule):
             video = F.interpolate(video.flatten(0, 1), size=size, mode="bilinear",
                                   align_corners=True).unflatten(0, (B, T))
         queries = torch.cat([queries[..., :1], queries[..., 1:] * scale], dim=-1)
-        # Float32 feature maps: the tracker keeps its coordinates in their dtype, and bf16 pixels (8 bits of
-        # mantissa) would round positions of a 512-pixel frame to 2-4 pixels under bf16-mixed.
-        out = self.tracker(video, queries, lambda v: self.features(v).float(), iters=iters, return_all=return_all)
-        tracks = out[0] / scale.to(out[0].dtype)
-        return (tracks, *out[1:])
+        keep = None if track_valid is None else track_valid.to(device=video.device, dtype=torch.bool)
+        out = self._track(video, queries, iters, return_all, keep)
+        tracks, vis = out[0], out[1]
+        if backward_tracking:
+            tracks, vis = self._with_backward(video, queries, tracks, vis, iters, keep)
+        tracks = tracks / scale.to(tracks.dtype)
+        return (tracks, vis, *out[2:])
+
+    def _with_backward(self, video: Tensor, queries: Tensor, tracks: Tensor, vis: Tensor, iters: int,
+                       keep: Tensor | None) -> tuple[Tensor, Tensor]:
+        """CoTracker's ``_compute_backward_tracks``: the reversed clip, queries at ``T - 1 - t``, re-reversed
+        predictions on the frames strictly before each query's frame."""
+        T = video.shape[1]
+        inv_queries = torch.cat([(T - 1) - queries[..., :1], queries[..., 1:]], dim=-1)
+        inv_tracks, inv_vis = self._track(video.flip(1), inv_queries, iters, False, keep)
+        before = torch.arange(T, device=video.device)[None, :, None] < queries[:, None, :, 0]  # [B, T, N]
+        tracks = torch.where(before[..., None], inv_tracks.flip(1).to(tracks.dtype), tracks)
+        vis = torch.where(before, inv_vis.flip(1).to(vis.dtype), vis)
+        return tracks, vis
 
     def compute_loss(self, batch: dict, stage: str) -> tuple[dict[str, Tensor], dict]:
         self._check_batch(batch, ("video", "queries", "tracks", "visibility", "valid"))
+        if stage != "train":
+            self._check_query_mode(batch)
         iters = self.train_iters if stage == "train" else self.eval_iters
-        tracks, visibility, record = self(batch["video"], batch["queries"], iters=iters, return_all=True)
+        track_valid = batch["valid"].bool().any(dim=1)  # [B, N]: False on padded tracks
+        # TAP-Vid's strided mode also scores the frames before each query: CoTracker's backward tracking, in
+        # evaluation (the losses use the forward pass's windows).
+        backward = stage in ("val", "test") and self.query_mode == "strided"
+        tracks, visibility, record = self(batch["video"], batch["queries"], iters=iters, return_all=True,
+                                          track_valid=track_valid, backward_tracking=backward)
         scale = self._scale(tuple(batch["video"].shape[-2:]), tracks.device)
         gt = batch["tracks"].to(tracks.dtype) * scale.to(tracks.dtype)
         # Visibility logits (a proper BCE), where CoTracker2 feeds sigmoids into its logit formula.
