@@ -171,6 +171,16 @@ def test_a_non_finite_loss_skips_its_step_and_is_counted(tmp_path):
     assert all(torch.isfinite(v).all() for v in task.state_dict().values() if v.is_floating_point())
 
 
+def test_non_finite_gradients_of_a_finite_loss_skip_the_step(tmp_path):
+    task = GeometryTask(VGGTBackbone("tiny", trainable="full", verbose=False))
+    weight = task.backbone.model.depth_head.scratch.output_conv2[0].weight
+    weight.register_hook(lambda g: torch.full_like(g, float("inf")))  # an overflow in backward, every step
+    before = {k: v.clone() for k, v in task.state_dict().items()}
+    trainer(tmp_path, max_steps=2).fit(task, datamodule=small_data())
+    assert task.nonfinite_total == 2
+    assert all(torch.equal(before[k], v) for k, v in task.state_dict().items()), "an inf gradient was applied"
+
+
 def test_several_non_finite_losses_in_a_row_stop_the_run(tmp_path):
     task = GeometryTask(VGGTBackbone("tiny", trainable="full", verbose=False), loss=NaNLoss({0, 1, 2}),
                         max_nonfinite_steps=3)

@@ -56,7 +56,7 @@ class TaskModule(L.LightningModule):
         grad_clip: max gradient norm per module, by parameter-name prefix (e.g. ``{"backbone.model.aggregator":
             1.0, "backbone.model.depth_head": 1.0}``; ``"*"`` for all trainable parameters together). A prefix that
             names no parameter is an error (a typo); one whose parameters are all frozen is skipped with a warning.
-        max_nonfinite_steps: a non-finite loss skips its step; this many in a row stop the run.
+        max_nonfinite_steps: a non-finite loss or gradient skips its step; this many in a row stop the run.
         log_images_every_n_epochs: validation batches 0 logs example images every this many epochs (0: never).
     """
 
@@ -109,21 +109,39 @@ class TaskModule(L.LightningModule):
             # Every rank must agree to skip, or DDP would wait forever for the skipping rank's gradients.
             finite = self.trainer.strategy.reduce(finite, reduce_op="min")
         if finite.item() < 1:
-            self.nonfinite_in_row += 1
-            self.nonfinite_total += 1
-            self.log("train/nonfinite_steps", float(self.nonfinite_total), rank_zero_only=True)
             bad = [k for k, v in losses.items() if not torch.isfinite(v.detach()).all()]
-            if self.nonfinite_in_row >= self.max_nonfinite_steps:
-                raise NonFiniteLossError(
-                    f"{self.nonfinite_in_row} steps in a row had a non-finite loss (terms {bad} at step "
-                    f"{self.global_step}); stopping. Lower the learning rate, check the data, or try precision "
-                    "32 to find the source")
+            self._count_nonfinite(f"a non-finite loss (terms {bad})")
             return None  # Lightning skips backward and the optimiser step
-        self.nonfinite_in_row = 0
         bs = self._batch_size(batch)
         self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, prog_bar=False, batch_size=bs)
         self.log("train_loss", loss.detach(), prog_bar=True, logger=False, batch_size=bs)
         return loss
+
+    def _count_nonfinite(self, what: str) -> None:
+        self.nonfinite_in_row += 1
+        self.nonfinite_total += 1
+        self.log("train/nonfinite_steps", float(self.nonfinite_total), rank_zero_only=True)
+        if self.nonfinite_in_row >= self.max_nonfinite_steps:
+            raise NonFiniteLossError(
+                f"{self.nonfinite_in_row} steps in a row were skipped, the last for {what} at step "
+                f"{self.global_step}; stopping. Lower the learning rate, check the data, or try precision 32 to "
+                "find the source")
+
+    def on_before_optimizer_step(self, optimizer) -> None:
+        """A finite loss can still give non-finite gradients (bf16 / fp16 overflow): drop them, skip the step.
+
+        Gradients are already all-reduced here, so every DDP rank takes the same decision.
+        """
+        grads = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
+        if not grads:
+            return
+        if torch.isfinite(torch.stack([g.detach().float().norm() for g in grads])).all():
+            self.nonfinite_in_row = 0
+            return
+        for group in optimizer.param_groups:
+            for p in group["params"]:
+                p.grad = None  # AdamW leaves parameters without a gradient untouched
+        self._count_nonfinite("non-finite gradients")
 
     def _eval_step(self, batch: dict, batch_idx: int, stage: str) -> dict:
         losses, outputs = self.compute_loss(batch, stage)
