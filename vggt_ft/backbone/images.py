@@ -34,8 +34,10 @@ def _resolve_paths(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> li
     return [Path(p) for p in paths]
 
 
-def _read_rgb(path: Path) -> np.ndarray:
-    """Read an image file as ``[H, W, 3]`` float32 RGB in [0, 1], with any alpha composited onto white."""
+def read_rgb(path: str | Path, background: float = 1.0) -> np.ndarray:
+    """Read an image file as ``[H, W, 3]`` float32 RGB in [0, 1] (8- or 16-bit, grey or colour), any alpha
+    channel composited onto ``background`` (white by default): ``rgb * a + background * (1 - a)``."""
+    path = Path(path)
     if not path.is_file():
         raise ValueError(f"image file not found: {path}")
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
@@ -49,13 +51,15 @@ def _read_rgb(path: Path) -> np.ndarray:
     if image.ndim == 2:
         image = image[..., None]
     channels = image.shape[-1]
+    if channels not in (1, 2, 3, 4):
+        raise ValueError(f"{path}: expected 1 to 4 channels (grey, grey + alpha, colour, colour + alpha), got {channels}")
     alpha = image[..., -1:] if channels in (2, 4) else None
     color = image[..., :-1] if alpha is not None else image
     # OpenCV stores colour as BGR.
     color = np.repeat(color, 3, axis=-1) if color.shape[-1] == 1 else color[..., ::-1]
     if alpha is not None:
-        color = color * alpha + (1.0 - alpha)
-    return np.ascontiguousarray(color)
+        color = color * alpha + background * (1.0 - alpha)
+    return np.ascontiguousarray(np.clip(color, 0.0, 1.0))
 
 
 def _resize(image: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -120,7 +124,7 @@ def load_and_preprocess_images(
     if not files:
         raise ValueError("at least one image is required, got an empty list of paths")
 
-    images = [_preprocess(_read_rgb(path), mode, target_size) for path in files]
+    images = [_preprocess(read_rgb(path), mode, target_size) for path in files]
     shapes = sorted({image.shape[:2] for image in images})
     if len(shapes) > 1:
         height, width = max(h for h, _ in shapes), max(w for _, w in shapes)

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..backbone.images import _read_rgb
+from ..backbone.images import read_rgb
 from .transforms import reference_target_hw, sample_frames, scene_item, views_to_scene
 
 __all__ = ["Co3dScenes", "depth_paths", "read_annotations", "read_co3d_depth"]
@@ -164,7 +164,7 @@ class Co3dScenes(Dataset):
                 f"Co3D sequence {sequence}, frame {filepath}: expected extri [3, 4] and intri [3, 3], "
                 f"got {list(extrinsics.shape)} and {list(intrinsics.shape)}"
             )
-        image = _read_rgb(self.co3d_dir / filepath)
+        image = read_rgb(self.co3d_dir / filepath)
         view = {
             "image": torch.from_numpy(image).permute(2, 0, 1),
             "intrinsics": torch.from_numpy(intrinsics),

@@ -31,7 +31,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ..backbone.geometry import quat_to_mat
-from ..backbone.images import _read_rgb
+from ..backbone.images import read_rgb
 from .transforms import reference_target_hw, resize_nearest, sample_frames, scene_item, views_to_scene
 
 __all__ = [
@@ -416,7 +416,7 @@ class ColmapScenes(Dataset):
         info = model.images[image_id]
         camera = model.cameras[info.camera_id]
         K, dist = camera_intrinsics(camera, _model_file(model.path, "cameras"))
-        image = _read_rgb(root / "images" / info.name)
+        image = read_rgb(root / "images" / info.name)
         if image.shape[:2] != (camera.height, camera.width):
             raise ValueError(
                 f"{root / 'images' / info.name}: image is {image.shape[1]}x{image.shape[0]}, but camera "

@@ -40,11 +40,11 @@ import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from vggt_ft.backbone.images import read_rgb
 from vggt_ft.data.synthetic import SceneConfig, render_scene
 from vggt_ft.data.transforms import resize_crop
 from vggt_ft.tasks.nvs.rays import SCALE_MODES, normalize_cameras
@@ -98,29 +98,13 @@ def _camera_json(path: Path, keys: Sequence[str]) -> dict:
 
 
 def load_rgb(path: str | Path, background: float = 1.0) -> torch.Tensor:
-    """An image file as ``[3, H, W]`` float32 RGB in [0, 1]; an alpha channel is composited onto ``background``
-    (white by default): ``rgb * a + background * (1 - a)``. 8- and 16-bit, grey and colour files are read."""
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise FileNotFoundError(f"NVS data: cannot read image {path}")
-    if image.dtype == np.uint8:
-        image = image.astype(np.float32) / 255.0
-    elif image.dtype == np.uint16:
-        image = image.astype(np.float32) / 65535.0
-    else:
-        image = image.astype(np.float32)
-    if image.ndim == 2:
-        image = image[..., None]
-    channels = image.shape[-1]
-    if channels in (1, 2):  # grey, grey + alpha
-        colour, alpha = np.repeat(image[..., :1], 3, axis=-1), image[..., 1:] if channels == 2 else None
-    elif channels in (3, 4):  # OpenCV's BGR(A)
-        colour, alpha = image[..., 2::-1], image[..., 3:] if channels == 4 else None
-    else:
-        raise NVSDataError(f"{path}: expected 1 to 4 channels, got {channels}")
-    if alpha is not None:
-        colour = colour * alpha + background * (1.0 - alpha)
-    return torch.from_numpy(np.ascontiguousarray(colour)).permute(2, 0, 1).clamp_(0.0, 1.0).contiguous()
+    """An image file as ``[3, H, W]`` float32 RGB in [0, 1], alpha composited onto ``background`` (white by default):
+    :func:`vggt_ft.backbone.images.read_rgb` as a tensor."""
+    try:
+        rgb = read_rgb(path, background)
+    except ValueError as err:
+        raise FileNotFoundError(f"NVS data: cannot read image {path}: {err}") from err
+    return torch.from_numpy(rgb).permute(2, 0, 1).contiguous()
 
 
 def load_view_index(path: str | Path) -> dict[str, dict[str, list[int]]]:
