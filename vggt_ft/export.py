@@ -28,7 +28,8 @@ def load_task(checkpoint: str | Path, map_location: str = "cpu"):
     checkpoint = Path(checkpoint)
     if not checkpoint.is_file():
         raise FileNotFoundError(f"checkpoint not found: {checkpoint}")
-    hparams = torch.load(checkpoint, map_location="cpu", weights_only=False).get("hyper_parameters") or {}
+    # Memory-mapped: this only peeks at the config, so a full fine-tuning checkpoint is not read twice.
+    hparams = torch.load(checkpoint, map_location="cpu", weights_only=False, mmap=True).get("hyper_parameters") or {}
     if "_class_path" not in hparams:
         raise ValueError(f"{checkpoint} holds no recipe config (it was not written by `vggt-ft fit`): load it with "
                          "YourTask.load_from_checkpoint(path, backbone=...) and call vggt_ft.export.export_task")

@@ -19,7 +19,7 @@ from torch import Tensor, nn
 from .config import VGGTConfig
 from .lora import LoRALinear
 from .model import VGGT
-from .trainable import LoRAConfig, Policy, TrainableSummary, set_trainable
+from .trainable import LoRAConfig, Policy, TrainableSummary, frozen_children, set_trainable
 from .weights import load_into, read_state_dict, resolve_weights
 
 BACKBONE_HEADS = ("camera", "depth", "point", "track", "track_features")
@@ -99,8 +99,7 @@ class VGGTBackbone(nn.Module):
     @property
     def frozen_modules(self) -> list[str]:
         """Top-level VGGT modules with no trainable parameter: kept in eval mode (no dropout, fixed stats)."""
-        return [n for n, m in self.model.named_children()
-                if any(True for _ in m.parameters()) and not any(p.requires_grad for p in m.parameters())]
+        return frozen_children(self.model)
 
     def train(self, mode: bool = True) -> "VGGTBackbone":
         super().train(mode)

@@ -84,6 +84,10 @@ def set_trainable(model: nn.Module, policy: Policy = "frozen", *, last_k: int = 
             p.requires_grad_(False)
     total = sum(p.numel() for p in model.parameters())
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
-    frozen = [name for name, m in model.named_children()
-              if not any(p.requires_grad for p in m.parameters()) and any(True for _ in m.parameters())]
-    return TrainableSummary(trainable, total, frozen)
+    return TrainableSummary(trainable, total, frozen_children(model))
+
+
+def frozen_children(model: nn.Module) -> list[str]:
+    """Names of ``model``'s direct children that have parameters but none trainable (to keep in eval mode)."""
+    return [name for name, m in model.named_children()
+            if any(True for _ in m.parameters()) and not any(p.requires_grad for p in m.parameters())]
