@@ -17,6 +17,23 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"
 REFERENCE = SHARED / "reference"
 IMAGES = SHARED / "images"
+SHARED_MISSING = (f"needs the shared data folder {SHARED} beside the repository (reference fixtures and photos); "
+                  "a bare clone has none")
+
+
+def need_shared(*parts: str) -> Path:
+    """``../shared/<parts>``, or skip the calling test (module, when called at import) naming the folder.
+
+    Under ``CI=true`` a missing ``../shared`` already failed in :func:`pytest_configure`, so CI never skips these.
+    """
+    if not SHARED.is_dir():
+        pytest.skip(SHARED_MISSING, allow_module_level=True)
+    return SHARED.joinpath(*parts)
+
+
+def pytest_configure(config) -> None:
+    if os.environ.get("CI", "").lower() == "true" and not SHARED.is_dir():
+        raise pytest.UsageError(f"CI=true, but {SHARED} is missing: CI must run the tests that read it")
 
 
 @pytest.fixture(autouse=True)
