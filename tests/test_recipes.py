@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from conftest import REPO
-from vggt_ft.cli import builtin_recipes, expand_recipes, main, resolve_recipe
+from vggt_ft.cli import RECIPES_DIR, builtin_recipes, expand_recipes, main, resolve_recipe
 
 RECIPES = sorted((REPO / "recipes").glob("*.yaml"))
 
@@ -42,7 +42,7 @@ def test_recipes_exist_and_resolve_by_name():
     assert RECIPES, "no recipes found"
     assert set(builtin_recipes()) == {p.stem for p in RECIPES}
     for recipe in RECIPES:
-        assert resolve_recipe(recipe.stem) == recipe
+        assert resolve_recipe(recipe.stem).samefile(recipe)
         assert resolve_recipe(str(recipe)) == recipe
 
 
@@ -50,7 +50,7 @@ def test_positional_recipes_become_configs_in_order(tmp_path):
     extra = tmp_path / "more.yaml"
     extra.write_text("trainer: {max_steps: 1}\n")
     argv = expand_recipes(["fit", "geometry", str(extra), "--trainer.max_steps=3"])
-    assert argv == ["fit", "--config", str(REPO / "recipes" / "geometry.yaml"), "--config", str(extra),
+    assert argv == ["fit", "--config", str(RECIPES_DIR / "geometry.yaml"), "--config", str(extra),
                     "--trainer.max_steps=3"]
 
 

@@ -1,4 +1,9 @@
-"""Checkpoint writing: atomic files, and slim checkpoints that leave out a frozen backbone's weights.
+"""Checkpoint files: safe and checked reading, atomic writing, and slim checkpoints that leave out a frozen
+backbone's weights.
+
+Every checkpoint a user hands us (``--ckpt_path``, ``vggt-ft export``) is read with ``torch.load(...,
+weights_only=True)``: a pickle naming any global outside torch's tensor allow-list is refused before anything in it
+runs. Ours hold tensors and plain values only, so nothing needs to be added to that allow-list.
 
 A checkpoint of a task whose backbone weights come from a file does not copy the frozen tensors (5 GB for
 VGGT-1B) every save: it records where they come from (path, size and SHA-256) and loading takes them from there
@@ -9,6 +14,9 @@ Trainable tensors, LoRA adapters and anything not from that file are always save
 from __future__ import annotations
 
 import os
+import pickle
+import re
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +26,95 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 from vggt_ft.io import atomic_write
 
 SLIM_KEY = "vggt_ft_slim"
+TASK_KEY = "vggt_ft_task"  # {"class": "module.Qualname", "recipe": [config files]}, written by TaskModule
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used: missing, truncated, not a checkpoint, unsafe, or of another task."""
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return text[0] if text else type(err).__name__
+
+
+def load_checkpoint_file(path: str | Path, map_location: Any = "cpu", mmap: bool = False) -> dict:
+    """A Lightning checkpoint as a dict, read with ``weights_only=True``; every failure is one
+    :class:`CheckpointError` (or ``FileNotFoundError``) naming the file and what is wrong with it.
+
+    ``mmap=True`` maps tensors instead of reading them (to peek at a large checkpoint's config).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    size = path.stat().st_size
+    if size == 0:
+        raise CheckpointError(f"{path}: empty file (0 bytes), not a checkpoint")
+    if mmap and not zipfile.is_zipfile(path):
+        mmap = False  # legacy (pre-1.6) torch files cannot be mapped; the load below then reports what it is
+    try:
+        obj = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
+    except pickle.UnpicklingError as err:
+        found = re.search(r"Unsupported global: GLOBAL ([\w.]+)", str(err))
+        what = f"the Python global {found.group(1)}" if found else "objects other than tensors and plain values"
+        raise CheckpointError(f"{path}: refused: it asks to load {what}, which no vggt-ft checkpoint contains "
+                              "(read with weights_only=True, so nothing in it ran)") from None
+    except (RuntimeError, EOFError, OSError, ValueError, KeyError, IndexError, TypeError, AttributeError,
+            UnicodeDecodeError, zipfile.BadZipFile) as err:
+        raise CheckpointError(f"{path}: not a readable torch checkpoint ({size} bytes; truncated or corrupt?): "
+                              f"{_first_line(err)}") from None
+    if not isinstance(obj, dict) or not isinstance(obj.get("state_dict"), dict):
+        raise CheckpointError(f"{path}: not a Lightning checkpoint (expected a dict with a 'state_dict', got "
+                              f"{type(obj).__name__}{' with keys ' + str(sorted(obj)[:8]) if isinstance(obj, dict) else ''})")
+    return obj
+
+
+def task_class_path(cls: type) -> str:
+    return f"{cls.__module__}.{cls.__qualname__}"
+
+
+def recorded_task(checkpoint: dict) -> str | None:
+    """The task class a checkpoint was written by: our record, else the recipe config Lightning kept."""
+    record = checkpoint.get(TASK_KEY)
+    if isinstance(record, dict) and isinstance(record.get("class"), str):
+        return record["class"]
+    hparams = checkpoint.get("hyper_parameters")
+    class_path = hparams.get("_class_path") if isinstance(hparams, dict) else None
+    return class_path if isinstance(class_path, str) else None
+
+
+def check_task_matches(checkpoint: dict, task_cls: type, source: str) -> None:
+    """Refuse a checkpoint written by another task class (an NVS checkpoint given to ``validate geometry``)."""
+    recorded = recorded_task(checkpoint)
+    if recorded is None:
+        return  # written by plain Lightning / the Python API: the state-dict check still applies
+    mine = task_class_path(task_cls)
+    if recorded.rsplit(".", 1)[-1] == task_cls.__name__ and (recorded == mine or "." not in recorded
+                                                             or _resolves_to(recorded, task_cls)):
+        return
+    recipe = (checkpoint.get(TASK_KEY) or {}).get("recipe") or []
+    made_by = f" by the recipe {', '.join(recipe)}" if recipe else ""
+    raise CheckpointError(f"{source} was written by the task {recorded}{made_by}, but this run's task is {mine}: "
+                          "give a checkpoint of the same task (or run the recipe it came from)")
+
+
+def _resolves_to(class_path: str, cls: type) -> bool:
+    import importlib
+
+    module, _, name = class_path.rpartition(".")
+    try:
+        return getattr(importlib.import_module(module), name) is cls
+    except (ImportError, AttributeError, ValueError):
+        return False
+
+
+def check_state_dict_fits(state_dict: dict, module: torch.nn.Module, source: str) -> None:
+    """Missing, unexpected or mis-shaped tensors, listed in one error before Lightning's strict load."""
+    from vggt_ft.backbone.weights import CheckpointMismatchError, mismatch_report
+
+    report = mismatch_report(module.state_dict(), state_dict, source)
+    if report:
+        raise CheckpointMismatchError(report)
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
@@ -44,6 +141,11 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         if "://" in str(path) and not str(path).startswith("file://"):
             return super().save_checkpoint(checkpoint, path, storage_options)
         atomic_torch_save(checkpoint, path)
+
+    def load_checkpoint(self, path, map_location: Any | None = None, weights_only: bool | None = None) -> dict:
+        if "://" in str(path) and not str(path).startswith("file://"):
+            return super().load_checkpoint(path, map_location=map_location, weights_only=True)
+        return load_checkpoint_file(str(path).removeprefix("file://"), map_location=map_location or "cpu")
 
 
 def slim_state_dict(state_dict: dict[str, torch.Tensor], backbone, prefix: str = "backbone.") -> tuple[dict, dict | None]:

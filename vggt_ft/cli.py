@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -20,7 +21,18 @@ from vggt_ft.io import save_npz_atomic
 
 def infer(args: argparse.Namespace) -> int:
     from vggt_ft.backbone import VGGT, load_and_preprocess_images, pose_encoding_to_extri_intri
+    from vggt_ft.lightning_cli import check_writable_dir
 
+    # Everything that can be checked before the model runs: the device, the output, the images.
+    check_device(args.device)
+    out_path = Path(args.out)
+    if out_path.suffix != ".npz":
+        raise ValueError(f"--out must end in .npz, got {out_path}")
+    if out_path.is_dir():
+        raise ValueError(f"--out {out_path} is a folder; give a file name ending in .npz")
+    check_writable_dir(out_path.parent, "--out folder")
+    if args.size < 14 or args.size % 14:
+        raise ValueError(f"--size must be a positive multiple of 14 (the patch size), got {args.size}")
     paths = args.images[0] if len(args.images) == 1 else args.images
     images = load_and_preprocess_images(paths, mode=args.mode, target_size=args.size)
     if args.weights:
@@ -50,6 +62,21 @@ def infer(args: argparse.Namespace) -> int:
     return 0
 
 
+def check_device(device: str) -> None:
+    """``--device`` names a device this machine has (``cuda`` without CUDA is an error here, not mid-run)."""
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError) as err:
+        raise ValueError(f"--device {device!r} is not a torch device: {err}") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {device}: CUDA is not available on this machine (torch {torch.__version__}); use "
+                         "--device cpu")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ValueError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ValueError(f"--device {device}: MPS is not available on this machine")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vggt-ft", description="Fine-tune and run VGGT.",
                                      epilog="Training: vggt-ft {fit,validate,test,predict} RECIPE [MORE.yaml ...] "
@@ -73,7 +100,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def export(args: argparse.Namespace) -> int:
     from vggt_ft.export import export_checkpoint
+    from vggt_ft.lightning_cli import check_writable_dir
 
+    if Path(args.out).suffix != ".safetensors":
+        raise ValueError(f"--out must end in .safetensors, got {args.out}")
+    check_writable_dir(Path(args.out).parent, "--out folder")
     written = export_checkpoint(args.checkpoint, args.out)
     for kind, path in written.items():
         print(f"{kind:8s} {path}")
@@ -88,21 +119,29 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] in LIGHTNING_COMMANDS:
         from vggt_ft.lightning_cli import run_lightning
 
+        if len(argv) == 1 or (len(argv) > 1 and argv[1] in ("-h", "--help")):
+            print(f"built-in recipes: {', '.join(builtin_recipes())} (or any YAML file); e.g. vggt-ft {argv[0]} nvs "
+                  "--help shows every option of a recipe\n")
         try:
             argv = expand_recipes(argv)
-        except FileNotFoundError as err:
+        except (FileNotFoundError, ValueError) as err:
             print(f"vggt-ft {argv[0]}: error: {err}", file=sys.stderr)
             return 2
         return run_lightning(argv)
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError) as err:
+    except (ValueError, OSError) as err:
+        if os.environ.get("VGGT_FT_TRACEBACK"):
+            raise
         print(f"vggt-ft {args.command}: error: {err}", file=sys.stderr)
         return 2
 
 
-RECIPES_DIR = Path(__file__).resolve().parents[1] / "recipes"
+# Package data: in a checkout these are links to the top-level recipes/ and configs/ (one copy of each file).
+PACKAGE_DIR = Path(__file__).resolve().parent
+RECIPES_DIR = PACKAGE_DIR / "recipes"
+CONFIGS_DIR = PACKAGE_DIR / "configs"
 
 
 def builtin_recipes() -> list[str]:
@@ -110,10 +149,16 @@ def builtin_recipes() -> list[str]:
 
 
 def resolve_recipe(name: str) -> Path:
-    """A YAML path as given, or the name of a built-in recipe (``recipes/<name>.yaml``)."""
+    """A YAML path as given; else the name of a built-in recipe (``recipes/<name>.yaml``), or a path the README
+    uses (``recipes/nvs.yaml``, ``configs/paper/nvs-gso.yaml``), found in the installed package from any folder."""
     path = Path(name).expanduser()
     if path.is_file():
         return path
+    parts = Path(name).parts
+    if len(parts) > 1 and parts[0] in ("recipes", "configs") and not path.is_absolute():
+        shipped = PACKAGE_DIR.joinpath(*parts)
+        if shipped.is_file():
+            return shipped
     if path.suffix in (".yaml", ".yml") or "/" in name:
         raise FileNotFoundError(f"recipe file not found: {name}")
     builtin = RECIPES_DIR / f"{name}.yaml"
@@ -122,18 +167,50 @@ def resolve_recipe(name: str) -> Path:
     raise FileNotFoundError(f"{name!r} is neither a YAML file nor a built-in recipe ({', '.join(builtin_recipes())})")
 
 
+def check_yaml(path: Path) -> None:
+    """A recipe's YAML syntax, with the file, line and column (jsonargparse would say ``<unicode string>``)."""
+    import yaml
+
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: cannot be read as a YAML text file: {err}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f"{path}:{mark.line + 1}:{mark.column + 1}" if mark is not None else str(path)
+        problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+        raise ValueError(f"{where}: YAML syntax error: {problem}") from None
+    if data is not None and not isinstance(data, dict):
+        raise ValueError(f"{path}: a recipe must be a YAML mapping (model, data, trainer), got a "
+                         f"{type(data).__name__}")
+
+
 def expand_recipes(argv: list[str]) -> list[str]:
     """``[cmd, a.yaml, b, --x=1]`` -> ``[cmd, --config, a.yaml, --config, recipes/b.yaml, --x=1]``.
 
-    Positional recipes are the arguments between the subcommand and the first flag.
+    Positional recipes are the arguments between the subcommand and the first flag; every YAML file given
+    (positionally or with ``--config``) is checked for syntax here, naming the file and line.
     """
     command, rest = argv[0], argv[1:]
     out = [command]
     i = 0
     while i < len(rest) and not rest[i].startswith("-"):
-        out += ["--config", str(resolve_recipe(rest[i]))]
+        path = resolve_recipe(rest[i])
+        check_yaml(path)
+        out += ["--config", str(path)]
         i += 1
-    return out + rest[i:]
+    rest = rest[i:]
+    for j, arg in enumerate(rest):
+        value = rest[j + 1] if arg == "--config" and j + 1 < len(rest) else arg.partition("=")[2] \
+            if arg.startswith("--config=") else None
+        if value:
+            path = Path(value).expanduser()
+            if not path.is_file():
+                raise FileNotFoundError(f"--config file not found: {value}")
+            check_yaml(path)
+    return out + rest
 
 
 if __name__ == "__main__":

@@ -15,26 +15,26 @@ import json
 from pathlib import Path
 
 from vggt_ft.backbone.weights import read_state_dict
+from vggt_ft.checkpointing import load_checkpoint_file
 from vggt_ft.io import save_safetensors_atomic, write_text_atomic
 
 
 def load_task(checkpoint: str | Path, map_location: str = "cpu"):
-    """The task module a ``vggt-ft fit`` checkpoint was written by, rebuilt from the recipe config inside it."""
-    import torch
+    """The task module a ``vggt-ft fit`` checkpoint was written by, rebuilt from the recipe config inside it.
 
+    Both reads are ``weights_only=True``: a checkpoint is data, never code.
+    """
     from vggt_ft.lightning_cli import import_tasks
     from vggt_ft.tasks.base import TaskModule
 
     checkpoint = Path(checkpoint)
-    if not checkpoint.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {checkpoint}")
     # Memory-mapped: this only peeks at the config, so a full fine-tuning checkpoint is not read twice.
-    hparams = torch.load(checkpoint, map_location="cpu", weights_only=False, mmap=True).get("hyper_parameters") or {}
-    if "_class_path" not in hparams:
+    hparams = load_checkpoint_file(checkpoint, mmap=True).get("hyper_parameters") or {}
+    if not isinstance(hparams, dict) or "_class_path" not in hparams:
         raise ValueError(f"{checkpoint} holds no recipe config (it was not written by `vggt-ft fit`): load it with "
                          "YourTask.load_from_checkpoint(path, backbone=...) and call vggt_ft.export.export_task")
     import_tasks()
-    return TaskModule.load_from_checkpoint(checkpoint, map_location=map_location, weights_only=False)
+    return TaskModule.load_from_checkpoint(checkpoint, map_location=map_location, weights_only=True)
 
 
 def export_checkpoint(checkpoint: str | Path, out: str | Path) -> dict[str, Path]:

@@ -4,6 +4,7 @@ crash or a full disk never leaves a half-written checkpoint, cache or prediction
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -17,6 +18,35 @@ def _umask() -> int:
     return mask
 
 
+_TMP_TAG = ".vggt-ft-tmp."
+_TMP_NAME = re.compile(r"^\.(?P<target>.+)\.(?P<pid>\d+)" + re.escape(_TMP_TAG) + r"[^/]*$")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def remove_stale_temporaries(folder: str | Path) -> list[Path]:
+    """Remove the temporary files :func:`atomic_write` left in ``folder`` when its process was killed (``kill -9``
+    mid-write); files of writers still running on this machine are kept. Returns what was removed."""
+    folder = Path(folder)
+    removed = []
+    if not folder.is_dir():
+        return removed
+    for entry in folder.iterdir():
+        match = _TMP_NAME.match(entry.name)
+        if match and entry.is_file() and not _pid_alive(int(match["pid"])):
+            entry.unlink(missing_ok=True)
+            removed.append(entry)
+    return removed
+
+
 def atomic_write(path: str | Path, write: Callable[[str], None], suffix: str = ".tmp") -> Path:
     """Call ``write(tmp_path)``, then move the result to ``path``; on any error, remove the temporary file.
 
@@ -24,7 +54,8 @@ def atomic_write(path: str | Path, write: Callable[[str], None], suffix: str = "
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+    # The writer's pid in the name lets remove_stale_temporaries tell a crashed writer's file from a live one's.
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}{_TMP_TAG}", suffix=suffix)
     os.close(fd)
     try:
         write(tmp)

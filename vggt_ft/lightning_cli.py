@@ -3,14 +3,25 @@
 Recipes are LightningCLI configs: ``model`` (a :class:`~vggt_ft.tasks.base.TaskModule` subclass with its
 ``backbone``), ``data`` (a LightningDataModule) and ``trainer``. Unknown keys, wrong types and missing files
 are parse errors that name the key path and exit with status 2 (jsonargparse's behaviour).
+
+What the framework needs is set here, not in each recipe (:data:`TRAINER_DEFAULTS`): ``SceneDataModule`` shards
+batches itself (``use_distributed_sampler: false``), loggers are Weights & Biases (offline by default) and CSV, and
+every output folder left unset derives from the one run folder ``trainer.default_root_dir`` (loggers write there,
+``ModelCheckpoint`` to ``<run>/checkpoints``, prediction writers to ``<run>/predictions``).
+
+Before anything is built (model, logger, a step), :meth:`VGGTLightningCLI.before_instantiate_classes` checks what
+the run will read and write: the trainer's numbers, ``--ckpt_path`` (readable, a checkpoint of this recipe's task)
+and every output folder (writable).
 """
 
 from __future__ import annotations
 
 import importlib
 import os
+import pickle
 import sys
 from pathlib import Path
+from typing import Any
 
 from lightning.pytorch import LightningDataModule
 from lightning.pytorch.cli import LightningCLI
@@ -19,6 +30,16 @@ from vggt_ft.tasks.base import TaskModule
 
 # Imported so that recipes may name their classes briefly (``class_path: GeometryTask``).
 TASK_PACKAGES = ("vggt_ft.tasks.geometry", "vggt_ft.tasks.nvs", "vggt_ft.tasks.tracking")
+
+TRAINER_DEFAULTS: dict[str, Any] = {
+    "use_distributed_sampler": False,  # SceneDataModule shards every split across ranks itself
+    "check_val_every_n_epoch": None,   # recipes validate every val_check_interval steps, across epochs
+    "log_every_n_steps": 10,
+    "logger": [{"class_path": "vggt_ft.loggers.WandbLogger"}, {"class_path": "vggt_ft.loggers.CSVLogger"}],
+}
+# Where an output folder left unset goes, below the run folder: (init_args key, subfolder).
+OUTPUT_DIRS = {"logger": [("save_dir", "")], "callbacks": [("dirpath", "checkpoints"), ("output_dir", "predictions")]}
+CHECKPOINT_ALIASES = ("last", "best", "hpc", "registry")
 
 
 def import_tasks() -> None:
@@ -39,26 +60,154 @@ def _raised_by_us(err: BaseException) -> bool:
 
 def user_error(err: BaseException) -> BaseException | None:
     """The error a user should read, if ``err`` is (or wraps) one raised by vggt-ft's own checks: a ``ValueError``
-    / ``FileNotFoundError`` / ``KeyError`` from our code, or an error type of ours (LPIPS missing, checkpoint
-    mismatch). jsonargparse wraps errors raised while building recipe classes in its own, burying the message."""
+    / ``OSError`` / ``KeyError`` / refused pickle from our code, or an error type of ours (LPIPS missing, checkpoint
+    mismatch). jsonargparse wraps errors raised while building recipe classes in its own, burying the message.
+
+    Only explicit causes and unsuppressed contexts are followed: an error raised ``from None`` hides the
+    lower-level one it replaced (e.g. an allow-list's ``KeyError``) on purpose.
+    """
     from vggt_ft.tasks.nvs.metrics import LPIPSUnavailableError
 
     seen = set()
     while err is not None and id(err) not in seen:
         seen.add(id(err))
         if isinstance(err, LPIPSUnavailableError) or (
-                isinstance(err, (ValueError, FileNotFoundError, KeyError)) and _raised_by_us(err)):
+                isinstance(err, (ValueError, OSError, KeyError, pickle.UnpicklingError)) and _raised_by_us(err)):
             return err
-        err = err.__cause__ or err.__context__
+        err = err.__cause__ or (None if err.__suppress_context__ else err.__context__)
     return None
+
+
+# -- preflight checks ---------------------------------------------------------------------------------------------
+def _get(node: Any, key: str, default: Any = None) -> Any:
+    if node is None:
+        return default
+    if isinstance(node, dict):
+        return node.get(key, default)
+    return getattr(node, key, default)
+
+
+def _set(node: Any, key: str, value: Any) -> None:
+    if isinstance(node, dict):
+        node[key] = value
+    else:
+        setattr(node, key, value)
+
+
+def check_writable_dir(path: str | os.PathLike, what: str) -> None:
+    """``path`` is, or can be made, a writable folder; nothing is created here."""
+    path = Path(path).expanduser().absolute()
+    probe = path
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        raise NotADirectoryError(f"{what} {path}: {probe} is a file, not a folder")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise PermissionError(f"{what} {path}: {probe} is not writable")
+
+
+def check_trainer(trainer: Any) -> None:
+    """Trainer numbers Lightning would only reject mid-setup (or silently misuse)."""
+    def integer(key: str, low: int, allow_none: bool = True) -> None:
+        value = _get(trainer, key)
+        if value is None and allow_none:
+            return
+        if not isinstance(value, int) or isinstance(value, bool) or value < low:
+            raise ValueError(f"trainer.{key} must be an integer >= {low}{' (-1: no limit)' if low == -1 else ''}, "
+                             f"got {value!r}")
+
+    integer("max_steps", -1, allow_none=False)
+    integer("max_epochs", -1)
+    integer("min_steps", 0)
+    integer("log_every_n_steps", 1)
+    integer("accumulate_grad_batches", 1)
+    interval = _get(trainer, "val_check_interval")
+    if interval is not None and not (isinstance(interval, (int, float)) and not isinstance(interval, bool)
+                                     and interval > 0):
+        raise ValueError(f"trainer.val_check_interval must be > 0 (steps, or a fraction of an epoch), got {interval!r}")
+
+
+def derive_output_dirs(trainer: Any) -> None:
+    """Fill every logger / callback output folder left unset from ``trainer.default_root_dir``."""
+    root = _get(trainer, "default_root_dir") or os.getcwd()
+    for field, keys in OUTPUT_DIRS.items():
+        items = _get(trainer, field)
+        for item in items if isinstance(items, list) else []:
+            init_args = _get(item, "init_args")
+            if init_args is None:
+                continue
+            for key, sub in keys:
+                has_key = key in init_args if isinstance(init_args, dict) else hasattr(init_args, key)
+                if has_key and _get(init_args, key) is None:
+                    _set(init_args, key, str(Path(root) / sub) if sub else str(root))
+
+
+def output_dirs(trainer: Any) -> list[tuple[str, str]]:
+    """``(what, folder)`` for every folder the run writes to."""
+    out = [("trainer.default_root_dir", _get(trainer, "default_root_dir") or os.getcwd())]
+    for field, keys in OUTPUT_DIRS.items():
+        items = _get(trainer, field)
+        for i, item in enumerate(items if isinstance(items, list) else []):
+            init_args = _get(item, "init_args")
+            for key, _ in keys:
+                value = _get(init_args, key)
+                if isinstance(value, (str, os.PathLike)) and "://" not in str(value):
+                    out.append((f"trainer.{field}[{i}] ({_get(item, 'class_path', '?')}) {key}", value))
+    return out
+
+
+def check_ckpt_path(ckpt_path: str | None, model_class_path: str | None) -> None:
+    """A ``--ckpt_path`` file must be a readable checkpoint of this recipe's task (peeked at memory-mapped)."""
+    if ckpt_path in (None, "") or str(ckpt_path) in CHECKPOINT_ALIASES or "://" in str(ckpt_path):
+        return
+    from vggt_ft.checkpointing import check_task_matches, load_checkpoint_file
+
+    checkpoint = load_checkpoint_file(ckpt_path, mmap=True)
+    if model_class_path:
+        module, _, name = str(model_class_path).rpartition(".")
+        try:
+            cls = getattr(importlib.import_module(module), name) if module else None
+        except (ImportError, AttributeError):
+            cls = None
+        if isinstance(cls, type):
+            check_task_matches(checkpoint, cls, str(ckpt_path))
+
+
+class VGGTLightningCLI(LightningCLI):
+    """LightningCLI with the framework's trainer defaults, derived output folders and preflight checks."""
+
+    def __init__(self, *args, recipes: list[str] | None = None, **kwargs) -> None:
+        self.recipes = list(recipes or [])
+        kwargs.setdefault("trainer_defaults", TRAINER_DEFAULTS)
+        super().__init__(*args, **kwargs)
+
+    def before_instantiate_classes(self) -> None:
+        config = self.config[self.subcommand] if self.subcommand else self.config
+        trainer = _get(config, "trainer")
+        check_trainer(trainer)
+        derive_output_dirs(trainer)
+        for what, folder in output_dirs(trainer):
+            check_writable_dir(folder, what)
+        check_ckpt_path(_get(config, "ckpt_path"), _get(_get(config, "model"), "class_path"))
+
+    def instantiate_classes(self) -> None:
+        super().instantiate_classes()
+        self.model.recipe = self.recipes
+
+
+def recipe_paths(argv: list[str]) -> list[str]:
+    return [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == "--config"]
 
 
 def run_lightning(argv: list[str]) -> int:
     """Run LightningCLI on ``argv`` (``[subcommand, --config, recipe.yaml, ...]``); 2 on a user error."""
     import_tasks()
     try:
-        LightningCLI(TaskModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
-                     args=argv, seed_everything_default=0, save_config_kwargs={"overwrite": True})
+        VGGTLightningCLI(TaskModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
+                         args=argv, seed_everything_default=0, save_config_kwargs={"overwrite": True},
+                         recipes=recipe_paths(argv))
     except Exception as err:  # noqa: BLE001 - re-raised unless it is one of ours
         cause = user_error(err)
         if cause is None or os.environ.get("VGGT_FT_TRACEBACK"):

@@ -12,11 +12,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from lightning.pytorch.loggers import CSVLogger as _LightningCSVLogger
 from lightning.pytorch.loggers import WandbLogger as _LightningWandbLogger
 
 from vggt_ft.io import write_png
 
-__all__ = ["WandbLogger", "log_images", "colorize", "to_uint8"]
+__all__ = ["CSVLogger", "WandbLogger", "log_images", "colorize", "to_uint8"]
 
 
 def _offline_by_default() -> bool:
@@ -27,13 +28,25 @@ def _offline_by_default() -> bool:
 
 
 class WandbLogger(_LightningWandbLogger):
-    """Lightning's ``WandbLogger``; ``offline=None`` (the default) means offline unless the environment opts in."""
+    """Lightning's ``WandbLogger``; ``offline=None`` (the default) means offline unless the environment opts in.
 
-    def __init__(self, name: str | None = None, save_dir: str = ".", project: str = "vggt-ft",
+    ``save_dir=None``: the run folder (``vggt-ft`` fills it from ``trainer.default_root_dir``; else ``.``).
+    """
+
+    def __init__(self, name: str | None = None, save_dir: str | None = None, project: str = "vggt-ft",
                  offline: bool | None = None, log_model: bool = False, **kwargs) -> None:
+        save_dir = "." if save_dir is None else save_dir
         os.makedirs(save_dir, exist_ok=True)
         super().__init__(name=name, save_dir=save_dir, project=project,
                          offline=_offline_by_default() if offline is None else offline, log_model=log_model, **kwargs)
+
+
+class CSVLogger(_LightningCSVLogger):
+    """Lightning's ``CSVLogger`` writing ``<save_dir>/csv/version_N/metrics.csv``; ``save_dir=None``: the run folder
+    (filled by ``vggt-ft`` from ``trainer.default_root_dir``; else ``.``)."""
+
+    def __init__(self, save_dir: str | None = None, name: str = "csv", **kwargs) -> None:
+        super().__init__(save_dir="." if save_dir is None else save_dir, name=name, **kwargs)
 
 
 def to_uint8(image: np.ndarray) -> np.ndarray:

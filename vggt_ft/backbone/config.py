@@ -17,7 +17,8 @@ from typing import Any, Literal
 
 import yaml
 
-PRESETS_DIR = Path(__file__).resolve().parents[2] / "configs" / "backbone"
+# Package data (vggt_ft/configs links to the top-level configs/ in a checkout): found from any folder.
+PRESETS_DIR = Path(__file__).resolve().parents[1] / "configs" / "backbone"
 
 
 @dataclass

@@ -1,4 +1,5 @@
-"""Image loading and resizing to VGGT's input sizes (sides a multiple of the 14 px patch).
+"""VGGT's input preprocessing: image files resized to sides a multiple of the 14 px patch (reading is
+:mod:`vggt_ft.images`, shared by every loader of the toolkit).
 
 Follows the reference ``load_and_preprocess_images`` but reads and resizes with OpenCV instead of PIL.
 """
@@ -14,9 +15,10 @@ import cv2
 import numpy as np
 import torch
 
-__all__ = ["IMAGE_EXTENSIONS", "load_and_preprocess_images"]
+from vggt_ft.images import IMAGE_EXTENSIONS, read_rgb
 
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".webp")
+__all__ = ["load_and_preprocess_images"]
+
 _MODES = ("crop", "pad")
 _PATCH = 14
 
@@ -32,34 +34,6 @@ def _resolve_paths(paths: str | os.PathLike | Sequence[str | os.PathLike]) -> li
             raise ValueError(f"no image files ({', '.join(IMAGE_EXTENSIONS)}) in folder {path}")
         return files
     return [Path(p) for p in paths]
-
-
-def read_rgb(path: str | Path, background: float = 1.0) -> np.ndarray:
-    """Read an image file as ``[H, W, 3]`` float32 RGB in [0, 1] (8- or 16-bit, grey or colour), any alpha
-    channel composited onto ``background`` (white by default): ``rgb * a + background * (1 - a)``."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"image file not found: {path}")
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise ValueError(f"cannot decode image file: {path}")
-    if np.issubdtype(image.dtype, np.integer):
-        # Covers 8- and 16-bit files alike.
-        image = image.astype(np.float32) / np.iinfo(image.dtype).max
-    else:
-        image = image.astype(np.float32)
-    if image.ndim == 2:
-        image = image[..., None]
-    channels = image.shape[-1]
-    if channels not in (1, 2, 3, 4):
-        raise ValueError(f"{path}: expected 1 to 4 channels (grey, grey + alpha, colour, colour + alpha), got {channels}")
-    alpha = image[..., -1:] if channels in (2, 4) else None
-    color = image[..., :-1] if alpha is not None else image
-    # OpenCV stores colour as BGR.
-    color = np.repeat(color, 3, axis=-1) if color.shape[-1] == 1 else color[..., ::-1]
-    if alpha is not None:
-        color = color * alpha + background * (1.0 - alpha)
-    return np.ascontiguousarray(np.clip(color, 0.0, 1.0))
 
 
 def _resize(image: np.ndarray, width: int, height: int) -> np.ndarray:

@@ -27,21 +27,35 @@ def read_state_dict(path: str | Path) -> dict[str, Tensor]:
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint file not found: {path}")
     if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        return load_file(str(path))
+        return _read_safetensors(path)
     if path.suffix not in (".pt", ".pth", ".bin", ".ckpt"):
         raise ValueError(f"{path}: unsupported checkpoint format {path.suffix!r}; use .safetensors, .pt or .pth")
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # pickle errors carry no file name
-        raise ValueError(f"{path}: cannot be read as a torch checkpoint with weights_only=True: {err}") from err
+    except Exception as err:  # noqa: BLE001 - pickle errors carry no file name
+        text = str(err).strip().splitlines()
+        raise ValueError(f"{path}: cannot be read as a torch checkpoint with weights_only=True (truncated, corrupt "
+                         f"or holding code?): {text[0] if text else type(err).__name__}") from None
     for key in ("model", "state_dict"):
         if isinstance(obj, dict) and isinstance(obj.get(key), dict):
             obj = obj[key]
     if not isinstance(obj, dict) or not all(isinstance(v, Tensor) for v in obj.values()):
         raise ValueError(f"{path}: expected a dict of tensors (a state dict), got {type(obj).__name__}")
     return obj
+
+
+def _read_safetensors(path: Path) -> dict[str, Tensor]:
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    size = path.stat().st_size
+    if size < 8:
+        raise ValueError(f"{path}: {size} bytes, not a safetensors file (it needs at least an 8-byte header length): "
+                         "an empty or truncated download?")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as err:
+        raise ValueError(f"{path}: truncated or not a safetensors file ({size} bytes): {err}") from None
 
 
 def resolve_weights(source: str | Path) -> Path:
@@ -86,6 +100,23 @@ def _offline_error(repo_id: str, name: str, err: Exception) -> FileNotFoundError
     )
 
 
+def mismatch_report(expected: dict[str, Tensor], state_dict: dict[str, Tensor], source: str) -> str:
+    """Every missing, unexpected and mis-shaped key of ``state_dict`` against ``expected`` ("" when it fits)."""
+    missing = sorted(set(expected) - set(state_dict))
+    unexpected = sorted(set(state_dict) - set(expected))
+    mis_shaped = sorted(f"{k}: checkpoint {tuple(state_dict[k].shape)} vs model {tuple(expected[k].shape)}"
+                        for k in set(expected) & set(state_dict)
+                        if getattr(state_dict[k], "shape", None) != expected[k].shape)
+    if not (missing or unexpected or mis_shaped):
+        return ""
+    lines = [f"{source} does not fit the model:"]
+    for title, items in (("missing keys", missing), ("unexpected keys", unexpected), ("wrong shapes", mis_shaped)):
+        if items:
+            shown = ", ".join(items[:20]) + (f", ... ({len(items) - 20} more)" if len(items) > 20 else "")
+            lines.append(f"  {len(items)} {title}: {shown}")
+    return "\n".join(lines)
+
+
 def load_into(model: nn.Module, state_dict: dict[str, Tensor], *, source: str = "checkpoint",
               assign: bool = False, dtype: torch.dtype | None = None) -> None:
     """Strictly load ``state_dict`` into ``model``, casting floating tensors to ``dtype`` (default: the
@@ -94,17 +125,9 @@ def load_into(model: nn.Module, state_dict: dict[str, Tensor], *, source: str = 
     ``assign=True`` replaces the model's tensors instead of copying into them (for meta-device models).
     """
     expected = model.state_dict()
-    missing = sorted(set(expected) - set(state_dict))
-    unexpected = sorted(set(state_dict) - set(expected))
-    mis_shaped = sorted(f"{k}: checkpoint {tuple(state_dict[k].shape)} vs model {tuple(expected[k].shape)}"
-                        for k in set(expected) & set(state_dict) if state_dict[k].shape != expected[k].shape)
-    if missing or unexpected or mis_shaped:
-        lines = [f"{source} does not fit the model:"]
-        for title, items in (("missing keys", missing), ("unexpected keys", unexpected), ("wrong shapes", mis_shaped)):
-            if items:
-                shown = ", ".join(items[:20]) + (f", ... ({len(items) - 20} more)" if len(items) > 20 else "")
-                lines.append(f"  {len(items)} {title}: {shown}")
-        raise CheckpointMismatchError("\n".join(lines))
+    report = mismatch_report(expected, state_dict, source)
+    if report:
+        raise CheckpointMismatchError(report)
     cast = {}
     for k, v in state_dict.items():
         ref = expected[k]

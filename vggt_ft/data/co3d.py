@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..backbone.images import read_rgb
+from ..images import read_image_file, read_rgb
 from .transforms import reference_target_hw, sample_frames, scene_item, views_to_scene
 
 __all__ = ["Co3dScenes", "depth_paths", "read_annotations", "read_co3d_depth"]
@@ -65,15 +65,15 @@ def depth_paths(filepath: str) -> tuple[str, str]:
 
 def read_co3d_depth(depth_path: Path, mask_path: Path, max_percentile: float | None = 98.0) -> np.ndarray:
     """Depth ``[H, W]`` float32 of one frame: float16 PNG bits, masked, top percentile dropped (0 = unknown)."""
-    raw = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise FileNotFoundError(f"Co3D depth map missing or unreadable: {depth_path}")
+    if not Path(depth_path).is_file():
+        raise FileNotFoundError(f"Co3D depth map missing: {depth_path}")
+    raw = read_image_file(depth_path, cv2.IMREAD_UNCHANGED)
     if raw.dtype != np.uint16 or raw.ndim != 2:
         raise ValueError(f"{depth_path}: expected a single-channel 16-bit PNG, got {raw.dtype} {list(raw.shape)}")
     depth = raw.view(np.float16).astype(np.float32)
-    mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
-    if mask is None:
-        raise FileNotFoundError(f"Co3D depth mask missing or unreadable: {mask_path}")
+    if not Path(mask_path).is_file():
+        raise FileNotFoundError(f"Co3D depth mask missing: {mask_path}")
+    mask = read_image_file(mask_path, cv2.IMREAD_GRAYSCALE)
     if mask.shape != depth.shape:
         raise ValueError(f"{mask_path}: mask is {list(mask.shape)}, depth map {depth_path} is {list(depth.shape)}")
     depth[~np.isfinite(depth) | (mask <= 128)] = 0.0
@@ -107,6 +107,8 @@ class Co3dScenes(Dataset):
     ``world_points`` / ``cam_points [S, H, W, 3]``, ``valid [S, H, W]`` bool, ``extrinsics [S, 3, 4]``,
     ``intrinsics [S, 3, 3]``.
     """
+
+    takes_frame_count = True  # items may be (index, num_frames): see SceneDataModule
 
     def __init__(
         self,

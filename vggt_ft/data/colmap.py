@@ -31,7 +31,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ..backbone.geometry import quat_to_mat
-from ..backbone.images import read_rgb
+from ..images import read_rgb
 from .transforms import reference_target_hw, resize_nearest, sample_frames, scene_item, views_to_scene
 
 __all__ = [
@@ -372,6 +372,8 @@ class ColmapScenes(Dataset):
     ``images [S, 3, H, W]``, ``depth [S, H, W]``, ``world_points`` / ``cam_points [S, H, W, 3]``,
     ``valid [S, H, W]`` bool, ``extrinsics [S, 3, 4]`` (the model's world frame), ``intrinsics [S, 3, 3]``.
     """
+
+    takes_frame_count = True  # items may be (index, num_frames): see SceneDataModule
 
     def __init__(
         self,

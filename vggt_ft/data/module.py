@@ -9,9 +9,41 @@ batches have a fixed size (and ``eval_frames`` frames per scene when given), so 
 from __future__ import annotations
 
 import lightning as L
+from jsonargparse.typing import PositiveInt
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from .batching import FrameBudgetBatchSampler, ResumableDataLoader
+
+
+class DataError(ValueError):
+    """A sample that could not be loaded, named by split, dataset and index (the cause names the file)."""
+
+
+class _NamedSamples(Dataset):
+    """``dataset`` whose loading errors name the split, the dataset and the sample index."""
+
+    def __init__(self, dataset: Dataset, split: str) -> None:
+        self.dataset, self.split = dataset, split
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, item):
+        try:
+            return self.dataset[item]
+        except DataError:
+            raise
+        except Exception as err:  # noqa: BLE001 - re-raised with where it happened
+            inner = self.dataset
+            while isinstance(inner, (Subset, _WithFrames, _PlainIndices)):
+                inner = inner.dataset
+            raise DataError(f"{self.split} dataset {type(inner).__name__}, sample {item}: "
+                            f"{type(err).__name__}: {err}") from err
+
+
+def takes_frame_count(dataset: Dataset) -> bool:
+    """Whether ``dataset[(index, num_frames)]`` works: datasets declare it with ``takes_frame_count = True``."""
+    return bool(getattr(dataset, "takes_frame_count", False))
 
 
 class _WithFrames(Dataset):
@@ -25,6 +57,31 @@ class _WithFrames(Dataset):
 
     def __getitem__(self, index: int):
         return self.dataset[(index, self.num_frames)]
+
+
+def check_args(train: Dataset | None, val: Dataset | None = None, test: Dataset | None = None, *,
+               frames, max_images: int, batch_size: int, eval_frames: int | None, num_workers: int) -> None:
+    """The data module's arguments, checked when it is built (before any model, logger or step)."""
+    where = "data.init_args"
+    for name, value in (("max_images", max_images), ("batch_size", batch_size)):
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"{where}.{name} must be an integer >= 1, got {value!r}")
+    if not isinstance(num_workers, int) or num_workers < 0:
+        raise ValueError(f"{where}.num_workers must be an integer >= 0, got {num_workers!r}")
+    if frames is not None:
+        if len(frames) != 2 or not 1 <= int(frames[0]) <= int(frames[1]):
+            raise ValueError(f"{where}.frames must be [min, max] with 1 <= min <= max (or null), got {list(frames)}")
+        if max_images < int(frames[0]):
+            raise ValueError(f"{where}.max_images={max_images} is below the smallest frame count frames[0]="
+                             f"{frames[0]}: a batch could not hold one scene")
+        if train is not None and not takes_frame_count(train):
+            raise ValueError(f"{where}.frames={list(frames)}, but the train dataset {type(train).__name__} takes no "
+                             "frame count (its samples have a fixed size): set `frames: null` and `batch_size`")
+    if eval_frames is not None:
+        for split, dataset in (("val", val), ("test", test)):
+            if dataset is not None and not takes_frame_count(dataset):
+                raise ValueError(f"{where}.eval_frames={eval_frames}, but the {split} dataset "
+                                 f"{type(dataset).__name__} takes no frame count: set `eval_frames: null`")
 
 
 class SceneDataModule(L.LightningDataModule):
@@ -42,10 +99,13 @@ class SceneDataModule(L.LightningDataModule):
     """
 
     def __init__(self, train: Dataset | None = None, val: Dataset | None = None, test: Dataset | None = None,
-                 predict: Dataset | None = None, max_images: int = 48, frames: tuple[int, int] | None = (2, 24),
-                 batch_size: int = 1, eval_frames: int | None = None, num_batches: int | None = None,
-                 limit_val_scenes: int | None = None, num_workers: int = 0, seed: int = 0) -> None:
+                 predict: Dataset | None = None, max_images: PositiveInt = 48,
+                 frames: tuple[PositiveInt, PositiveInt] | None = (2, 24), batch_size: PositiveInt = 1,
+                 eval_frames: PositiveInt | None = None, num_batches: PositiveInt | None = None,
+                 limit_val_scenes: PositiveInt | None = None, num_workers: int = 0, seed: int = 0) -> None:
         super().__init__()
+        check_args(train, val, test, frames=frames, max_images=max_images, batch_size=batch_size,
+                   eval_frames=eval_frames, num_workers=num_workers)
         self.train_set, self.val_set, self.test_set, self.predict_set = train, val, test, predict
         self.max_images, self.frames, self.batch_size = int(max_images), frames, int(batch_size)
         self.eval_frames, self.num_batches = eval_frames, num_batches
@@ -69,12 +129,13 @@ class SceneDataModule(L.LightningDataModule):
             # One "frame" per item and a budget of batch_size: fixed-size batches of plain indices.
             sampler = FrameBudgetBatchSampler(len(dataset), self.batch_size, (1, 1), seed=self.seed,
                                               num_batches=self.num_batches, num_replicas=world, rank=rank)
-            return ResumableDataLoader(_PlainIndices(dataset), batch_sampler=sampler, **common)
+            return ResumableDataLoader(_NamedSamples(_PlainIndices(dataset), "train"), batch_sampler=sampler, **common)
         sampler = FrameBudgetBatchSampler(len(dataset), self.max_images, tuple(self.frames), seed=self.seed,
                                           num_batches=self.num_batches, num_replicas=world, rank=rank)
-        return ResumableDataLoader(dataset, batch_sampler=sampler, **common)
+        return ResumableDataLoader(_NamedSamples(dataset, "train"), batch_sampler=sampler, **common)
 
-    def _eval_loader(self, dataset: Dataset, batch_size: int | None = None, limit: int | None = None) -> DataLoader:
+    def _eval_loader(self, dataset: Dataset, split: str, batch_size: int | None = None,
+                     limit: int | None = None) -> DataLoader:
         if self.eval_frames is not None:
             dataset = _WithFrames(dataset, self.eval_frames)
         count = len(dataset) if limit is None else min(limit, len(dataset))
@@ -83,18 +144,18 @@ class SceneDataModule(L.LightningDataModule):
         # (Recipes set trainer.use_distributed_sampler=false for the training sampler; eval shards here too.)
         if world > 1 or count < len(dataset):
             dataset = Subset(dataset, range(rank, count, world))
-        return DataLoader(dataset, batch_size=batch_size or self.batch_size, shuffle=False,
+        return DataLoader(_NamedSamples(dataset, split), batch_size=batch_size or self.batch_size, shuffle=False,
                           num_workers=self.num_workers)
 
     def val_dataloader(self) -> DataLoader:
-        return self._eval_loader(self._require(self.val_set, "val"), limit=self.limit_val_scenes)
+        return self._eval_loader(self._require(self.val_set, "val"), "val", limit=self.limit_val_scenes)
 
     def test_dataloader(self) -> DataLoader:
-        return self._eval_loader(self._require(self.test_set, "test"))
+        return self._eval_loader(self._require(self.test_set, "test"), "test")
 
     def predict_dataloader(self) -> DataLoader:
         # One scene per batch: user scenes (folders of photos) differ in frame count and size.
-        return self._eval_loader(self._require(self.predict_set, "predict"), batch_size=1)
+        return self._eval_loader(self._require(self.predict_set, "predict"), "predict", batch_size=1)
 
 
 class _PlainIndices(Dataset):

@@ -483,6 +483,8 @@ class SyntheticScenes(Dataset):
     Items are rendered on demand, so any worker can re-create any scene deterministically.
     """
 
+    takes_frame_count = True  # items may be (index, num_frames): see SceneDataModule
+
     def __init__(self, num_scenes: int, cfg_template: SceneConfig | None = None, seed: int = 0) -> None:
         if num_scenes < 0:
             raise ValueError(f"num_scenes must be >= 0, got {num_scenes}")

@@ -26,7 +26,9 @@ from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 
 from vggt_ft.backbone.module import VGGTBackbone
-from vggt_ft.checkpointing import SLIM_KEY, AtomicCheckpointIO, fill_slim_state_dict, slim_state_dict
+from vggt_ft.checkpointing import (SLIM_KEY, TASK_KEY, AtomicCheckpointIO, check_state_dict_fits, check_task_matches,
+                                   fill_slim_state_dict, slim_state_dict, task_class_path)
+from vggt_ft.io import remove_stale_temporaries
 from vggt_ft.optim import WarmupCosine, param_groups
 
 
@@ -79,6 +81,7 @@ class TaskModule(L.LightningModule):
         self.nonfinite_in_row = 0
         self.nonfinite_total = 0
         self.metrics = nn.ModuleDict()
+        self.recipe: list[str] = []  # the recipe files it was built from (set by the CLI, kept in checkpoints)
 
     # -- task contract --------------------------------------------------------------------------------
     def compute_loss(self, batch: dict, stage: str) -> tuple[dict[str, Tensor], dict]:
@@ -108,11 +111,13 @@ class TaskModule(L.LightningModule):
         if self.trainer.world_size > 1:
             # Every rank must agree to skip, or DDP would wait forever for the skipping rank's gradients.
             finite = self.trainer.strategy.reduce(finite, reduce_op="min")
+        bs = self._batch_size(batch)
         if finite.item() < 1:
             bad = [k for k, v in losses.items() if not torch.isfinite(v.detach()).all()]
+            # Logged as they are (NaN / inf), so a skipped step never shows an older step's finite values.
+            self.log_dict({f"train/{k}": v.detach().float() for k, v in losses.items()}, batch_size=bs)
             self._count_nonfinite(f"a non-finite loss (terms {bad})")
             return None  # Lightning skips backward and the optimiser step
-        bs = self._batch_size(batch)
         self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, prog_bar=False, batch_size=bs)
         self.log("train_loss", loss.detach(), prog_bar=True, logger=False, batch_size=bs)
         return loss
@@ -214,9 +219,16 @@ class TaskModule(L.LightningModule):
         return groups
 
     def setup(self, stage: str) -> None:
-        strategy = self.trainer.strategy
+        trainer = self.trainer
+        strategy = trainer.strategy
         if type(strategy.checkpoint_io) is TorchCheckpointIO:  # the default: make its writes atomic
             strategy.checkpoint_io = AtomicCheckpointIO()
+        if trainer.is_global_zero:
+            folders = {trainer.default_root_dir, *(cb.dirpath for cb in trainer.checkpoint_callbacks
+                                                   if getattr(cb, "dirpath", None))}
+            for folder in folders:
+                for path in remove_stale_temporaries(folder):
+                    rank_zero_warn(f"removed {path}, left by a writer that was killed mid-write")
 
     def on_fit_start(self) -> None:
         self._clip_params = self._clip_groups()  # checked now so a typo fails before the first step
@@ -237,9 +249,14 @@ class TaskModule(L.LightningModule):
             checkpoint[SLIM_KEY] = record
         checkpoint["vggt_ft_counters"] = {"nonfinite_total": self.nonfinite_total,
                                           "nonfinite_in_row": self.nonfinite_in_row}
+        checkpoint[TASK_KEY] = {"class": task_class_path(type(self)), "recipe": list(getattr(self, "recipe", []))}
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
-        fill_slim_state_dict(checkpoint, self.backbone)
+        trainer = self._trainer
+        source = str(getattr(trainer, "ckpt_path", None) or "checkpoint") if trainer is not None else "checkpoint"
+        check_task_matches(checkpoint, type(self), source)
+        fill_slim_state_dict(checkpoint, self.backbone, source=source)
+        check_state_dict_fits(checkpoint["state_dict"], self, source)
         counters = checkpoint.get("vggt_ft_counters", {})
         self.nonfinite_total = counters.get("nonfinite_total", 0)
         self.nonfinite_in_row = counters.get("nonfinite_in_row", 0)

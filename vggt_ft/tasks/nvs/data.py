@@ -44,7 +44,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from vggt_ft.backbone.images import read_rgb
+from vggt_ft.images import read_rgb
 from vggt_ft.data.synthetic import SceneConfig, render_scene
 from vggt_ft.data.transforms import resize_crop
 from vggt_ft.tasks.nvs.rays import SCALE_MODES, normalize_cameras

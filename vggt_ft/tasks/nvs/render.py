@@ -29,7 +29,7 @@ import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
 from torch.utils.data import Dataset
 
-from vggt_ft.backbone.images import IMAGE_EXTENSIONS
+from vggt_ft.images import IMAGE_EXTENSIONS
 from vggt_ft.data.transforms import resize_crop
 from vggt_ft.io import write_mp4, write_png
 

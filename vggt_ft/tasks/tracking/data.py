@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from vggt_ft.images import decode_image, read_image_file
 from vggt_ft.data.safe_pickle import safe_load_npy_pickle, safe_load_pickle
 from vggt_ft.data.synthetic import SceneConfig, SyntheticScenes, render_scene
 
@@ -48,18 +49,12 @@ __all__ = ["AugmentConfig", "KubricMovifDataset", "SyntheticTracks", "TapVidData
 
 def _imread_rgb(path: Path) -> np.ndarray:
     """``[H, W, 3]`` uint8 RGB of an image file (OpenCV reads BGR)."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ValueError(f"{path}: OpenCV could not read this image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(read_image_file(path, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
 def _imdecode_rgb(data: bytes, where: str) -> np.ndarray:
     """``[H, W, 3]`` uint8 RGB of encoded (JPEG/PNG) bytes."""
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-    if img is None:
-        raise ValueError(f"{where}: could not decode the frame bytes as an image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(decode_image(bytes(data), where, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
 def _resize(img: np.ndarray, width: int, height: int) -> np.ndarray:

@@ -22,6 +22,7 @@ import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
 from torch.utils.data import Dataset
 
+from vggt_ft.images import read_image_file
 from vggt_ft.io import save_npz_atomic, write_mp4
 from vggt_ft.loggers import to_uint8
 
@@ -133,10 +134,7 @@ def read_video(path: str | os.PathLike, max_frames: int | None = None) -> np.nda
         if not files:
             raise FileNotFoundError(f"{path}: no image files ({', '.join(_IMAGE_EXTS)})")
         for f in files[:max_frames]:
-            img = cv2.imread(str(f), cv2.IMREAD_COLOR)
-            if img is None:
-                raise ValueError(f"{f}: OpenCV could not read this image")
-            frames.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+            frames.append(cv2.cvtColor(read_image_file(f, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB))
     elif path.is_file():
         cap = cv2.VideoCapture(str(path))
         while max_frames is None or len(frames) < max_frames:
