@@ -13,6 +13,7 @@ Trainable tensors, LoRA adapters and anything not from that file are always save
 
 from __future__ import annotations
 
+import contextvars
 import os
 import pickle
 import re
@@ -55,7 +56,7 @@ def load_checkpoint_file(path: str | Path, map_location: Any = "cpu", mmap: bool
     try:
         obj = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except pickle.UnpicklingError as err:
-        found = re.search(r"Unsupported global: GLOBAL ([\w.]+)", str(err))
+        found = re.search(r"(?:unsupported|Unsupported global:) GLOBAL ([\w.]+)", str(err))
         what = f"the Python global {found.group(1)}" if found else "objects other than tensors and plain values"
         raise CheckpointError(f"{path}: refused: it asks to load {what}, which no vggt-ft checkpoint contains "
                               "(read with weights_only=True, so nothing in it ran)") from None
@@ -89,23 +90,31 @@ def check_task_matches(checkpoint: dict, task_cls: type, source: str) -> None:
     if recorded is None:
         return  # written by plain Lightning / the Python API: the state-dict check still applies
     mine = task_class_path(task_cls)
-    if recorded.rsplit(".", 1)[-1] == task_cls.__name__ and (recorded == mine or "." not in recorded
-                                                             or _resolves_to(recorded, task_cls)):
+    if recorded == mine:
         return
+    resolved = _resolve(recorded)
+    if resolved is None and recorded.rsplit(".", 1)[-1] == task_cls.__name__:
+        return  # a short class_path (``GeometryTask``) naming this task
+    if isinstance(resolved, type) and issubclass(resolved, task_cls):
+        return  # TaskModule.load_from_checkpoint(...) builds whichever task the checkpoint names
     recipe = (checkpoint.get(TASK_KEY) or {}).get("recipe") or []
     made_by = f" by the recipe {', '.join(recipe)}" if recipe else ""
     raise CheckpointError(f"{source} was written by the task {recorded}{made_by}, but this run's task is {mine}: "
                           "give a checkpoint of the same task (or run the recipe it came from)")
 
 
-def _resolves_to(class_path: str, cls: type) -> bool:
+def _resolve(class_path: str) -> Any:
     import importlib
 
     module, _, name = class_path.rpartition(".")
     try:
-        return getattr(importlib.import_module(module), name) is cls
+        return getattr(importlib.import_module(module), name) if module else None
     except (ImportError, AttributeError, ValueError):
-        return False
+        return None
+
+
+# The file being loaded, for error messages of loads that do not go through a Trainer (``vggt-ft export``).
+loading_source: contextvars.ContextVar[str | None] = contextvars.ContextVar("loading_source", default=None)
 
 
 def check_state_dict_fits(state_dict: dict, module: torch.nn.Module, source: str) -> None:

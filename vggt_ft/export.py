@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 
 from vggt_ft.backbone.weights import read_state_dict
-from vggt_ft.checkpointing import load_checkpoint_file
+from vggt_ft.checkpointing import load_checkpoint_file, loading_source
 from vggt_ft.io import save_safetensors_atomic, write_text_atomic
 
 
@@ -34,7 +34,11 @@ def load_task(checkpoint: str | Path, map_location: str = "cpu"):
         raise ValueError(f"{checkpoint} holds no recipe config (it was not written by `vggt-ft fit`): load it with "
                          "YourTask.load_from_checkpoint(path, backbone=...) and call vggt_ft.export.export_task")
     import_tasks()
-    return TaskModule.load_from_checkpoint(checkpoint, map_location=map_location, weights_only=True)
+    token = loading_source.set(str(checkpoint))
+    try:
+        return TaskModule.load_from_checkpoint(checkpoint, map_location=map_location, weights_only=True)
+    finally:
+        loading_source.reset(token)
 
 
 def export_checkpoint(checkpoint: str | Path, out: str | Path) -> dict[str, Path]:

@@ -158,10 +158,11 @@ def output_dirs(trainer: Any) -> list[tuple[str, str]]:
     return out
 
 
-def check_ckpt_path(ckpt_path: str | None, model_class_path: str | None) -> None:
-    """A ``--ckpt_path`` file must be a readable checkpoint of this recipe's task (peeked at memory-mapped)."""
+def check_ckpt_path(ckpt_path: str | None, model_class_path: str | None) -> dict | None:
+    """A ``--ckpt_path`` file must be a readable checkpoint of this recipe's task (read memory-mapped, with
+    ``weights_only=True``); returns it, or ``None`` for an alias (``last``, ``best``) or a remote URL."""
     if ckpt_path in (None, "") or str(ckpt_path) in CHECKPOINT_ALIASES or "://" in str(ckpt_path):
-        return
+        return None
     from vggt_ft.checkpointing import check_task_matches, load_checkpoint_file
 
     checkpoint = load_checkpoint_file(ckpt_path, mmap=True)
@@ -173,6 +174,7 @@ def check_ckpt_path(ckpt_path: str | None, model_class_path: str | None) -> None
             cls = None
         if isinstance(cls, type):
             check_task_matches(checkpoint, cls, str(ckpt_path))
+    return checkpoint
 
 
 class VGGTLightningCLI(LightningCLI):
@@ -190,7 +192,28 @@ class VGGTLightningCLI(LightningCLI):
         derive_output_dirs(trainer)
         for what, folder in output_dirs(trainer):
             check_writable_dir(folder, what)
-        check_ckpt_path(_get(config, "ckpt_path"), _get(_get(config, "model"), "class_path"))
+
+    def _parse_ckpt_path(self) -> None:
+        """Lightning's: the model config is updated from the hyper-parameters a ``--ckpt_path`` checkpoint holds (so
+        the task is rebuilt as it was trained). Here the file is checked first (readable, safe, of this recipe's
+        task: otherwise Lightning would swap in the checkpoint's task and run it on this recipe's data) and read
+        once, memory-mapped."""
+        subcommand = self.config.get("subcommand")
+        if not subcommand:
+            return
+        config = self.config[subcommand]
+        checkpoint = check_ckpt_path(config.get("ckpt_path"), _get(config.get("model"), "class_path"))
+        hparams = dict((checkpoint or {}).get("hyper_parameters") or {})
+        hparams.pop("_instantiator", None)
+        if not hparams:
+            return
+        if "_class_path" in hparams:
+            hparams = {"class_path": hparams.pop("_class_path"), "dict_kwargs": hparams}
+        try:
+            self.config = self.parser.parse_object({subcommand: {"model": hparams}}, self.config)
+        except SystemExit:
+            sys.stderr.write(f"vggt-ft: the recipe config kept in {config.get('ckpt_path')} does not parse\n")
+            raise
 
     def instantiate_classes(self) -> None:
         super().instantiate_classes()

@@ -129,7 +129,7 @@ class SceneDataModule(L.LightningDataModule):
             # One "frame" per item and a budget of batch_size: fixed-size batches of plain indices.
             sampler = FrameBudgetBatchSampler(len(dataset), self.batch_size, (1, 1), seed=self.seed,
                                               num_batches=self.num_batches, num_replicas=world, rank=rank)
-            return ResumableDataLoader(_NamedSamples(_PlainIndices(dataset), "train"), batch_sampler=sampler, **common)
+            return ResumableDataLoader(_PlainIndices(_NamedSamples(dataset, "train")), batch_sampler=sampler, **common)
         sampler = FrameBudgetBatchSampler(len(dataset), self.max_images, tuple(self.frames), seed=self.seed,
                                           num_batches=self.num_batches, num_replicas=world, rank=rank)
         return ResumableDataLoader(_NamedSamples(dataset, "train"), batch_sampler=sampler, **common)

@@ -44,11 +44,13 @@ from __future__ import annotations
 
 import _codecs
 import functools
+import io
 import math
 import os
 import pickle
 import pickletools
 import re
+import struct
 import sys
 from pathlib import Path
 from typing import IO, Any
@@ -199,15 +201,15 @@ _READ_CHUNK = 1 << 20
 _OPCODE_NAMES = {ord(op.code): op.name for op in pickletools.opcodes}
 
 
-class _Source:
-    """The pickle's bytes, read so that a length field never makes us allocate more than the file holds, and so that
-    a short read is an error (the pure-Python unpickler silently accepts truncated data)."""
+class _Position:
+    """Where a load is in its file, and how much is left: for error messages, for refusing a length field larger
+    than the rest of the file before anything is allocated, and for the work budget."""
 
     def __init__(self, file: IO[bytes]) -> None:
-        self._read = file.read
-        self._readline = file.readline
-        self.pos = 0  # bytes consumed from ``file`` by this load
-        self.size: int | None = None  # bytes there were to read, where the file can tell
+        self._tell = getattr(file, "tell", None)
+        self.counted = 0  # bytes read by length-prefixed opcodes, where the file cannot tell its position
+        self.start: int | None = None
+        self.size: int | None = None
         try:
             start = file.tell()
             end = file.seek(0, os.SEEK_END)
@@ -215,38 +217,18 @@ class _Source:
         except (AttributeError, OSError, ValueError, TypeError):
             return
         if type(start) is int and type(end) is int and end >= start:
-            self.size = end - start
+            self.start, self.size = start, end - start
 
-    def read(self, n: int) -> bytes:
-        if n < 0:
-            raise _Refused(f"negative length {n}")
-        if self.size is not None:
-            if n > self.size - self.pos:
-                raise _Refused(f"truncated pickle: {n} bytes wanted, {self.size - self.pos} left in the file")
-            data = self._read(n)
-        elif n > _READ_CHUNK:
-            parts, got = [], 0
-            while got < n:
-                part = self._read(min(_READ_CHUNK, n - got))
-                if not part:
-                    break
-                parts.append(part)
-                got += len(part)
-            data = b"".join(parts)
-        else:
-            data = self._read(n)
-        if type(data) is not bytes or len(data) != n:
-            got = len(data) if isinstance(data, (bytes, bytearray)) else 0
-            raise _Refused(f"truncated pickle: {n} bytes wanted, {got} left in the file")
-        self.pos += n
-        return data
+    def consumed(self) -> int:
+        if self.start is not None:
+            try:
+                return self._tell() - self.start
+            except (OSError, ValueError, TypeError):
+                pass
+        return self.counted
 
-    def readline(self) -> bytes:
-        line = self._readline()
-        if type(line) is not bytes:
-            raise _Refused("the file's readline() did not return bytes")
-        self.pos += len(line)
-        return line
+    def left(self) -> int | None:
+        return None if self.size is None else self.size - self.consumed()
 
 
 class _Memo(dict):
@@ -323,7 +305,7 @@ class SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
         self._unbuilt_arrays: dict[int, np.ndarray] = {}  # made by _reconstruct, BUILD not yet applied
         self._structured_keys = 0
         self._work = 0
-        self._src: _Source | None = None
+        self._position: _Position | None = None
         self._opcode = -1
         # Bound once: calls are checked by identity.
         dtype_fn = self._dtype
@@ -364,8 +346,8 @@ class SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
         raise err from None
 
     def _load(self) -> Any:
-        self._src = src = _Source(self._file)
-        self._unframer = pickle._Unframer(src.read, src.readline)  # type: ignore[attr-defined]
+        self._position = _Position(self._file)
+        self._unframer = pickle._Unframer(self._file_read, self._file_readline)  # type: ignore[attr-defined]
         self.read = self._unframer.read
         self.readinto = self._unframer.readinto
         self.readline = self._unframer.readline
@@ -377,10 +359,9 @@ class SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
         dispatch = self.dispatch
         try:
             while True:
-                try:
-                    key = read(1)
-                except _Refused:
-                    raise _Refused("truncated pickle: the data ends before its STOP opcode") from None
+                key = read(1)
+                if not key:
+                    raise _Refused("truncated pickle: the data ends before its STOP opcode")
                 self._opcode = key[0]
                 dispatch[key[0]](self)
         except _Done as done:
@@ -401,6 +382,8 @@ class SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
                 what = f"malformed pickle: nested too deeply ({detail})"
             elif isinstance(exc, MemoryError):
                 what = f"malformed pickle: ran out of memory ({detail})"
+            elif isinstance(exc, struct.error):  # a fixed-size argument cut short
+                what = f"truncated or malformed pickle ({detail})"
             elif isinstance(exc, IndexError):
                 what = f"malformed pickle: stack or mark underflow ({detail})"
             else:
@@ -408,25 +391,53 @@ class SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
         return f"{self.source}: {what}{self._where()}"
 
     def _where(self) -> str:
-        src = self._src
-        if src is None:
+        if self._position is None:
             return ""
-        pos = src.pos
-        frame = getattr(getattr(self, "_unframer", None), "current_frame", None)
-        if frame is not None:
-            try:
-                pos -= len(frame.getbuffer()) - frame.tell()
-            except Exception:  # noqa: BLE001
-                pass
+        pos = self._position.consumed() - self._frame_left()
         name = _OPCODE_NAMES.get(self._opcode, f"unknown opcode 0x{self._opcode:02x}") if self._opcode >= 0 else ""
         return f" (near pickle byte {pos}{', opcode ' + name if name else ''})"
+
+    def _frame_left(self) -> int:
+        frame = getattr(getattr(self, "_unframer", None), "current_frame", None)
+        if frame is None:
+            return 0
+        with frame.getbuffer() as view:
+            return view.nbytes - frame.tell()
+
+    def _read_exactly(self, n: int, opcode: str) -> bytes:
+        """``n`` bytes, ``n`` from the file: refused if the rest of the frame or file is shorter, before anything
+        is allocated (the pure unpickler asks the file for ``n`` bytes, and file objects allocate that up front)."""
+        if n < 0:
+            raise self._refuse(f"{opcode} with negative length {n}")
+        if n > _READ_CHUNK:
+            left = self._frame_left() or (self._position.left() if self._position is not None else None)
+            if left is not None and n > left:
+                raise _Refused(f"truncated pickle: {opcode} wants {n} bytes, {left} left")
+            if left is None:  # a stream that cannot tell: read in chunks, so memory grows only with real data
+                parts, got = [], 0
+                while got < n:
+                    part = self.read(min(_READ_CHUNK, n - got))
+                    if not part:
+                        break
+                    parts.append(part)
+                    got += len(part)
+                data = b"".join(parts)
+            else:
+                data = self.read(n)
+        else:
+            data = self.read(n)
+        if len(data) != n:
+            raise _Refused(f"truncated pickle: {opcode} wants {n} bytes, {len(data)} left")
+        if self._position is not None:
+            self._position.counted += n
+        return data
 
     def _refuse(self, what: str) -> _Refused:
         return _Refused(what, self.source)
 
     def _charge(self, n: int, what: str) -> None:
         self._work += n
-        read = self._src.pos if self._src is not None else 0
+        read = self._position.consumed() if self._position is not None else 0
         if self._work > _WORK_PER_BYTE * read + _WORK_SLACK:
             raise self._refuse(f"{what}: the pickle builds far more data than it holds ({self._work} bytes from "
                                f"{read} read); refusing a decompression bomb")
@@ -765,7 +776,7 @@ class SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
     dispatch[pickle.ADDITEMS[0]] = _load_additems
     dispatch[pickle.FROZENSET[0]] = _load_frozenset
 
-    # -- numbers, memo, buffers, extensions, STOP --------------------------------------------------------------------
+    # -- numbers written as text ------------------------------------------------------------------------------------
 
     def _text_int(self, opcode: str) -> bytes:
         data = self.readline()
@@ -783,11 +794,60 @@ class SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
             val = val[:-1]
         self.append(int(val, 0))
 
+    # -- length-prefixed data: the length is checked against what is left before anything is read --------------
+
+    def _length(self, size: int, signed: bool, opcode: str) -> int:
+        raw = self.read(size)
+        if len(raw) != size:
+            raise _Refused(f"truncated pickle: {opcode}'s length field is cut short")
+        return int.from_bytes(raw, "little", signed=signed)
+
+    def _load_binstring(self) -> None:
+        data = self._read_exactly(self._length(4, True, "BINSTRING"), "BINSTRING")
+        self.append(self._decode_string(data))
+
+    def _load_binbytes(self) -> None:
+        self.append(self._read_exactly(self._length(4, False, "BINBYTES"), "BINBYTES"))
+
+    def _load_binbytes8(self) -> None:
+        self.append(self._read_exactly(self._length(8, False, "BINBYTES8"), "BINBYTES8"))
+
+    def _load_binunicode(self) -> None:
+        data = self._read_exactly(self._length(4, False, "BINUNICODE"), "BINUNICODE")
+        self.append(str(data, "utf-8", "surrogatepass"))
+
+    def _load_binunicode8(self) -> None:
+        data = self._read_exactly(self._length(8, False, "BINUNICODE8"), "BINUNICODE8")
+        self.append(str(data, "utf-8", "surrogatepass"))
+
+    def _load_bytearray8(self) -> None:
+        # The pure unpickler allocates (and zeroes) ``bytearray(n)`` before reading.
+        self.append(bytearray(self._read_exactly(self._length(8, False, "BYTEARRAY8"), "BYTEARRAY8")))
+
     def _load_long4(self) -> None:
-        n = int.from_bytes(self.read(4), "little", signed=True)
+        n = self._length(4, True, "LONG4")
         if not 0 <= n <= _MAX_LONG_BYTES:
             raise self._refuse(f"LONG4 of {n} bytes (at most {_MAX_LONG_BYTES})")
-        self.append(pickle.decode_long(self.read(n)))
+        self.append(pickle.decode_long(self._read_exactly(n, "LONG4")))
+
+    def _load_frame(self) -> None:
+        n = self._length(8, False, "FRAME")
+        unframer = self._unframer
+        if unframer.current_frame is not None and unframer.current_frame.read():
+            raise self._refuse("a new frame begins before the end of the current one")
+        unframer.current_frame = None
+        unframer.current_frame = io.BytesIO(self._read_exactly(n, "FRAME"))
+
+    dispatch[pickle.BINSTRING[0]] = _load_binstring
+    dispatch[pickle.BINBYTES[0]] = _load_binbytes
+    dispatch[pickle.BINBYTES8[0]] = _load_binbytes8
+    dispatch[pickle.BINUNICODE[0]] = _load_binunicode
+    dispatch[pickle.BINUNICODE8[0]] = _load_binunicode8
+    dispatch[pickle.BYTEARRAY8[0]] = _load_bytearray8
+    dispatch[pickle.LONG4[0]] = _load_long4
+    dispatch[pickle.FRAME[0]] = _load_frame
+
+    # -- memo, buffers, extensions, STOP -----------------------------------------------------------------------------
 
     def _memo_index(self, i: int, opcode: str) -> int:
         # Memo indices are small counters in real pickles; large ones collide in the memo dict's hash table.
@@ -798,11 +858,6 @@ class SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
     def _load_put(self) -> None:
         i = self._memo_index(int(self._text_int("PUT")[:-1]), "PUT")
         self.memo[i] = self.stack[-1]
-
-    def _load_bytearray8(self) -> None:
-        # The pure unpickler allocates (and zeroes) ``bytearray(n)`` before reading: n comes from the file.
-        n = int.from_bytes(self.read(8), "little")
-        self.append(bytearray(self.read(n)))
 
     def _load_refused(self) -> None:
         raise self._refuse(f"opcode {_OPCODE_NAMES.get(self._opcode, hex(self._opcode))} is not allowed "
@@ -816,9 +871,7 @@ class SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
 
     dispatch[pickle.INT[0]] = _load_int
     dispatch[pickle.LONG[0]] = _load_long
-    dispatch[pickle.LONG4[0]] = _load_long4
     dispatch[pickle.PUT[0]] = _load_put
-    dispatch[pickle.BYTEARRAY8[0]] = _load_bytearray8
     dispatch[pickle.STOP[0]] = _load_stop
     # EXT*: objects registered with copyreg.add_extension come from a process-wide cache, past find_class.
     for _op in (pickle.EXT1, pickle.EXT2, pickle.EXT4, pickle.NEXT_BUFFER, pickle.READONLY_BUFFER):

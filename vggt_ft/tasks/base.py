@@ -27,7 +27,7 @@ from torch import Tensor, nn
 
 from vggt_ft.backbone.module import VGGTBackbone
 from vggt_ft.checkpointing import (SLIM_KEY, TASK_KEY, AtomicCheckpointIO, check_state_dict_fits, check_task_matches,
-                                   fill_slim_state_dict, slim_state_dict, task_class_path)
+                                   fill_slim_state_dict, loading_source, slim_state_dict, task_class_path)
 from vggt_ft.io import remove_stale_temporaries
 from vggt_ft.optim import WarmupCosine, param_groups
 
@@ -43,6 +43,21 @@ def default_scheduler(optimizer: torch.optim.Optimizer) -> WarmupCosine:
 
 class NonFiniteLossError(RuntimeError):
     pass
+
+
+def _finish_epoch_on_resume(checkpoint: dict) -> None:
+    """Work around Lightning (2.6) counting an epoch twice when a run resumes from a checkpoint written at the last
+    batch of an epoch (``every_n_train_steps`` landing there, then ``kill -9``): its fit loop marks the epoch
+    completed on restore *and* again when the restored, already exhausted epoch ends, so the resumed run logs and
+    saves ``epoch`` one too high. Clearing the saved ``is_last_batch`` leaves the second count alone: the restored
+    epoch ends on an empty remainder and is counted once."""
+    loop = (checkpoint.get("loops") or {}).get("fit_loop") or {}
+    batch = loop.get("epoch_loop.batch_progress")
+    epochs = loop.get("epoch_progress", {}).get("total", {})
+    mid_epoch = epochs.get("started", 0) == epochs.get("ready", 0) and epochs.get("processed", 0) == epochs.get(
+        "started", 0) - 1
+    if isinstance(batch, dict) and batch.get("is_last_batch") and mid_epoch:
+        batch["is_last_batch"] = False
 
 
 class TaskModule(L.LightningModule):
@@ -253,10 +268,12 @@ class TaskModule(L.LightningModule):
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         trainer = self._trainer
-        source = str(getattr(trainer, "ckpt_path", None) or "checkpoint") if trainer is not None else "checkpoint"
+        source = str((getattr(trainer, "ckpt_path", None) if trainer is not None else None) or loading_source.get()
+                     or "checkpoint")
         check_task_matches(checkpoint, type(self), source)
         fill_slim_state_dict(checkpoint, self.backbone, source=source)
         check_state_dict_fits(checkpoint["state_dict"], self, source)
+        _finish_epoch_on_resume(checkpoint)
         counters = checkpoint.get("vggt_ft_counters", {})
         self.nonfinite_total = counters.get("nonfinite_total", 0)
         self.nonfinite_in_row = counters.get("nonfinite_in_row", 0)

@@ -1,0 +1,458 @@
+"""Hostile, broken and faulty inputs, tried as a user would meet them: no code from a file ever runs, nothing
+broken is used silently, every user error is one line naming the file, field or shape (exit 2, no traceback),
+and no fault loses data.
+
+Cases that could crash or run code go through a subprocess (``python -m vggt_ft.cli``); the rest call
+``vggt_ft.cli.main`` in process. The unpickler's own fuzzing is ``tests/test_pickle_fuzz.py``.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import pickle
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import lightning as L
+import numpy as np
+import pytest
+import torch
+import yaml
+from safetensors.torch import save_file
+from torch.utils.data import Dataset
+
+from conftest import REPO
+from test_recipes import fast_overrides
+from vggt_ft.backbone import VGGT, VGGTBackbone
+from vggt_ft.cli import main
+from vggt_ft.data import SceneDataModule
+from vggt_ft.images import read_rgb
+
+PY = sys.executable
+SMALL_SCENES = {"height": 28, "width": 28, "num_objects": 1, "num_tracks": 0}
+
+
+class Payload:
+    """Pickles as ``os.system(command)``: what a malicious checkpoint or dataset file carries."""
+
+    def __init__(self, command: str) -> None:
+        self.command = command
+
+    def __reduce__(self):
+        return os.system, (self.command,)
+
+
+def cli(args: list[str], cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "WANDB_MODE": "offline", "PYTHONPATH": str(REPO / "tests")}
+    env.pop("VGGT_FT_TRACEBACK", None)
+    return subprocess.run([PY, "-m", "vggt_ft.cli", *args], cwd=cwd, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def exit_code(argv: list[str]) -> int:
+    """``main(argv)``'s status, whether it returns it or parser errors raise ``SystemExit``."""
+    try:
+        return main(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+
+
+def assert_one_line_error(err: str, *needles: str) -> None:
+    assert "Traceback" not in err, f"a traceback for a user error:\n{err[-3000:]}"
+    lines = [line for line in err.splitlines() if "error:" in line]
+    assert lines, f"no error line in:\n{err[-2000:]}"
+    text = "\n".join(lines) + "\n" + err
+    for needle in needles:
+        assert needle in text, f"{needle!r} not in the error:\n{err[-2000:]}"
+
+
+def tiny_fit(tmp_path: Path, recipe: str, name: str, steps: int = 2) -> Path:
+    run = tmp_path / name
+    assert main(["fit", recipe, fast_overrides(run, steps=steps), f"--trainer.default_root_dir={run}"]) == 0
+    return run / "run" / "checkpoints" / "last.ckpt"
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ckpts")
+    cwd = os.getcwd()
+    os.chdir(root)
+    try:
+        return {"geometry": tiny_fit(root, "geometry", "geometry"), "nvs": tiny_fit(root, "nvs", "nvs")}
+    finally:
+        os.chdir(cwd)
+
+
+# -- security ----------------------------------------------------------------------------------------------------
+def test_export_never_runs_code_from_a_checkpoint(tmp_path):
+    marker = tmp_path / "pwned"
+    evil = tmp_path / "evil.ckpt"
+    torch.save({"state_dict": {}, "hyper_parameters": {"_class_path": "x"}, "x": Payload(f"touch {marker}")}, evil)
+    result = cli(["export", str(evil), "--out", str(tmp_path / "m.safetensors")], cwd=tmp_path)
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert not marker.exists(), "code in the checkpoint ran"
+    assert_one_line_error(result.stderr, str(evil), "posix.system")
+    assert not (tmp_path / "m.safetensors").exists()
+
+
+@pytest.mark.parametrize("command", ["validate", "fit"])
+def test_ckpt_path_never_runs_code(command, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    marker = tmp_path / "pwned"
+    evil = tmp_path / "evil.ckpt"
+    torch.save({"state_dict": {}, "x": Payload(f"touch {marker}")}, evil)
+    assert exit_code([command, "geometry", fast_overrides(tmp_path), f"--ckpt_path={evil}"]) == 2
+    assert not marker.exists()
+    assert_one_line_error(capsys.readouterr().err, str(evil), "posix.system")
+
+
+def _kubric_folder(root: Path, annotation: bytes) -> Path:
+    seq = root / "kubric" / "seq0"
+    (seq / "frames").mkdir(parents=True)
+    for t in range(4):
+        cv2.imwrite(str(seq / "frames" / f"{t:03d}.png"), np.full((32, 32, 3), 60 * t, np.uint8))
+    (seq / "seq0.npy").write_bytes(annotation)
+    return root / "kubric"
+
+
+def _npy_object_header() -> bytes:
+    header = b"{'descr': '|O', 'fortran_order': False, 'shape': (), }"
+    header += b" " * (63 - len(header) - 10) + b"\n"
+    return b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header
+
+
+@pytest.mark.parametrize("payload", ["inst", "os.system"])
+def test_a_hostile_kubric_annotation_is_refused_in_training(payload, tmp_path):
+    marker = tmp_path / "pwned"
+    if payload == "inst":
+        # INST calls numpy.ndarray((), dtype('O'), b'AAAAAAAA') without REDUCE: numpy would read a PyObject* from
+        # the file (a segfault before INST and OBJ went through the same check as REDUCE).
+        body = b"(" + b"(t" + b"cnumpy\ndtype\n(VO8\nI00\nI01\ntR" + b"C\x08AAAAAAAA" + b"inumpy\nndarray\n."
+    else:
+        body = pickle.dumps(Payload(f"touch {marker}"), protocol=2)
+    root = _kubric_folder(tmp_path, _npy_object_header() + body)
+    script = (f"from vggt_ft.tasks.tracking import KubricMovifDataset\n"
+              f"ds = KubricMovifDataset({str(root)!r}, seq_len=4, traj_per_sample=4, crop_size=(28, 28))\n"
+              f"ds[0]\n")
+    result = subprocess.run([PY, "-c", script], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert result.returncode != -signal.SIGSEGV and result.returncode > 0, (result.returncode, result.stderr[-2000:])
+    assert not marker.exists()
+    last = result.stderr.strip().splitlines()[-1]
+    assert "seq0.npy" in last, last
+    if payload == "os.system":
+        assert "posix.system" in last and "forbidden global" in last, last
+
+
+# -- data integrity -----------------------------------------------------------------------------------------------
+def _truncated_jpeg(path: Path) -> Path:
+    image = (np.random.default_rng(0).random((96, 128, 3)) * 255).astype(np.uint8)
+    ok, data = cv2.imencode(".jpg", image)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(data.tobytes()[: int(len(data) * 0.45)])
+    return path
+
+
+def test_infer_refuses_a_truncated_jpeg(tmp_path, capsys):
+    folder = tmp_path / "photos"
+    good = (np.random.default_rng(1).random((96, 128, 3)) * 255).astype(np.uint8)
+    folder.mkdir()
+    cv2.imwrite(str(folder / "a.jpg"), good)
+    bad = _truncated_jpeg(folder / "b.jpg")
+    assert main(["infer", str(folder), "--config", "tiny", "--size", "56", "--out", str(tmp_path / "p.npz")]) == 2
+    assert_one_line_error(capsys.readouterr().err, str(bad), "truncated JPEG")
+    assert not (tmp_path / "p.npz").exists()
+
+
+class _PhotoScenes(Dataset):
+    """Scenes read from image files: sample 1 is a truncated JPEG."""
+
+    takes_frame_count = False
+
+    def __init__(self, files: list[Path]) -> None:
+        self.files = files
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __getitem__(self, index: int) -> dict:
+        image = torch.from_numpy(read_rgb(self.files[index])).permute(2, 0, 1)
+        return {"images": image[None].expand(2, -1, -1, -1).contiguous()}
+
+
+def test_a_truncated_image_in_training_names_the_file_and_the_sample(tmp_path):
+    good = tmp_path / "good.png"
+    cv2.imwrite(str(good), np.zeros((28, 28, 3), np.uint8))
+    bad = _truncated_jpeg(tmp_path / "bad.jpg")
+    data = SceneDataModule(train=_PhotoScenes([good, bad]), frames=None, batch_size=1)
+    data.trainer = None
+    loader = data.train_dataloader()
+    with pytest.raises(ValueError) as info:
+        for _ in loader:
+            pass
+    message = str(info.value)
+    assert "train dataset _PhotoScenes, sample 1" in message and str(bad) in message and "truncated" in message
+
+
+def test_a_checkpoint_of_another_task_is_refused_before_anything_runs(checkpoints, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert exit_code(["validate", "geometry", fast_overrides(tmp_path), f"--ckpt_path={checkpoints['nvs']}"]) == 2
+    assert_one_line_error(capsys.readouterr().err, str(checkpoints["nvs"]), "NVSTask", "GeometryTask")
+    assert not (tmp_path / "run" / "csv").exists(), "the run started before the checkpoint was checked"
+
+
+# -- clear errors, early --------------------------------------------------------------------------------------------
+def _broken_safetensors(tmp_path: Path, kind: str) -> Path:
+    path = tmp_path / f"{kind}.safetensors"
+    good = tmp_path / "good.safetensors"
+    save_file(VGGT("tiny").state_dict(), str(good))
+    data = good.read_bytes()
+    header_len = int.from_bytes(data[:8], "little")
+    path.write_bytes({"empty": b"", "header-only": data[:8 + header_len], "truncated": data[: len(data) // 2],
+                      "garbage": b"not a safetensors file at all" * 4}[kind])
+    return path
+
+
+SAFETENSORS_KINDS = ["empty", "header-only", "truncated", "garbage"]
+
+
+@pytest.mark.parametrize("kind", SAFETENSORS_KINDS)
+def test_broken_safetensors_weights_name_the_file(kind, tmp_path, capsys, monkeypatch):
+    path = _broken_safetensors(tmp_path, kind)
+    with pytest.raises(ValueError, match="safetensors") as info:
+        VGGT.from_pretrained(path, config="tiny")
+    assert str(path) in str(info.value)
+    with pytest.raises(ValueError, match="safetensors"):
+        VGGTBackbone("tiny", weights=str(path), verbose=False)
+    images = tmp_path / "img"
+    images.mkdir()
+    cv2.imwrite(str(images / "a.png"), np.zeros((56, 56, 3), np.uint8))
+    assert main(["infer", str(images), "--config", "tiny", "--size", "56", "--weights", str(path),
+                 "--out", str(tmp_path / "p.npz")]) == 2
+    assert_one_line_error(capsys.readouterr().err, str(path))
+    monkeypatch.chdir(tmp_path)
+    assert exit_code(["fit", "geometry", fast_overrides(tmp_path),
+                      f"--model.init_args.backbone.init_args.weights={path}"]) == 2
+    err = capsys.readouterr().err
+    assert_one_line_error(err, str(path), "safetensors")
+    assert "model:" not in err, "the whole parsed config was dumped"
+
+
+def _broken_checkpoint(good: Path, tmp_path: Path, kind: str) -> Path:
+    path = tmp_path / f"{kind}.ckpt"
+    if kind == "missing":
+        return path
+    if kind in ("empty", "truncated", "garbage"):
+        data = good.read_bytes()
+        path.write_bytes({"empty": b"", "truncated": data[: len(data) // 2], "garbage": os.urandom(4096)}[kind])
+        return path
+    ckpt = torch.load(good, weights_only=True)
+    sd = ckpt["state_dict"]
+    key = next(k for k in sd if k.endswith("weight") and sd[k].ndim == 2)
+    if kind == "wrong-shape":
+        sd[key] = torch.zeros(sd[key].shape[0] + 1, sd[key].shape[1])
+    elif kind == "extra-key":
+        sd["backbone.model.no_such_layer.weight"] = torch.zeros(2)
+    elif kind == "missing-key":
+        del sd[key]
+    elif kind == "not-lightning":
+        ckpt = {"weights": torch.zeros(2)}
+    torch.save(ckpt, path)
+    return path
+
+
+CHECKPOINT_KINDS = ["missing", "empty", "truncated", "garbage", "wrong-shape", "extra-key", "missing-key",
+                    "not-lightning"]
+
+
+@pytest.mark.parametrize("kind", CHECKPOINT_KINDS)
+def test_a_broken_ckpt_path_is_one_line_naming_the_file(kind, checkpoints, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    path = _broken_checkpoint(checkpoints["geometry"], tmp_path, kind)
+    assert exit_code(["validate", "geometry", fast_overrides(tmp_path), f"--ckpt_path={path}"]) == 2
+    needles = {"wrong-shape": "wrong shapes", "extra-key": "unexpected keys", "missing-key": "missing keys",
+               "missing": "not found"}
+    assert_one_line_error(capsys.readouterr().err, str(path), *[needles[kind]] if kind in needles else [])
+
+
+@pytest.mark.parametrize("kind", ["missing", "truncated", "wrong-shape"])
+def test_export_of_a_broken_checkpoint_is_one_line(kind, checkpoints, tmp_path, capsys):
+    path = _broken_checkpoint(checkpoints["geometry"], tmp_path, kind)
+    assert main(["export", str(path), "--out", str(tmp_path / "m.safetensors")]) == 2
+    assert_one_line_error(capsys.readouterr().err, str(path))
+
+
+@pytest.mark.parametrize("recipe,flag,needle", [
+    ("geometry", "--data.init_args.batch_size=0", "batch_size"),
+    ("geometry", "--data.init_args.batch_size=-1", "batch_size"),
+    ("geometry", "--trainer.max_steps=-5", "max_steps"),
+    ("geometry", "--trainer.val_check_interval=0", "val_check_interval"),
+    ("geometry", "--data.init_args.max_images=1", "max_images"),
+    ("geometry", "--data.init_args.frames=[5,2]", "frames"),
+    ("nvs", "--data.init_args.frames=[2,4]", "frames: null"),
+])
+def test_bad_numbers_fail_before_anything_is_built(recipe, flag, needle, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert exit_code(["fit", recipe, fast_overrides(tmp_path), flag]) == 2
+    assert_one_line_error(capsys.readouterr().err, needle)
+    assert not (tmp_path / "run" / "csv").exists(), "logging started before the check"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_infer_on_a_missing_device_fails_before_loading(tmp_path, capsys):
+    assert main(["infer", str(tmp_path), "--config", "tiny", "--device", "cuda", "--out", str(tmp_path / "p.npz")]) == 2
+    assert_one_line_error(capsys.readouterr().err, "CUDA is not available")
+
+
+@pytest.mark.parametrize("where", ["default_root_dir", "checkpoint_dirpath"])
+def test_a_blocked_output_folder_fails_before_training(where, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    blocker = tmp_path / "blocker"
+    blocker.write_text("a file where the run folder should be")
+    overrides = fast_overrides(tmp_path)
+    if where == "default_root_dir":
+        flags = [f"--trainer.default_root_dir={blocker / 'run'}"]
+    else:
+        config = yaml.safe_load(Path(overrides).read_text())
+        config["trainer"]["callbacks"][0]["init_args"]["dirpath"] = str(blocker / "checkpoints")
+        Path(overrides).write_text(yaml.safe_dump(config))
+        flags = []
+    assert exit_code(["fit", "geometry", overrides, *flags]) == 2
+    assert_one_line_error(capsys.readouterr().err, str(blocker), "not a folder")
+    assert not (tmp_path / "run" / "csv").exists()
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders: the case needs a normal user")
+def test_a_read_only_output_folder_fails_before_training(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o555)
+    assert exit_code(["fit", "geometry", fast_overrides(tmp_path), f"--trainer.default_root_dir={locked / 'run'}"]) == 2
+    assert_one_line_error(capsys.readouterr().err, str(locked), "not writable")
+
+
+def test_infer_checks_its_output_before_running_the_model(tmp_path, capsys):
+    blocker = tmp_path / "blocker"
+    blocker.write_text("x")
+    assert main(["infer", str(tmp_path), "--config", "tiny", "--out", str(blocker / "p.npz")]) == 2
+    err = capsys.readouterr().err
+    assert_one_line_error(err, str(blocker))
+    assert "random weights" not in err, "the model was built before the output was checked"
+
+
+def test_a_yaml_syntax_error_names_the_file_and_line(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("trainer:\n  max_steps: 3\n  callbacks: [oops\n")
+    assert main(["fit", "geometry", str(bad)]) == 2
+    assert_one_line_error(capsys.readouterr().err, f"{bad}:", "YAML syntax error")
+    assert main(["fit", "geometry", "--config", str(bad)]) == 2
+    assert_one_line_error(capsys.readouterr().err, f"{bad}:")
+
+
+# -- faults ----------------------------------------------------------------------------------------------------------
+KILLER = '''
+import os, signal, sys
+import lightning as L
+import torch
+from vggt_ft.cli import main
+
+class KillAt(L.Callback):
+    """kill -9 once the optimiser has taken `step` steps (after that step's checkpoint, if any)."""
+    def __init__(self, step: int, during_save: bool = False) -> None:
+        self.step, self.during_save = step, during_save
+    def on_train_batch_end(self, trainer, *args) -> None:
+        if trainer.global_step == self.step and not self.during_save:
+            os.kill(os.getpid(), signal.SIGKILL)
+    def on_save_checkpoint(self, trainer, module, checkpoint) -> None:
+        if trainer.global_step == self.step and self.during_save:
+            real = torch.save
+            def half_then_die(obj, f, *a, **k):
+                f.write(b"PK partial")
+                f.flush()
+                os.kill(os.getpid(), signal.SIGKILL)
+            torch.save = half_then_die
+
+sys.exit(main(sys.argv[1:]))
+'''
+
+
+def _fault_run(tmp_path: Path, name: str, kill: dict | None = None, resume: bool = False, steps: int = 10):
+    run = tmp_path / name
+    callbacks = [{"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+                  "init_args": {"dirpath": str(run / "checkpoints"), "save_last": True, "every_n_train_steps": 4,
+                                "save_top_k": 0}}]
+    if kill is not None:
+        callbacks.insert(0, {"class_path": "__main__.KillAt", "init_args": kill})
+    data = {"class_path": "vggt_ft.data.SceneDataModule", "init_args": {
+        "train": {"class_path": "vggt_ft.data.SyntheticScenes", "init_args": {"num_scenes": 6,
+                                                                               "cfg_template": SMALL_SCENES}},
+        "frames": [2, 3], "max_images": 4}}  # 4 batches an epoch: checkpoints at steps 4 and 8 end an epoch
+    overrides = fast_overrides(run, steps=steps, extra={"trainer.limit_val_batches": 0, "trainer.callbacks": callbacks,
+                                                        "data": data, "trainer.val_check_interval": None})
+    script = tmp_path / "killer.py"
+    script.write_text(KILLER)
+    argv = ["fit", "geometry", overrides, f"--trainer.default_root_dir={run}"]
+    if resume:
+        argv.append(f"--ckpt_path={run / 'checkpoints' / 'last.ckpt'}")
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(REPO / "tests")}
+    result = subprocess.run([PY, str(script), *argv], cwd=tmp_path, env=env, capture_output=True, text=True,
+                            timeout=300)
+    return result, run
+
+
+def test_kill_9_at_an_epoch_end_resumes_with_the_right_epoch(tmp_path):
+    straight, run_a = _fault_run(tmp_path, "straight")
+    assert straight.returncode == 0, straight.stderr[-2000:]
+    killed, run_b = _fault_run(tmp_path, "killed", kill={"step": 5})
+    assert killed.returncode == -signal.SIGKILL
+    at_kill = torch.load(run_b / "checkpoints" / "last.ckpt", weights_only=True)
+    assert at_kill["global_step"] == 4 and at_kill["loops"]["fit_loop"]["epoch_loop.batch_progress"]["is_last_batch"]
+    resumed, _ = _fault_run(tmp_path, "killed", resume=True)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    a = torch.load(run_a / "checkpoints" / "last.ckpt", weights_only=True)
+    b = torch.load(run_b / "checkpoints" / "last.ckpt", weights_only=True)
+    assert a["global_step"] == b["global_step"] == 8
+    assert a["epoch"] == b["epoch"] == 1
+    for key, value in a["state_dict"].items():
+        assert torch.equal(value, b["state_dict"][key]), key
+
+    def epochs(run: Path) -> dict[int, str]:
+        rows = [r for f in sorted(run.glob("run/csv/version_*/metrics.csv")) for r in csv.DictReader(f.open())]
+        return {int(r["step"]): r["epoch"] for r in rows if r.get("epoch")}
+
+    assert epochs(run_a) == epochs(run_b), "the resumed run logs other epochs than the straight one"
+
+
+def test_kill_9_during_a_checkpoint_write_loses_nothing_and_leaves_nothing(tmp_path):
+    killed, run = _fault_run(tmp_path, "run", kill={"step": 8, "during_save": True})
+    assert killed.returncode == -signal.SIGKILL
+    folder = run / "checkpoints"
+    stale = [p for p in folder.iterdir() if p.name.startswith(".")]
+    assert stale, "the kill should have left the temporary file of the interrupted write"
+    assert torch.load(folder / "last.ckpt", weights_only=True)["global_step"] == 4, "the previous checkpoint was lost"
+    resumed, _ = _fault_run(tmp_path, "run", resume=True)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert not [p for p in folder.iterdir() if p.name.startswith(".")], "stale temporaries were not removed"
+    assert torch.load(folder / "last.ckpt", weights_only=True)["global_step"] == 8
+
+
+def test_skipped_non_finite_steps_log_nan_not_an_older_value(tmp_path):
+    from lightning.pytorch.loggers import CSVLogger
+
+    from test_training import NaNLoss, small_data
+    from vggt_ft.tasks.geometry import GeometryTask
+
+    task = GeometryTask(VGGTBackbone("tiny", trainable="full", verbose=False), loss=NaNLoss({1, 2}))
+    logger = CSVLogger(tmp_path, name="csv")
+    L.Trainer(max_steps=4, limit_val_batches=0, logger=logger, log_every_n_steps=1, enable_checkpointing=False,
+              enable_progress_bar=False, enable_model_summary=False, accelerator="cpu",
+              default_root_dir=tmp_path).fit(task, datamodule=small_data())
+    rows = list(csv.DictReader(open(Path(logger.log_dir) / "metrics.csv")))
+    losses = [r["train/loss"] for r in rows if r.get("train/loss")]
+    assert len(losses) >= 4, rows
+    finite = [float(v) for v in losses if np.isfinite(float(v))]
+    assert len(finite) == len(losses) - 2 and len(set(finite)) == len(finite), f"a finite value repeated: {losses}"
+    assert any(r.get("train/nonfinite_steps") == "2.0" for r in rows)
