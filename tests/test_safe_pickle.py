@@ -386,3 +386,231 @@ def test_empty_and_zero_d_arrays_round_trip():
             np.testing.assert_array_equal(out[key], data[key])
             assert out[key].shape == data[key].shape and out[key].dtype == data[key].dtype
         assert out["empty_bytes"] == b""
+
+
+# --- Every opcode that calls or builds goes through the same check (security issue: INST / OBJ) -------------------
+#
+# INST and OBJ used to reach the pure unpickler's ``_instantiate``, which calls ``klass(*args)`` for any class
+# find_class returned, past the check guarding REDUCE and NEWOBJ: numpy.ndarray((), dtype('O'), buffer=b'AAAAAAAA')
+# then built a 0-d object array whose item pointer came from the file (rc 139 in ``fit tracking``).
+
+_DTYPE_O = b"cnumpy\ndtype\n(VO8\nI00\nI01\ntR"  # numpy.dtype('O8', False, True): allowed in .npy payloads
+
+
+def _bytes_arg(protocol: int, data: bytes) -> bytes:
+    if protocol == 0:  # how protocols <= 2 write bytes: _codecs.encode(str, 'latin1')
+        return b"c_codecs\nencode\n(V" + data + b"\nVlatin1\ntR"
+    return b"C" + bytes([len(data)]) + data
+
+
+def _ndarray_call(opcode: str, protocol: int, dtype: bytes = _DTYPE_O) -> bytes:
+    head = b"" if protocol == 0 else b"\x80" + bytes([protocol])
+    args = b")" + dtype + _bytes_arg(protocol, b"AAAAAAAA")  # ((), dtype, b'AAAAAAAA')
+    if opcode == "INST":
+        return head + b"(" + args + b"inumpy\nndarray\n."
+    return head + b"(cnumpy\nndarray\n" + args + b"o."  # OBJ: MARK class args... OBJ
+
+
+@pytest.mark.parametrize("protocol", [0, 2])
+@pytest.mark.parametrize("opcode", ["INST", "OBJ"])
+def test_ndarray_from_a_buffer_by_inst_or_obj_is_refused_in_subprocess(tmp_path, opcode, protocol):
+    payload = _ndarray_call(opcode, protocol)
+    npy = tmp_path / "seq.npy"
+    _write_npy_object_holder(npy, payload)
+    proc = _run_child("npy", npy)
+    assert proc.returncode == 0, f"child exited {proc.returncode}\nstdout: {proc.stdout}\nstderr: {proc.stderr}"
+    assert proc.stdout.startswith(f"REFUSED: {npy}: ")
+    assert f"{opcode} may not call numpy.ndarray" in proc.stdout
+    # The same pickle alone (no object dtypes outside .npy payloads), and with a plain dtype: numpy.ndarray is a
+    # value for _reconstruct, never something a pickle may call.
+    for name, blob in (("plain.pkl", payload), ("f8.pkl", _ndarray_call(opcode, protocol, b"cnumpy\ndtype\n(Vf8\ntR"))):
+        pkl = tmp_path / name
+        pkl.write_bytes(blob)
+        proc = _run_child("pkl", pkl)
+        assert proc.returncode == 0, f"child exited {proc.returncode}\nstdout: {proc.stdout}\nstderr: {proc.stderr}"
+        assert proc.stdout.startswith(f"REFUSED: {pkl}: ")
+    assert f"{opcode} may not call numpy.ndarray" in proc.stdout
+
+
+def _assert_clean_refusal(err: pytest.ExceptionInfo, path, *fragments: str) -> str:
+    exc = err.value
+    assert type(exc) is pickle.UnpicklingError  # one type: not a subclass, not a KeyError / EOFError / ...
+    msg = str(exc)
+    assert msg.startswith(f"{path}: "), msg
+    assert exc.__context__ is None and exc.__cause__ is None and exc.__suppress_context__, msg
+    for fragment in fragments:
+        assert fragment in msg, msg
+    return msg
+
+
+def test_forbidden_global_names_global_and_file_without_a_key_error_behind(tmp_path):
+    # The CLI printed ``error: ('posix', 'system')``: it dug the KeyError out of __context__.
+    path = tmp_path / "evil.pkl"
+    path.write_bytes(b"cposix\nsystem\n(Vtouch pwned\ntR.")
+    with pytest.raises(pickle.UnpicklingError) as err:
+        safe_load_pickle(path)
+    _assert_clean_refusal(err, path, "forbidden global 'posix.system'")
+    npy = tmp_path / "evil.npy"
+    _write_npy_object_holder(npy, b"cposix\nsystem\n(Vtouch pwned\ntR.")
+    with pytest.raises(pickle.UnpicklingError) as err:
+        safe_load_npy_pickle(npy)
+    _assert_clean_refusal(err, npy, "forbidden global 'posix.system'")
+
+
+_BIG = struct.pack("<Q", 10**12)
+
+# Malformed or hostile pickles, each refused as one clean UnpicklingError saying what is wrong.
+_MALFORMED = {
+    "empty": (b"", "ends before its STOP"),
+    "no_stop": (b"\x80\x02K\x01", "ends before its STOP"),
+    "truncated_binbytes": (b"\x80\x03B\x10\x00\x00\x00abc", "BINBYTES wants 16 bytes, 3 left"),
+    "truncated_binint": (b"\x80\x02J\x01\x00", "truncated"),
+    "stack_underflow": (b"\x80\x02R.", "stack or mark underflow"),
+    "mark_underflow": (b"\x80\x02t.", "stack or mark underflow"),
+    "memo_miss": (b"\x80\x02h\x07.", "Memo value not found"),
+    "unknown_opcode": (b"\x80\x02\xff.", "unknown opcode 0xff"),
+    "bad_protocol": (b"\x80\x09N.", "unsupported pickle protocol"),
+    "stack_global_not_str": (b"\x80\x04K\x01K\x02\x93.", "STACK_GLOBAL requires str"),
+    "global_not_utf8": (b"c\xff\xfe\nx\n.", "UnicodeDecodeError"),
+    "binbytes8_1e12": (b"\x80\x04\x8e" + _BIG + b"abc", "BINBYTES8 wants 1000000000000 bytes"),
+    "bytearray8_1e12": (b"\x80\x05\x96" + _BIG + b"abc", "BYTEARRAY8 wants 1000000000000 bytes"),
+    "binunicode8_1e12": (b"\x80\x04\x8d" + _BIG + b"abc", "BINUNICODE8 wants 1000000000000 bytes"),
+    "frame_1e12": (b"\x80\x04\x95" + _BIG + b"N.", "FRAME wants 1000000000000 bytes"),
+    "long4_2g": (b"\x80\x02\x8b\xff\xff\xff\x7fx", "LONG4 of 2147483647 bytes"),
+    "int_text_1e5_digits": (b"I" + b"7" * 100_000 + b"\n.", "INT with a 100001-character number"),
+    "bytes_of_1e12": (b"c__builtin__\nbytes\n(L1000000000000L\ntR.", "bytes(1000000000000,) is not allowed"),
+    "bytearray_rot13": (b"c__builtin__\nbytearray\n(Vabc\nVrot13\ntR.", "bytearray('abc', 'rot13') is not allowed"),
+    "codecs_error_handler": (b"c_codecs\nencode\n(Vabc\nVlatin1\nVnamereplace\ntR.", "only allowed on str with latin1"),
+    "set_of_lists_by_newobj": (b"\x80\x02c__builtin__\nfrozenset\n]]a\x85\x81.", "malformed pickle (TypeError"),
+    "newobj_ex_kwargs": (b"\x80\x04c__builtin__\nset\n)}\x8c\x01kK\x01s\x92.", "keyword arguments"),
+    "dict_odd_items": (b"\x80\x02(K\x01d.", "odd number of items"),
+    "append_to_dict": (b"\x80\x02}K\x01a.", "APPEND on <dict of 0> (only on a list)"),
+    "setitem_on_list": (b"\x80\x02]K\x01K\x02s.", "SETITEM on [] (only on a dict)"),
+    "setitem_on_bytearray": (b"\x80\x05\x96\x02" + bytes(7) + b"abK\x00K\x01s.", "SETITEM on bytearray"),
+    "additems_to_frozenset": (b"\x80\x04(\x91(K\x01\x90.", "ADDITEMS on <frozenset of 0> (only on a set)"),
+    "build_on_list": (b"\x80\x02]}b.", "BUILD on [] is not allowed"),
+    "ext1": (b"\x80\x02\x82\x01.", "opcode EXT1 is not allowed"),
+    "ext4": (b"\x80\x02\x84\x01\x00\x00\x00.", "opcode EXT4 is not allowed"),
+    "next_buffer": (b"\x80\x05\x97.", "opcode NEXT_BUFFER is not allowed"),
+    "readonly_buffer": (b"\x80\x05C\x01a\x98.", "opcode READONLY_BUFFER is not allowed"),
+    "persid": (b"Pfoo\n.", "persistent ids are not allowed"),
+    "binpersid": (b"\x80\x02K\x01Q.", "persistent ids are not allowed"),
+    "inst_typed_dtype_class": (b"(inumpy.dtypes\nFloat32DType\n.", "INST may not call numpy.dtypes.Float32DType"),
+    "obj_frombuffer": (b"(cnumpy\nfrombuffer\nC\x08AAAAAAAAo.", "forbidden global 'numpy.frombuffer'"),
+    "reduce_args_not_tuple": (b"\x80\x02c__builtin__\nset\n]R.", "arguments must be a tuple"),
+    "reconstruct_non_empty": (
+        b"\x80\x02cnumpy.core.multiarray\n_reconstruct\ncnumpy\nndarray\nJ\x00\xca\x9a\x3b\x85C\x01b\x87R.",
+        "only (numpy.ndarray, an empty shape, typecode)"),
+    "put_huge_index": (b"Np99999999999999\n.", "PUT index 99999999999999 out of range"),
+    "tuple_key_too_big": (b"\x80\x02}K\x01" + b"2\x86" * 20 + b"Ns.", "a tuple of more than 256 items"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(_MALFORMED))
+def test_malformed_pickle_is_one_clean_error(tmp_path, name):
+    blob, fragment = _MALFORMED[name]
+    path = tmp_path / f"{name}.pkl"
+    path.write_bytes(blob)
+    with pytest.raises(pickle.UnpicklingError) as err:
+        safe_load_pickle(path)
+    _assert_clean_refusal(err, path, fragment, "near pickle byte")
+
+
+def test_registered_copyreg_extension_is_refused():
+    # EXT1 hands out copyreg's cached object without asking find_class: one cached by an earlier (unsafe) load of
+    # os.system would have come straight out.
+    import copyreg
+
+    code = 0x7FF3
+    copyreg.add_extension("os", "system", code)
+    try:
+        assert pickle.loads(b"\x80\x02\x83" + struct.pack("<H", code) + b".") is os.system  # now cached
+        with pytest.raises(pickle.UnpicklingError) as err:
+            safe_load_pickle(io.BytesIO(b"\x80\x02\x83" + struct.pack("<H", code) + b"."))
+        _assert_clean_refusal(err, "<stream>", "opcode EXT2 is not allowed")
+    finally:
+        copyreg.remove_extension("os", "system", code)
+        copyreg.clear_extension_cache()
+
+
+class _Stream:
+    """A file without seek/tell that records the largest read asked of it."""
+
+    def __init__(self, data: bytes) -> None:
+        self._f = io.BytesIO(data)
+        self.largest = 0
+
+    def read(self, n: int = -1) -> bytes:
+        self.largest = max(self.largest, n)
+        return self._f.read(n)
+
+    def readline(self) -> bytes:
+        return self._f.readline()
+
+
+def test_length_fields_never_size_a_read():
+    # A seekable file is checked against its size; a stream that cannot tell is read in chunks.
+    big = np.arange(3 << 18, dtype=np.float32)  # 3 MiB of data in one BINBYTES
+    for protocol in (2, 4, 5):
+        stream = _Stream(pickle.dumps({"points": big}, protocol=protocol))
+        np.testing.assert_array_equal(safe_load_pickle(stream)["points"], big)
+    for blob in (b"\x80\x04\x8e" + _BIG + b"abc", b"\x80\x05\x96" + _BIG + b"abc", b"\x80\x04\x95" + _BIG + b"N."):
+        stream = _Stream(blob)
+        with pytest.raises(pickle.UnpicklingError, match="wants 1000000000000 bytes"):
+            safe_load_pickle(stream)
+        assert stream.largest <= 1 << 20
+
+
+def test_copying_one_memoised_buffer_many_times_is_refused():
+    # 1 MiB in the file, copied 4000 times by bytearray(...): 4 GB from a 1 MB pickle.
+    blob = b"\x80\x04B" + struct.pack("<I", 1 << 20) + b"x" * (1 << 20) + b"q\x00](" + (
+        b"c__builtin__\nbytearray\nh\x00\x85R" * 4000) + b"e."
+    with pytest.raises(pickle.UnpicklingError, match="builds far more data than it holds"):
+        safe_load_pickle(io.BytesIO(blob))
+
+
+def test_deep_or_exponential_tuple_keys_are_refused_in_subprocess(tmp_path):
+    # hash() of a tuple recurses in C without a depth check: a key nested 200k deep overflowed the C stack
+    # (the C unpickler crashes the same way), and a key of 2**60 shared nodes would hash forever.
+    for name, key in (("deep", b"N" + b"\x85" * 200_000), ("dag", b"K\x01" + b"2\x86" * 60)):
+        path = tmp_path / f"{name}.pkl"
+        path.write_bytes(b"\x80\x02}" + key + b"Ns.")
+        proc = _run_child("pkl", path)
+        assert proc.returncode == 0, f"child exited {proc.returncode}\nstderr: {proc.stderr}"
+        assert proc.stdout.startswith(f"REFUSED: {path}: ") and "a tuple of more than 256 items" in proc.stdout
+
+
+@pytest.mark.parametrize("protocol", [0, 1])
+def test_old_protocols_round_trip(tmp_path, protocol):
+    rng = np.random.default_rng(3)
+    swapped = ">" if sys.byteorder == "little" else "<"
+    data = {"bear": _video(rng), "half": np.arange(4, dtype=np.float16), "be": np.arange(3, dtype=f"{swapped}i4"),
+            "scalars": [np.float32(1.5), np.int64(-3), np.bool_(True), np.str_(""), np.bytes_(b"")],
+            "set": {1, 2}, "fs": frozenset({"a"}), "b": b"\x00\xff", "ba": bytearray(b"ab")}
+    path = tmp_path / "old.pkl"
+    path.write_bytes(pickle.dumps(data, protocol=protocol))
+    out, ref = safe_load_pickle(path), pickle.loads(path.read_bytes())
+    _assert_videos_equal(out["bear"], ref["bear"])
+    for key in ("half", "be"):
+        np.testing.assert_array_equal(out[key], ref[key])
+        assert out[key].dtype.str == ref[key].dtype.str
+    assert out["scalars"] == ref["scalars"] and [type(x) for x in out["scalars"]] == [type(x) for x in ref["scalars"]]
+    assert (out["set"], out["fs"], out["b"], out["ba"]) == (ref["set"], ref["fs"], ref["b"], ref["ba"])
+
+
+def test_npy_header_errors_are_value_errors_naming_the_file(tmp_path):
+    cases = {
+        "token.npy": b"\x93NUMPY\x01\x00\x20\x00{'descr': '<f8', 'shape': (" + b" " * 17 + b"\n",
+        "deep.npy": b"\x93NUMPY\x01\x00\x00\x04{'descr': '<f8', 'fortran_order': False, 'shape': ("
+                    + b"-" * 950 + b"1,), }\n",
+    }
+    for name, blob in cases.items():
+        (tmp_path / name).write_bytes(blob)
+    # header promises 10**12 floats, file holds none: refused before np.load allocates 8 TB
+    np.lib.format.write_array_header_1_0(open(tmp_path / "huge.npy", "wb"),
+                                         {"descr": "<f8", "fortran_order": False, "shape": (10**12,)})
+    for name in (*cases, "huge.npy"):
+        with pytest.raises(ValueError) as err:
+            safe_load_npy_pickle(tmp_path / name)
+        assert type(err.value) is ValueError and str(err.value).startswith(f"{tmp_path / name}: ")
+        assert err.value.__context__ is None

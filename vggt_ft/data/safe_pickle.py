@@ -340,10 +340,13 @@ class SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
         try:
             return self._load()
         except Exception as exc:  # noqa: BLE001 - every failure becomes one error type, raised below
-            err = pickle.UnpicklingError(self._error_message(exc))
+            try:
+                message = self._error_message(exc)
+            except Exception:  # noqa: BLE001 - describing the error must not become the error
+                message = f"{self.source}: malformed pickle ({type(exc).__name__})"
             self.stack, self.metastack = [], []  # drop what a hostile pickle built before the error
         # Raised outside the handler: no __context__ for anyone to dig a bare KeyError out of.
-        raise err from None
+        raise pickle.UnpicklingError(message) from None
 
     def _load(self) -> Any:
         self._position = _Position(self._file)
@@ -372,12 +375,12 @@ class SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
             what = exc.what
         else:
             try:
-                detail = str(exc)
+                msg = str(exc)[:200]
             except Exception:  # noqa: BLE001
-                detail = ""
-            detail = f"{type(exc).__name__}: {detail[:200]}" if detail else type(exc).__name__
+                msg = ""
+            detail = f"{type(exc).__name__}: {msg}" if msg else type(exc).__name__
             if isinstance(exc, pickle.UnpicklingError):  # the pure unpickler's own checks (memo, frames, ...)
-                what = f"malformed pickle: {detail[len('UnpicklingError: '):]}"
+                what = f"malformed pickle: {msg or 'unpickling error'}"
             elif isinstance(exc, RecursionError):
                 what = f"malformed pickle: nested too deeply ({detail})"
             elif isinstance(exc, MemoryError):
