@@ -75,24 +75,19 @@ data:
 trainer:
   max_steps: 300
   val_check_interval: 100
-  check_val_every_n_epoch: null
-  log_every_n_steps: 10
   precision: 32-true               # bf16-mixed on GPUs (the paper preset)
   accelerator: auto
   devices: 1
-  use_distributed_sampler: false   # SceneDataModule splits batches across ranks itself (same count on every rank)
-  default_root_dir: runs/geometry
+  default_root_dir: runs/geometry        # the run folder: logs, checkpoints/, images/, predictions/
   logger:
     - class_path: vggt_ft.loggers.WandbLogger      # offline unless WANDB_MODE=online or WANDB_API_KEY is set
-      init_args: {save_dir: runs/geometry, name: geometry}
-    - class_path: lightning.pytorch.loggers.CSVLogger
-      init_args: {save_dir: runs/geometry, name: csv}
+      init_args: {name: geometry}
+    - class_path: vggt_ft.loggers.CSVLogger         # <run>/csv/version_N/metrics.csv
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # the best so far, judged at each validation
-      init_args: {dirpath: runs/geometry/checkpoints, filename: "best-{step}", monitor: val/abs_rel, mode: min, save_top_k: 1}
+      init_args: {filename: "best-{step}", monitor: val/abs_rel, mode: min, save_top_k: 1}
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # last.ckpt every 100 steps: --ckpt_path last
-      init_args: {dirpath: runs/geometry/checkpoints, save_last: true, save_top_k: 0, every_n_train_steps: 100}
+      init_args: {save_last: true, save_top_k: 0, every_n_train_steps: 100}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}
     - class_path: vggt_ft.tasks.geometry.GeometryPredictionWriter   # acts in `predict` only
-      init_args: {output_dir: runs/geometry/predictions}

@@ -84,23 +84,20 @@ data:
 trainer:
   max_steps: 500
   val_check_interval: 100
-  check_val_every_n_epoch: null
-  log_every_n_steps: 10
   precision: 32-true               # bf16-mixed on GPUs (the paper preset)
   accelerator: auto
   devices: 1
-  default_root_dir: runs/nvs
+  default_root_dir: runs/nvs        # the run folder: logs, checkpoints/, images/, predictions/
   logger:
     - class_path: vggt_ft.loggers.WandbLogger      # offline unless WANDB_MODE=online or WANDB_API_KEY is set
-      init_args: {save_dir: runs/nvs, name: nvs}
-    - class_path: lightning.pytorch.loggers.CSVLogger
-      init_args: {save_dir: runs/nvs, name: csv}
+      init_args: {name: nvs}
+    - class_path: vggt_ft.loggers.CSVLogger         # <run>/csv/version_N/metrics.csv
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # the best so far, judged at each validation
-      init_args: {dirpath: runs/nvs/checkpoints, filename: "best-{step}", monitor: val/psnr, mode: max, save_top_k: 1}
+      init_args: {filename: "best-{step}", monitor: val/psnr, mode: max, save_top_k: 1}
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # last.ckpt every 100 steps: --ckpt_path last
-      init_args: {dirpath: runs/nvs/checkpoints, save_last: true, save_top_k: 0, every_n_train_steps: 100}
+      init_args: {save_last: true, save_top_k: 0, every_n_train_steps: 100}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}
     - class_path: vggt_ft.tasks.nvs.NVSVideoWriter # acts in `vggt-ft predict` only
-      init_args: {output_dir: runs/nvs/predictions, fps: 24}
+      init_args: {fps: 24}

@@ -87,24 +87,20 @@ data:
 trainer:
   max_steps: 300
   val_check_interval: 100
-  check_val_every_n_epoch: null
-  log_every_n_steps: 10
   precision: 32-true               # bf16-mixed on GPUs (the paper preset)
   accelerator: auto
   devices: 1
-  use_distributed_sampler: false   # SceneDataModule splits batches across ranks itself (same count on every rank)
-  default_root_dir: runs/tracking
+  default_root_dir: runs/tracking        # the run folder: logs, checkpoints/, images/, predictions/
   logger:
     - class_path: vggt_ft.loggers.WandbLogger      # offline unless WANDB_MODE=online or WANDB_API_KEY is set
-      init_args: {save_dir: runs/tracking, name: tracking}
-    - class_path: lightning.pytorch.loggers.CSVLogger
-      init_args: {save_dir: runs/tracking, name: csv}
+      init_args: {name: tracking}
+    - class_path: vggt_ft.loggers.CSVLogger         # <run>/csv/version_N/metrics.csv
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # the best so far, judged at each validation
-      init_args: {dirpath: runs/tracking/checkpoints, filename: "best-{step}", monitor: val/AJ, mode: max, save_top_k: 1}
+      init_args: {filename: "best-{step}", monitor: val/AJ, mode: max, save_top_k: 1}
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # last.ckpt every 100 steps: --ckpt_path last
-      init_args: {dirpath: runs/tracking/checkpoints, save_last: true, save_top_k: 0, every_n_train_steps: 100}
+      init_args: {save_last: true, save_top_k: 0, every_n_train_steps: 100}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}
     - class_path: vggt_ft.tasks.tracking.TrackWriter             # used by `vggt-ft predict` only
-      init_args: {out_dir: runs/tracking/predictions, fps: 8}
+      init_args: {fps: 8}

@@ -123,3 +123,32 @@ def test_presets_layer_over_their_recipe(preset, capsys):
         main(["fit", _usage(preset), str(preset), "--print_config"])
     assert exit_info.value.code in (0, None)
     assert yaml.safe_load(capsys.readouterr().out)["model"]["class_path"].startswith("vggt_ft.tasks.")
+
+
+@pytest.mark.parametrize("recipe", RECIPES, ids=lambda p: p.stem)
+def test_recipe_runs_as_shipped_with_its_loggers_and_callbacks(recipe, tmp_path, monkeypatch):
+    """From an empty folder, by name, with the recipe's own loggers (wandb offline, CSV) and callbacks: two
+    validations, example images, the best and the last checkpoint, all under the recipe's one run folder."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    import wandb
+
+    wandb.finish()  # an earlier in-process run would otherwise be reused (one process runs one CLI command)
+    root = yaml.safe_load(recipe.read_text())["trainer"]["default_root_dir"]
+    assert main(["fit", recipe.stem, "--trainer.max_steps=4", "--trainer.val_check_interval=2",
+                 "--trainer.limit_val_batches=1", "--trainer.log_every_n_steps=1",
+                 "--trainer.enable_progress_bar=false"]) == 0
+    wandb.finish()  # as the process's exit would: flushes the offline run file
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["runs"], "the run wrote outside its run folder"
+    run = tmp_path / root
+    assert (run / "checkpoints" / "last.ckpt").is_file()
+    assert list((run / "checkpoints").glob("best-*.ckpt")), "the best checkpoint was not kept"
+    (metrics,) = run.glob("csv/version_*/metrics.csv")
+    rows = list(csv.DictReader(metrics.open()))
+    val_steps = {r["step"] for r in rows for k in r if k.startswith("val/") and not k.startswith("val/loss") and r[k]}
+    assert len(val_steps) >= 2, f"expected two validations, got steps {val_steps}"
+    assert any(r.get("train/loss") for r in rows)
+    assert len({p.name for p in (run / "images").rglob("*.png")}) >= 2, "example images of both validations"
+    (wandb_run,) = run.glob("wandb/offline-run-*")
+    assert list(wandb_run.glob("*.wandb")), "the wandb run holds no data"
+    assert (run / "config.yaml").is_file()

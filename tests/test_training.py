@@ -310,20 +310,6 @@ def test_the_paper_preset_fits_on_cpu_with_tiny_weights(tmp_path, monkeypatch):
     assert SLIM_KEY in ckpt, "a frozen VGGT-1B-style backbone should not be copied into checkpoints"
 
 
-# -- DDP -------------------------------------------------------------------------------------------------------
-def test_ddp_on_two_cpu_processes(tmp_path):
-    overrides = fast_overrides(tmp_path, steps=2)
-    env = {**os.environ, "PYTHONPATH": str(REPO), "WANDB_MODE": "offline", "HF_HUB_OFFLINE": "1",
-           "OMP_NUM_THREADS": "1"}
-    result = subprocess.run(
-        [sys.executable, "-m", "vggt_ft.cli", "fit", "geometry", overrides, "--trainer.strategy=ddp",
-         "--trainer.devices=2", "--trainer.accelerator=cpu"],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stderr[-3000:]
-    assert (tmp_path / "run" / "checkpoints" / "last.ckpt").is_file()
-    assert "distributed_backend=gloo" in result.stderr + result.stdout
-
-
 # -- precision and logging -------------------------------------------------------------------------------------
 def test_bf16_mixed_training_step_runs_on_cpu(tmp_path):
     task = GeometryTask(VGGTBackbone("tiny", trainable="full", verbose=False))

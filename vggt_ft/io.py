@@ -67,6 +67,11 @@ def atomic_write(path: str | Path, write: Callable[[str], None], suffix: str = "
     return path
 
 
+def predictions_dir(output_dir: str | Path | None, trainer) -> Path:
+    """A prediction writer's folder: as given, else ``<trainer.default_root_dir>/predictions`` (the run folder)."""
+    return Path(output_dir) if output_dir is not None else Path(trainer.default_root_dir) / "predictions"
+
+
 def save_npz_atomic(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
     def write(tmp: str) -> None:
         with open(tmp, "wb") as f:

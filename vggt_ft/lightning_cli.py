@@ -38,7 +38,8 @@ TRAINER_DEFAULTS: dict[str, Any] = {
     "logger": [{"class_path": "vggt_ft.loggers.WandbLogger"}, {"class_path": "vggt_ft.loggers.CSVLogger"}],
 }
 # Where an output folder left unset goes, below the run folder: (init_args key, subfolder).
-OUTPUT_DIRS = {"logger": [("save_dir", "")], "callbacks": [("dirpath", "checkpoints"), ("output_dir", "predictions")]}
+OUTPUT_DIRS = {"logger": [("save_dir", "")], "callbacks": [("dirpath", "checkpoints"), ("output_dir", "predictions"),
+                                                            ("out_dir", "predictions")]}
 CHECKPOINT_ALIASES = ("last", "best", "hpc", "registry")
 
 

@@ -35,7 +35,8 @@ class WandbLogger(_LightningWandbLogger):
 
     def __init__(self, name: str | None = None, save_dir: str | None = None, project: str = "vggt-ft",
                  offline: bool | None = None, log_model: bool = False, **kwargs) -> None:
-        save_dir = "." if save_dir is None else save_dir
+        # Absolute: wandb's service process keeps the working folder it started in, and resolves relative paths there.
+        save_dir = os.path.abspath("." if save_dir is None else save_dir)
         os.makedirs(save_dir, exist_ok=True)
         super().__init__(name=name, save_dir=save_dir, project=project,
                          offline=_offline_by_default() if offline is None else offline, log_model=log_model, **kwargs)

@@ -39,19 +39,13 @@ trainer:
   val_check_interval: 800
   precision: bf16-mixed
   accelerator: gpu
-  default_root_dir: runs/geometry-vggt1b
-  logger:
-    - class_path: vggt_ft.loggers.WandbLogger
-      init_args: {save_dir: runs/geometry-vggt1b, name: geometry-vggt1b}
-    - class_path: lightning.pytorch.loggers.CSVLogger
-      init_args: {save_dir: runs/geometry-vggt1b, name: csv}
+  default_root_dir: runs/geometry-vggt1b        # the run folder: logs, checkpoints/, images/, predictions/ (the recipe's loggers follow it)
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # the best so far, judged at each validation
-      init_args: {dirpath: runs/geometry-vggt1b/checkpoints, filename: "best-{step}", monitor: val/auc@30, mode: max,
+      init_args: {filename: "best-{step}", monitor: val/auc@30, mode: max,
                   save_top_k: 1}
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # last.ckpt every 800 steps: --ckpt_path last
-      init_args: {dirpath: runs/geometry-vggt1b/checkpoints, save_last: true, save_top_k: 0, every_n_train_steps: 800}
+      init_args: {save_last: true, save_top_k: 0, every_n_train_steps: 800}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}
     - class_path: vggt_ft.tasks.geometry.GeometryPredictionWriter
-      init_args: {output_dir: runs/geometry-vggt1b/predictions}

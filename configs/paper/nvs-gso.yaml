@@ -82,18 +82,13 @@ trainer:
   precision: bf16-mixed
   accelerator: gpu
   devices: auto
-  default_root_dir: runs/nvs-gso
-  logger:
-    - class_path: vggt_ft.loggers.WandbLogger
-      init_args: {save_dir: runs/nvs-gso, name: nvs-gso}
-    - class_path: lightning.pytorch.loggers.CSVLogger
-      init_args: {save_dir: runs/nvs-gso, name: csv}
+  default_root_dir: runs/nvs-gso        # the run folder: logs, checkpoints/, images/, predictions/ (the recipe's loggers follow it)
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # the best so far, judged at each validation
-      init_args: {dirpath: runs/nvs-gso/checkpoints, filename: "best-{step}", monitor: val/psnr, mode: max, save_top_k: 1}
+      init_args: {filename: "best-{step}", monitor: val/psnr, mode: max, save_top_k: 1}
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # last.ckpt every 2000 steps: --ckpt_path last
-      init_args: {dirpath: runs/nvs-gso/checkpoints, save_last: true, save_top_k: 0, every_n_train_steps: 2000}
+      init_args: {save_last: true, save_top_k: 0, every_n_train_steps: 2000}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}
     - class_path: vggt_ft.tasks.nvs.NVSVideoWriter
-      init_args: {output_dir: runs/nvs-gso/predictions, fps: 24}
+      init_args: {fps: 24}

@@ -88,18 +88,13 @@ trainer:
   log_every_n_steps: 50
   precision: bf16-mixed
   devices: 8
-  default_root_dir: runs/tracking-kubric
-  logger:
-    - class_path: vggt_ft.loggers.WandbLogger
-      init_args: {save_dir: runs/tracking-kubric, name: tracking-kubric}
-    - class_path: lightning.pytorch.loggers.CSVLogger
-      init_args: {save_dir: runs/tracking-kubric, name: csv}
+  default_root_dir: runs/tracking-kubric        # the run folder: logs, checkpoints/, images/, predictions/ (the recipe's loggers follow it)
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # the best so far, judged at each validation
-      init_args: {dirpath: runs/tracking-kubric/checkpoints, filename: "best-{step}", monitor: val/AJ, mode: max, save_top_k: 1}
+      init_args: {filename: "best-{step}", monitor: val/AJ, mode: max, save_top_k: 1}
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint   # last.ckpt every 1000 steps: --ckpt_path last
-      init_args: {dirpath: runs/tracking-kubric/checkpoints, save_last: true, save_top_k: 0, every_n_train_steps: 1000}
+      init_args: {save_last: true, save_top_k: 0, every_n_train_steps: 1000}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}
     - class_path: vggt_ft.tasks.tracking.TrackWriter
-      init_args: {out_dir: runs/tracking-kubric/predictions, fps: 10}
+      init_args: {fps: 10}

@@ -19,21 +19,23 @@ An allow-list of names is not enough. Threats, and what answers each:
   buffer: the only object array allowed is the ``.npy`` 0-d holder, from a one-item list.
 - *Side doors of the pure-Python unpickler.* EXT1/2/4 hand out objects from ``copyreg``'s extension cache without
   asking ``find_class``; APPEND(S) / SETITEM(S) / ADDITEMS call ``append`` / ``extend`` / ``__setitem__`` / ``add``
-  on whatever object is on the stack; persistent ids and out-of-band buffers reach outside the file. EXT* and
-  buffers are refused, persistent ids are refused, and the container opcodes only act on real ``list`` / ``dict`` /
-  ``set`` objects.
+  on whatever object is on the stack; persistent ids and out-of-band buffers reach outside the file. EXT*,
+  buffers and persistent ids are refused, and the container opcodes only act on real ``list`` / ``dict`` / ``set``
+  objects.
 - *Crashing the interpreter without numpy.* Hashing a tuple nested a million deep overflows the C stack (tuple hash
   has no recursion guard), and colliding keys make dict inserts quadratic: dict keys and set members are plain
   scalars and strings, or a bounded number of small tuples / frozensets / complex numbers.
-- *Resource exhaustion.* A length field may ask for 10**12 bytes: no read asks the file for more bytes than it
-  holds, ``_reconstruct`` may only make empty arrays, and the data a pickle builds by calls is bounded by a
+- *Resource exhaustion.* A length field may ask for 10**12 bytes (and file objects allocate what ``read(n)`` asks
+  for before reading): no read asks for more bytes than the file or frame holds, a ``.npy`` header promising more
+  data than the file holds is refused, ``_reconstruct`` may only make empty arrays, numbers written as text and memo
+  indices are bounded, and the data a pickle builds by calls (copies of one memoised buffer, say) is bounded by a
   multiple of the bytes read so far.
 
 Every refusal and every malformed-pickle error (truncation, stack underflow, bad memo index, wrong argument types,
 nesting, memory, decoding) surfaces as :class:`pickle.UnpicklingError` whose message starts with the file path, says
 what is wrong and roughly where, and which carries no ``__context__`` (nothing upstream digs out a bare
-``KeyError``). Loading is as fast as the C unpickler for pickles of large arrays (TAP-Vid), several times slower for
-pickles of many small objects.
+``KeyError``); a bad ``.npy`` header is a ``ValueError``, named the same way. Loading is as fast as the C unpickler
+for pickles of large arrays (TAP-Vid), about ten times slower for pickles of many small objects.
 
 - :func:`safe_load_pickle` ``(path_or_file)``: any pickle built from the allowed objects.
 - :func:`safe_load_npy_pickle` ``(path)``: a ``.npy`` file, either a plain array (returned as ``np.ndarray``) or a
@@ -884,6 +886,25 @@ class SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
     del _op, _code
 
 
+def _reaches(root: Any, target: Any) -> bool:
+    """Whether ``target`` is inside ``root``'s containers (walked iteratively, each container once: a pickle can
+    nest a million deep or share one list exponentially often)."""
+    seen: set[int] = set()
+    todo = [root]
+    while todo:
+        obj = todo.pop()
+        if obj is target:
+            return True
+        if type(obj) in (dict, list, tuple, set, frozenset) and id(obj) not in seen:
+            seen.add(id(obj))  # (ids of objects the structure keeps alive: stable during the walk)
+            if type(obj) is dict:
+                todo.extend(obj.keys())
+                todo.extend(obj.values())
+            else:
+                todo.extend(obj)
+    return False
+
+
 def safe_load_pickle(path_or_file: str | os.PathLike | IO[bytes]) -> Any:
     """Unpickle a file (path or binary file object) allowing only numpy arrays and builtin containers.
 
@@ -960,7 +981,10 @@ def safe_load_npy_pickle(path: str | os.PathLike) -> dict | np.ndarray:
         unpickler = SafeUnpickler(f, source=str(path), allow_object=True)
         payload = unpickler.load()
     if isinstance(payload, np.ndarray) and payload.shape == () and payload.dtype == np.dtype("O"):
-        payload = payload.item()
+        holder, payload = payload, payload.item()
+        # The memo can put the holder inside the dict it holds (a SETITEM after its BUILD).
+        if _reaches(payload, holder):
+            raise ValueError(f"{path}: the pickled object array holds itself; expected a dict of arrays")
     elif unpickler.object_arrays:
         raise ValueError(f"{path}: an object array inside the pickled payload; only the 0-d holder may be one")
     if not isinstance(payload, dict):

@@ -45,6 +45,12 @@ class NonFiniteLossError(RuntimeError):
     pass
 
 
+def _loss_names(stage: str, losses: dict[str, Tensor]) -> dict[str, Tensor]:
+    """``{stage}/loss`` for the optimised total, ``{stage}/loss/<term>`` for its terms: apart from the metrics
+    (``{stage}/<metric>``), which are per-scene and rank-independent where batch-mean losses are not."""
+    return {f"{stage}/loss" if k == "loss" else f"{stage}/loss/{k}": v for k, v in losses.items()}
+
+
 def _finish_epoch_on_resume(checkpoint: dict) -> None:
     """Work around Lightning (2.6) counting an epoch twice when a run resumes from a checkpoint written at the last
     batch of an epoch (``every_n_train_steps`` landing there, then ``kill -9``): its fit loop marks the epoch
@@ -130,10 +136,11 @@ class TaskModule(L.LightningModule):
         if finite.item() < 1:
             bad = [k for k, v in losses.items() if not torch.isfinite(v.detach()).all()]
             # Logged as they are (NaN / inf), so a skipped step never shows an older step's finite values.
-            self.log_dict({f"train/{k}": v.detach().float() for k, v in losses.items()}, batch_size=bs)
+            self.log_dict(_loss_names("train", {k: v.detach().float() for k, v in losses.items()}), batch_size=bs)
             self._count_nonfinite(f"a non-finite loss (terms {bad})")
             return None  # Lightning skips backward and the optimiser step
-        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, prog_bar=False, batch_size=bs)
+        self.log_dict(_loss_names("train", {k: v.detach() for k, v in losses.items()}), prog_bar=False,
+                      batch_size=bs)
         self.log("train_loss", loss.detach(), prog_bar=True, logger=False, batch_size=bs)
         return loss
 
@@ -166,7 +173,7 @@ class TaskModule(L.LightningModule):
     def _eval_step(self, batch: dict, batch_idx: int, stage: str) -> dict:
         losses, outputs = self.compute_loss(batch, stage)
         bs = self._batch_size(batch)
-        self.log_dict({f"{stage}/{k}": v.detach() for k, v in losses.items()}, batch_size=bs, sync_dist=True)
+        self.log_dict(_loss_names(stage, {k: v.detach() for k, v in losses.items()}), batch_size=bs, sync_dist=True)
         self.update_metrics(batch, outputs, stage)
         return outputs
 

@@ -9,7 +9,6 @@ VGGT predicts.
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -19,7 +18,7 @@ from torch import Tensor, nn
 
 from vggt_ft.backbone.geometry import pose_encoding_to_extri_intri
 from vggt_ft.backbone.module import VGGTBackbone
-from vggt_ft.io import save_npz_atomic
+from vggt_ft.io import predictions_dir, save_npz_atomic
 from vggt_ft.loggers import colorize, log_images, to_uint8
 from vggt_ft.tasks.base import TaskModule
 
@@ -124,16 +123,17 @@ class GeometryPredictionWriter(BasePredictionWriter):
     camera-from-world, frame 0's coordinates), intrinsics, pose_enc, depth, depth_conf, world_points, ...
     """
 
-    def __init__(self, output_dir: str = "runs/geometry/predictions") -> None:
+    def __init__(self, output_dir: str | None = None) -> None:
+        """``output_dir``: ``None`` puts predictions in ``<run folder>/predictions``."""
         super().__init__(write_interval="batch")
-        self.output_dir = Path(output_dir)
+        self.output_dir = output_dir
 
     def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx,
                            dataloader_idx=0) -> None:
         names = prediction.pop("names")
         for i, name in enumerate(names):
             arrays = {k: v[i].float().cpu().numpy() for k, v in prediction.items()}
-            save_npz_atomic(self.output_dir / f"{name}.npz", arrays)
+            save_npz_atomic(predictions_dir(self.output_dir, trainer) / f"{name}.npz", arrays)
 
 
 def camera_top_view(pred_extrinsics: Tensor, gt_extrinsics: Tensor, size: int = 256) -> np.ndarray:

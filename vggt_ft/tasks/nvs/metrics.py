@@ -208,7 +208,8 @@ class NVSMetrics(Metric):
                 self.lpips.append(net(*flat).double())
 
     def compute(self) -> dict[str, torch.Tensor]:
-        if not self.scene:
+        # After a DDP sync torchmetrics has already concatenated list states into one tensor.
+        if (self.scene.numel() == 0) if isinstance(self.scene, torch.Tensor) else not self.scene:
             raise RuntimeError("NVSMetrics.compute() before any update(): no images to average")
         keys = dim_zero_cat(self.scene)
         _, scene_of_image = torch.unique(keys, return_inverse=True)

@@ -31,7 +31,7 @@ from torch.utils.data import Dataset
 
 from vggt_ft.images import IMAGE_EXTENSIONS
 from vggt_ft.data.transforms import resize_crop
-from vggt_ft.io import write_mp4, write_png
+from vggt_ft.io import predictions_dir, write_mp4, write_png
 
 from .data import NVSDataError, load_rgb
 from .rays import SCALE_MODES, normalize_cameras
@@ -200,14 +200,14 @@ class NVSVideoWriter(BasePredictionWriter):
     """Writes each predicted scene (``NVSTask.predict_step``'s output) as PNG frames and an MP4.
 
     Args:
-        output_dir: where ``<name>/frame_*.png`` and ``<name>.mp4`` go.
+        output_dir: where ``<name>/frame_*.png`` and ``<name>.mp4`` go (``None``: ``<run folder>/predictions``).
         fps: video frame rate.
         video: also write the MP4 (else PNGs only).
     """
 
-    def __init__(self, output_dir: str = "runs/nvs/predictions", fps: float = 24.0, video: bool = True) -> None:
+    def __init__(self, output_dir: str | None = None, fps: float = 24.0, video: bool = True) -> None:
         super().__init__(write_interval="batch")
-        self.output_dir, self.fps, self.video = Path(output_dir), float(fps), bool(video)
+        self.output_dir, self.fps, self.video = output_dir, float(fps), bool(video)
 
     def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx,
                            dataloader_idx=0) -> None:
@@ -215,9 +215,9 @@ class NVSVideoWriter(BasePredictionWriter):
         names = prediction.get("name") or [f"scene_{batch_idx:04d}_{b}" for b in range(images.shape[0])]
         if isinstance(names, str):
             names = [names]
+        out = predictions_dir(self.output_dir, trainer)
         for b, name in enumerate(names):
             name = str(name).replace("/", "_")
-            written = write_frames(images[b], self.output_dir / name,
-                                   self.output_dir / f"{name}.mp4" if self.video else None, self.fps)
-            print(f"vggt-ft predict: wrote {len(images[b])} frames of {name} to {self.output_dir / name}"
+            written = write_frames(images[b], out / name, out / f"{name}.mp4" if self.video else None, self.fps)
+            print(f"vggt-ft predict: wrote {len(images[b])} frames of {name} to {out / name}"
                   + (f" and {written[-1]}" if self.video else ""))

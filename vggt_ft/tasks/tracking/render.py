@@ -23,7 +23,7 @@ from lightning.pytorch.callbacks import BasePredictionWriter
 from torch.utils.data import Dataset
 
 from vggt_ft.images import read_image_file
-from vggt_ft.io import save_npz_atomic, write_mp4
+from vggt_ft.io import predictions_dir, save_npz_atomic, write_mp4
 from vggt_ft.loggers import to_uint8
 
 __all__ = ["TrackWriter", "VideoQueries", "compare_tracks", "draw_tracks", "grid_queries", "read_video",
@@ -221,10 +221,10 @@ class TrackWriter(BasePredictionWriter):
         trail: frames of track history drawn.
     """
 
-    def __init__(self, out_dir: str = "predictions", fps: float = 10.0, write_video: bool = True,
+    def __init__(self, out_dir: str | None = None, fps: float = 10.0, write_video: bool = True,
                  scale: float | None = None, trail: int = 8) -> None:
         super().__init__(write_interval="batch")
-        self.out_dir = Path(out_dir)
+        self.out_dir = out_dir  # None: <run folder>/predictions
         self.fps, self.write_video, self.scale, self.trail = float(fps), bool(write_video), scale, int(trail)
         self.written: list[Path] = []
 
@@ -234,7 +234,7 @@ class TrackWriter(BasePredictionWriter):
         names = batch.get("name") or [f"video_{batch_idx:05d}_{b}" for b in range(len(prediction["tracks"]))]
         names = [names] if isinstance(names, str) else list(names)
         for b, name in enumerate(names):
-            stem = self.out_dir / _safe_name(name)
+            stem = predictions_dir(self.out_dir, trainer) / _safe_name(name)
             arrays = {"tracks": prediction["tracks"][b], "visibility": prediction["visibility"][b],
                       "queries": batch["queries"][b]}
             if "tracks" in batch:
