@@ -13,13 +13,17 @@ Three generators, all seeded (the same cases every run):
   length, ``None`` in a dtype state replaced by forged fields, one opcode swapped for another, a hostile fragment
   spliced in, a ``.npy`` header rewritten.
 
-A child process (tests/_pickle_fuzz_child.py) loads each case from a file and reports one line per case. A child
-killed by a signal (or hanging past the batch timeout) has its batch re-run case by case, each in a fresh child, and
-the crashing input is reported as hex. Findings: a crash, a hang or a case slower than 5 s, a marker file created (code
-ran), an exception other than ``pickle.UnpicklingError`` / ``ValueError``, an error whose message does not start with
-the file path or that carries a ``__context__``, a MemoryError (a length field was believed), or a loaded object of a
-type outside dict/list/tuple/str/bytes/numbers/None/set/frozenset/slice, non-object arrays, dtypes and numpy scalars
-(and the allow-listed globals as values).
+A hand-made hostile corpus adds what random generation rarely hits: lengths of 10**12 bytes, copy bombs, colliding
+and deeply nested dict keys, nested object arrays.
+
+A child process (tests/_pickle_fuzz_child.py) loads each case from a file and reports one line per case, before
+starting the next. When a child is killed by a signal (or hangs past the batch timeout), the case it died on is re-run
+alone in a fresh child (and, if that one survives, each earlier case of the batch alone), the rest of the batch goes
+to another child, and the crashing input is reported as hex. Findings: a crash, a hang or a case slower than 5 s, a
+marker file created (code ran), an exception other than ``pickle.UnpicklingError`` / ``ValueError``, an error whose
+message does not start with the file path or that carries a ``__context__``, a MemoryError (a length field was
+believed), or a loaded object of a type outside dict/list/tuple/str/bytes/numbers/None/set/frozenset/slice,
+non-object arrays, honest dtypes and numpy scalars (and the allow-listed globals as values).
 
 ``VGGT_FT_FUZZ_CASES`` sets the number of cases of the default test, ``VGGT_FT_FUZZ_SEED`` its seed;
 the ``slow`` test runs 40k other cases.
@@ -36,6 +40,7 @@ import os
 import pickle
 import pickletools
 import random
+import re
 import struct
 import subprocess
 import sys
@@ -722,10 +727,46 @@ def make_cases(n: int, seed: int, marker_dir: Path) -> list[Case]:
 
 # --- the crash-safe harness ----------------------------------------------------------------------------------------
 
+_CAUSES = [  # (regular expression on the message, cause): how refusals came about, for the summary
+    (r"^(APPENDS?|SETITEMS?|ADDITEMS) on|^BUILD on|\w+ with an odd number|OBJ without", "container / BUILD target"),
+    (r"not a valid \.npy|\.npy header|truncated \.npy|unreadable \.npy", ".npy header / data size"),
+    (r"truncated pickle", "truncated, or a length beyond the file"),
+    (r"forbidden global", "forbidden global"),
+    (r"\w+ may not call", "call of a non-allowed callable"),
+    (r"(REDUCE|NEWOBJ|NEWOBJ_EX|INST|OBJ): |arguments must be a tuple|keyword arguments", "builtin call arguments"),
+    (r"(structured/void|object|unsupported) dtype spec|numpy\.dtype\(|invalid dtype spec", "numpy.dtype arguments"),
+    (r"dtype dtype\(.*unexpected dtype state", "forged dtype state"),
+    (r"_reconstruct", "_reconstruct arguments"),
+    (r"ndarray|BUILD on an array", "array state (dtype, shape, data length)"),
+    (r"numpy scalar", "numpy scalar arguments"),
+    (r"_frombuffer", "_frombuffer arguments"),
+    (r"_codecs\.encode", "_codecs.encode arguments"),
+    (r"malformed pickle: stack or mark", "wrapped IndexError (stack/mark underflow)"),
+    (r"malformed pickle: nested", "wrapped RecursionError"),
+    (r"ran out of memory", "wrapped MemoryError"),
+    (r"malformed pickle: ", "the pure unpickler's own checks (memo, frames, STACK_GLOBAL)"),
+    (r"(truncated or )?malformed pickle \((\w+)", None),  # wrapped <exception type>
+    (r"opcode \w+ is not allowed|unknown opcode|persistent ids", "refused / unknown opcode"),
+    (r"a new frame begins", "the pure unpickler's own checks (memo, frames, STACK_GLOBAL)"),
+    (r"dict key or set member|more than \d+ dict keys", "dict key / set member bound"),
+    (r"builds far more data", "work budget"),
+    (r"with a \d+-character number|LONG4 of|index .* out of range|negative length", "number / memo index bound"),
+    (r"object array|holds .*expected a dict", "object holder check"),
+]
+
+
+def _cause(detail: str) -> str:
+    for pattern, cause in _CAUSES:
+        m = re.match(pattern, detail) or (re.search(pattern, detail) if cause is not None else None)
+        if m:
+            return cause or f"wrapped {'struct.error' if m.group(2) == 'error' else m.group(2)}"
+    return "other: " + " ".join(detail.split()[:4])
+
+
 @dataclass
 class Report:
     outcomes: dict = field(default_factory=lambda: collections.defaultdict(collections.Counter))
-    reasons: collections.Counter = field(default_factory=collections.Counter)
+    causes: collections.Counter = field(default_factory=collections.Counter)
     failures: list = field(default_factory=list)
     seconds: float = 0.0
 
@@ -734,14 +775,16 @@ class Report:
         if outcome.startswith("FAIL:"):
             self.failures.append(f"{outcome} [{case.generator} {case.kind}] {detail}\n  input hex: {case.data.hex()}")
         elif outcome != "loaded":
-            self.reasons[" ".join(detail.split()[:4])] += 1
+            self.causes[f"{outcome}: {_cause(detail)}"] += 1
 
     def summary(self) -> str:
-        lines = [f"{sum(sum(c.values()) for c in self.outcomes.values())} cases in {self.seconds:.1f} s"]
+        lines = [f"{sum(sum(c.values()) for c in self.outcomes.values())} cases in {self.seconds:.1f} s, "
+                 f"{len(self.failures)} findings"]
         for gen, counts in sorted(self.outcomes.items()):
             lines.append(f"  {gen}: {sum(counts.values())} cases, " + ", ".join(
                 f"{k} {v}" for k, v in sorted(counts.items())))
-        lines.append("  most common refusals: " + "; ".join(f"{k!r} {v}" for k, v in self.reasons.most_common(8)))
+        lines.append("  refusals by cause:")
+        lines += [f"    {v:6d}  {k}" for k, v in self.causes.most_common()]
         return "\n".join(lines)
 
     def failure_text(self, limit: int = 20) -> str:
@@ -777,27 +820,33 @@ def _run_child(module: Path, cases: list[Case], root: Path, marker_dir: Path, ti
 
 def fuzz(cases: list[Case], work: Path, module: Path = MODULE, batch: int = BATCH,
          batch_timeout: float = BATCH_TIMEOUT_S, case_timeout: float = CASE_TIMEOUT_S) -> Report:
-    """Run ``cases`` in child processes, ``WORKERS`` at a time; a batch whose child dies is re-run case by case."""
+    """Run ``cases`` in child processes, ``WORKERS`` at a time; a child that dies (signal, hang) has the case it
+    died on re-run alone, and the rest of its batch in a fresh child."""
     report, start = Report(), time.monotonic()
     marker_dir = work / "marker"
     marker_dir.mkdir(parents=True, exist_ok=True)
     batches = [cases[i:i + batch] for i in range(0, len(cases), batch)]
 
     def run_batch(k: int):
-        results, status = _run_child(module, batches[k], work / f"b{k}", marker_dir, batch_timeout)
-        if status is None:
-            return [(case, *results[i]) for i, case in enumerate(batches[k])]
-        out = []
-        for i, case in enumerate(batches[k]):  # which case did it? each alone, in a fresh child
-            one, why = _run_child(module, [case], work / f"b{k}_{i}", marker_dir, case_timeout)
-            if why is None:
-                out.append((case, *one[0]))
-            else:
-                out.append((case, "FAIL:crash", f"the child {why}"))
-        if not any(o[1] == "FAIL:crash" for o in out):
-            first = min(set(range(len(batches[k]))) - set(results), default=0)
-            out[first] = (batches[k][first], "FAIL:crash",
-                          f"the batch's child {status} here, but no case crashes alone (an earlier case's damage?)")
+        # The child reports each case before starting the next, so the first case without a report is the one it
+        # died on: that case alone, in a fresh child, says whether it crashes by itself; then the rest of the batch.
+        pending, out = list(batches[k]), []
+        while pending:
+            results, status = _run_child(module, pending, work / f"b{k}_{len(out)}", marker_dir, batch_timeout)
+            out += [(case, *results[i]) for i, case in enumerate(pending) if i in results]
+            if status is None:
+                break
+            first = min(set(range(len(pending))) - set(results))
+            suspect = pending[first]
+            alone, why = _run_child(module, [suspect], work / f"b{k}_{len(out)}_alone", marker_dir, case_timeout)
+            if why is not None:
+                out.append((suspect, "FAIL:crash", f"the child {why}"))
+            else:  # delayed damage: the cases before it, one by one
+                culprits = [case for case in pending[:first]
+                            if _run_child(module, [case], work / f"b{k}_{len(out)}_one", marker_dir, case_timeout)[1]]
+                out.append((suspect, "FAIL:crash", f"the batch's child {status} on this case, which alone gives "
+                            f"{alone[0][0]}; earlier cases that crash alone: {[c.data.hex() for c in culprits]}"))
+            pending = pending[first + 1:]
         return out
 
     with concurrent.futures.ThreadPoolExecutor(WORKERS) as pool:
@@ -894,6 +943,8 @@ def _hostile_corpus(marker_dir: Path) -> dict[str, tuple[str, bytes]]:
     tuple_dag = op("PROTO", 2) + op("EMPTY_DICT") + key + op("NONE") + op("SETITEM") + op("STOP")
     holder = bytes(call(rng, rec, (nd, (0,), b"b"), how="REDUCE"))
     inner = Raw(holder + push(rng, (1, (), dt("O8"), False, [1])) + op("BUILD"))
+    self_holder = np.empty((), dtype=object)  # {"coords": <the holder itself>}
+    self_holder[()] = {"coords": self_holder}
     return {
         "binbytes8_1e12": ("pkl", op("PROTO", 4) + b"\x8e" + struct.pack("<Q", big) + b"abc"),
         "binunicode8_1e12": ("pkl", op("PROTO", 4) + b"\x8d" + struct.pack("<Q", big) + b"abc"),
@@ -924,6 +975,7 @@ def _hostile_corpus(marker_dir: Path) -> dict[str, tuple[str, bytes]]:
                       + op("SETITEM") * 299999 + op("STOP")),
         "nested_object_holders": ("npy", npy_header("|O", ()) + op("PROTO", 3) + holder + push(
             rng, (1, (), dt("O8"), False, [inner])) + op("BUILD") + op("STOP")),
+        "holder_inside_its_own_dict": ("npy", npy_header("|O", ()) + pickle.dumps(self_holder, protocol=3)),
         "int_text_1e6_digits": ("pkl", b"I" + b"7" * 10**6 + b"\n."),
         "put_colliding_indices": ("pkl", op("NONE") + b"".join(b"p%d\n" % (1 + k * p) for k in range(20000))
                                   + op("STOP")),
@@ -961,7 +1013,7 @@ def test_harness_finds_a_crash_and_a_hang(tmp_path):
         "    raise pickle.UnpicklingError(f'{path}: refused')\n"
         "safe_load_npy_pickle = safe_load_pickle\n")
     cases = [Case("t", "pkl", data) for data in (b"fine", b"xxCRASHxx", b"ok", b"HANG", b"also fine")]
-    report = fuzz(cases, tmp_path, module=fake, batch=5, batch_timeout=20, case_timeout=5)
+    report = fuzz(cases, tmp_path, module=fake, batch=5, batch_timeout=6, case_timeout=3)
     text = "\n".join(report.failures)
     assert report.outcomes["t"]["UnpicklingError"] == 3, report.outcomes
     assert "FAIL:crash" in text and b"xxCRASHxx".hex() in text and "signal 11" in text, text

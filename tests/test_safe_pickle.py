@@ -614,3 +614,14 @@ def test_npy_header_errors_are_value_errors_naming_the_file(tmp_path):
             safe_load_npy_pickle(tmp_path / name)
         assert type(err.value) is ValueError and str(err.value).startswith(f"{tmp_path / name}: ")
         assert err.value.__context__ is None
+
+
+def test_npy_holder_inside_its_own_dict_is_refused(tmp_path):
+    # The only object array a payload may build is the 0-d holder; the memo could still put it inside its dict.
+    holder = np.empty((), dtype=object)
+    holder[()] = {"coords": np.zeros((1, 2, 2), np.float32), "visibility": holder}
+    path = tmp_path / "loop.npy"
+    np.save(path, holder, allow_pickle=True)
+    with pytest.raises(ValueError, match="holds itself") as err:
+        safe_load_npy_pickle(path)
+    assert str(err.value).startswith(f"{path}: ") and err.value.__context__ is None
