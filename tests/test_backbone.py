@@ -8,10 +8,13 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from conftest import REFERENCE, REPO
+from conftest import REPO, need_shared
 from vggt_ft.backbone import VGGT, CheckpointMismatchError, VGGTConfig, available_presets
 
-MANIFEST = json.loads((REFERENCE / "vggt-1b-state-dict.json").read_text())
+
+@pytest.fixture(scope="module")
+def manifest():
+    return json.loads(need_shared("reference", "vggt-1b-state-dict.json").read_text())
 
 
 def tiny_model(**kwargs) -> VGGT:
@@ -24,7 +27,8 @@ def frames(B=1, S=2, H=42, W=56) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------------------------- manifest
-def test_vggt_1b_state_dict_matches_the_release_manifest():
+def test_vggt_1b_state_dict_matches_the_release_manifest(manifest):
+    MANIFEST = manifest
     with torch.device("meta"):
         model = VGGT("vggt-1b")
     ours = {k: list(v.shape) for k, v in model.state_dict().items()}
@@ -35,7 +39,7 @@ def test_vggt_1b_state_dict_matches_the_release_manifest():
 
 
 def test_vggt_1b_preset_equals_the_reference_config():
-    ref = json.loads((REFERENCE / "vggt-1b-config.json").read_text())
+    ref = json.loads(need_shared("reference", "vggt-1b-config.json").read_text())
     assert VGGTConfig.from_preset("vggt-1b").to_dict() == VGGTConfig.from_dict(ref).to_dict()
     assert VGGTConfig.from_preset("vggt-1b") == VGGTConfig()  # the dataclass defaults are VGGT-1B
 

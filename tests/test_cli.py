@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from conftest import IMAGES
+from conftest import need_shared
 from vggt_ft.cli import main
 
 
 def test_infer_writes_predictions(tmp_path, capsys):
     out = tmp_path / "preds" / "kitchen.npz"
-    assert main(["infer", str(IMAGES / "kitchen"), "--config", "tiny", "--size", "112", "--out", str(out)]) == 0
+    assert main(["infer", str(need_shared("images", "kitchen")), "--config", "tiny", "--size", "112", "--out", str(out)]) == 0
     data = np.load(out)
     S, _, H, W = data["images"].shape
     assert S == 8 and W == 112 and H % 14 == 0

@@ -54,7 +54,7 @@ def test_learning_check_depth_error_falls_and_pose_auc_rises():
 
 
 def test_predict_writes_cameras_depth_and_points_per_folder(tmp_path, monkeypatch):
-    from conftest import IMAGES
+    from conftest import need_shared
     from test_recipes import fast_overrides
     from vggt_ft.cli import main
 
@@ -66,7 +66,7 @@ def test_predict_writes_cameras_depth_and_points_per_folder(tmp_path, monkeypatc
               f'"init_args": {{"output_dir": "{out}"}}}}]')
     assert main(["predict", "geometry", f"--ckpt_path={ckpt}", f"--trainer.callbacks={writer}",
                  "--trainer.logger=false", "--data.init_args.predict=vggt_ft.data.ImageFolders",
-                 f"--data.init_args.predict.init_args.folders=[{IMAGES / 'kitchen'}]",
+                 f"--data.init_args.predict.init_args.folders=[{need_shared('images', 'kitchen')}]",
                  "--data.init_args.predict.init_args.size=56"]) == 0
     data = np.load(out / "kitchen.npz")
     S = data["depth"].shape[0]

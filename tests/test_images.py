@@ -1,7 +1,6 @@
 """Tests for vggt_ft.backbone.images."""
 
 import warnings
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -10,12 +9,12 @@ import torch
 
 from vggt_ft.backbone.images import load_and_preprocess_images
 
-# The shared data folder sits beside the repository root.
-KITCHEN = Path(__file__).resolve().parents[1].parent / "shared" / "images" / "kitchen"
+from conftest import need_shared
 
 
 @pytest.fixture(scope="module")
 def kitchen_paths():
+    KITCHEN = need_shared("images", "kitchen")
     paths = sorted(KITCHEN.glob("*.jpg"))
     assert paths, f"no test photos in {KITCHEN}"
     return paths
@@ -60,8 +59,9 @@ def test_matches_opencv_rgb(kitchen_paths):
 
 def test_folder_input(kitchen_paths, tmp_path):
     from_list = load_and_preprocess_images(kitchen_paths)
-    torch.testing.assert_close(load_and_preprocess_images(KITCHEN), from_list)
-    torch.testing.assert_close(load_and_preprocess_images(str(KITCHEN)), from_list)
+    kitchen = kitchen_paths[0].parent
+    torch.testing.assert_close(load_and_preprocess_images(kitchen), from_list)
+    torch.testing.assert_close(load_and_preprocess_images(str(kitchen)), from_list)
 
     # Extensions are matched case-insensitively and other files are skipped.
     cv2.imwrite(str(tmp_path / "b.PNG"), np.zeros((28, 28, 3), np.uint8))
