@@ -92,6 +92,8 @@ class _OutputChecker:
                     return f"object array of shape {obj.shape}"
                 if obj.nbytes <= TOUCH_LIMIT:
                     obj.tobytes()
+                if obj.size <= 4096:
+                    obj.tolist()  # every item readable (a U item beyond U+10FFFF is not)
             elif isinstance(obj, np.generic):
                 if isinstance(obj, (np.object_, np.void)) or obj.dtype.hasobject:
                     return f"numpy scalar of type {t.__name__}"

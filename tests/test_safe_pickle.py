@@ -625,3 +625,22 @@ def test_npy_holder_inside_its_own_dict_is_refused(tmp_path):
     with pytest.raises(ValueError, match="holds itself") as err:
         safe_load_npy_pickle(path)
     assert str(err.value).startswith(f"{path}: ") and err.value.__context__ is None
+
+
+def test_unicode_data_beyond_u10ffff_is_refused(tmp_path):
+    # numpy stores U items as raw UCS4 and would fail (SystemError) on every later read of such an item.
+    bad = np.frombuffer(b"\xff\xff\xff\xff" * 2, dtype="<U2")
+    for protocol in (2, 4, 5):
+        with pytest.raises(pickle.UnpicklingError, match="code points beyond U"):
+            safe_load_pickle(io.BytesIO(pickle.dumps({"names": bad}, protocol=protocol)))
+    good = np.array(["ab", "\u00e9\u20ac\U0001f600"], dtype="U3")
+    for protocol in (0, 2, 4, 5):
+        assert safe_load_pickle(io.BytesIO(pickle.dumps(good, protocol=protocol))).tolist() == good.tolist()
+    path = tmp_path / "names.npy"
+    np.save(path, np.asfortranarray(np.array([["ab", "c"], ["d", "e"]], ">U2")))
+    assert safe_load_npy_pickle(path).tolist() == [["ab", "c"], ["d", "e"]]
+    blob = bytearray(path.read_bytes())
+    blob[-4:] = b"\xff\xff\xff\xff"
+    path.write_bytes(bytes(blob))
+    with pytest.raises(ValueError, match="code points beyond U"):
+        safe_load_npy_pickle(path)

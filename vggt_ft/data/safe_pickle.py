@@ -518,6 +518,7 @@ class SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
         if len(obj) != dtype.itemsize:
             raise self._refuse(f"numpy scalar of {dtype!r}: {len(obj)} bytes for an item of {dtype.itemsize}")
         self._charge(len(obj), "numpy scalar")
+        self._check_code_points(obj, dtype, "numpy scalar")
         return _np_scalar(dtype, obj)
 
     def _frombuffer(self, buf: Any, dtype: Any, shape: Any, order: Any, axis_order: Any = None) -> np.ndarray:
@@ -530,11 +531,26 @@ class SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
         if len(buf) != math.prod(shape) * dtype.itemsize:
             raise self._refuse(f"_frombuffer: {len(buf)} bytes for shape {_brief(shape)} of {dtype!r}")
         self._charge(len(buf), "_frombuffer")
+        self._check_code_points(buf, dtype, "_frombuffer")
         try:
             return _np_frombuffer(buf, dtype, shape, order, axis_order)
         except (TypeError, ValueError) as exc:
             what = f"_frombuffer: {str(exc)[:200]}"
         raise self._refuse(what)
+
+    def _check_code_points(self, data: Any, dtype: np.dtype, where: str) -> None:
+        # numpy keeps ``U`` items as raw UCS4; one above U+10FFFF makes every later read of the item fail with a
+        # SystemError, far from the file that caused it.
+        if dtype.kind != "U" or not data:
+            return
+        if type(data) is str:  # Python 2 pickles: bytes as latin-1 text, which numpy encodes back
+            try:
+                data = data.encode("latin-1")
+            except UnicodeEncodeError:
+                raise self._refuse(f"{where}: {dtype!r} data that is not latin-1 text") from None
+        order = dtype.byteorder if dtype.byteorder in "<>" else "="
+        if int(np.frombuffer(data, dtype=np.dtype(np.uint32).newbyteorder(order)).max()) > 0x10FFFF:
+            raise self._refuse(f"{where}: {dtype!r} data holds code points beyond U+10FFFF")
 
     # -- calls: REDUCE, NEWOBJ, NEWOBJ_EX, INST, OBJ ---------------------------------------------------------------
 
@@ -696,6 +712,7 @@ class SafeUnpickler(pickle._Unpickler):  # type: ignore[name-defined,misc]
                 raise self._refuse(f"ndarray of {dtype!r} with shape {_brief(shape)}: expected "
                                    f"{size * dtype.itemsize} bytes, got {got}")
             self._charge(len(data), "ndarray")
+            self._check_code_points(data, dtype, "ndarray")
         del self._unbuilt_arrays[id(arr)]
 
     # -- containers: only real lists, dicts and sets, with checked keys ---------------------------------------------
@@ -968,10 +985,15 @@ def safe_load_npy_pickle(path: str | os.PathLike) -> dict | np.ndarray:
                                  f"{dtype!r} data, the file holds {have}")
             f.seek(0)
             try:
-                return np.load(f, allow_pickle=False)
+                arr = np.load(f, allow_pickle=False)
             except Exception as exc:  # noqa: BLE001
                 err = ValueError(f"{path}: unreadable .npy data ({type(exc).__name__}: {str(exc)[:200]})")
-            raise err from None
+            if err is not None:
+                raise err from None
+            codes = arr.dtype.byteorder.replace("|", "=") + "u4"
+            if arr.dtype.kind == "U" and arr.size and int(arr.ravel(order="K").view(codes).max()) > 0x10FFFF:
+                raise ValueError(f"{path}: {arr.dtype!r} data holds code points beyond U+10FFFF")
+            return arr
         if shape != ():
             raise ValueError(f"{path}: object array of shape {_brief(shape)}; expected a 0-d object array holding "
                              "a dict")
