@@ -11,12 +11,17 @@ import torch
 from safetensors.torch import load_file
 from torch import nn
 
-from conftest import REFERENCE
+from conftest import need_shared
 from vggt_ft.tasks.tracking.cotracker import (
     CheckpointMismatchError, CoTracker2Tracker, CoTrackerConfig, PerFrameEncoder, load_cotracker2_weights,
 )
 
-TINY = REFERENCE / "cotracker2-tiny"
+
+def tiny_file(name: str) -> Path:
+    """A file of the shared ``cotracker2-tiny`` fixture (skips the test without ``../shared``)."""
+    return need_shared("reference", "cotracker2-tiny", name)
+
+
 CASES = Path(__file__).resolve().parent / "fixtures" / "cotracker"
 
 
@@ -34,13 +39,13 @@ GEN = _fixture_generators()
 
 @pytest.fixture(scope="module")
 def tiny_tracker():
-    tracker = CoTracker2Tracker(CoTrackerConfig.from_file(TINY / "config.json")).eval()
-    return load_cotracker2_weights(tracker, TINY / "weights.safetensors")
+    tracker = CoTracker2Tracker(CoTrackerConfig.from_file(tiny_file("config.json"))).eval()
+    return load_cotracker2_weights(tracker, tiny_file("weights.safetensors"))
 
 
 @pytest.fixture(scope="module")
 def tiny_inputs():
-    return load_file(str(TINY / "inputs.safetensors"))
+    return load_file(str(tiny_file("inputs.safetensors")))
 
 
 # ----------------------------------------------------------------------------------------------- config
@@ -51,7 +56,10 @@ def test_config_defaults_are_the_released_model_and_files_load():
     assert (cfg.window_len, cfg.stride, cfg.model_resolution, cfg.num_virtual_tracks) == (8, 4, (384, 512), 64)
     assert (cfg.hidden_size, cfg.space_depth, cfg.time_depth, cfg.num_heads, cfg.latent_dim) == (384, 6, 6, 8, 128)
     assert cfg.input_dim == 456
-    tiny = CoTrackerConfig.from_file(TINY / "config.json")
+
+
+def test_shared_tiny_config_loads():
+    tiny = CoTrackerConfig.from_file(tiny_file("config.json"))
     assert (tiny.model_resolution, tiny.num_virtual_tracks, tiny.time_depth, tiny.space_depth) == ((96, 128), 16, 1, 1)
 
 
@@ -75,7 +83,7 @@ def test_config_rejects_unknown_fields_and_bad_depths(tmp_path):
 @pytest.mark.xfail(reason="seeded tiny CoTracker2 is chaotic: kernel-level float32 rounding (thread count, "
                           "CPU) moves iters=4 outputs by ~10 px; see the comment above", strict=False)
 def test_parity_with_reference_fixture(tiny_tracker, tiny_inputs):
-    expected = load_file(str(TINY / "expected.safetensors"))
+    expected = load_file(str(tiny_file("expected.safetensors")))
     with torch.no_grad():
         coords, vis = tiny_tracker.forward_fmaps(tiny_inputs["fmaps"], tiny_inputs["queries"], 12, iters=4)
     coords_err = (coords - expected["coords"]).abs().max().item()
@@ -101,7 +109,7 @@ def test_fixture_is_a_sample_of_our_chaotic_spread(tiny_tracker, tiny_inputs):
     """What the fixture can still prove: the reference's output is one draw of the spread that 1e-7 noise
     on fmaps gives our tracker. Measured (16 draws): median |z| 0.72 coords / 0.76 vis, max 2.9 / 3.0;
     dropping the time embedding gives median 11.8 (max 111), swapping the correlation window's axes 2.1 (230)."""
-    expected = load_file(str(TINY / "expected.safetensors"))
+    expected = load_file(str(tiny_file("expected.safetensors")))
     fmaps, queries = tiny_inputs["fmaps"], tiny_inputs["queries"]
     gen = torch.Generator().manual_seed(0)
     draws = []
@@ -193,8 +201,8 @@ def test_reference_cases_are_not_chaotic(name):
 
 
 def test_full_size_state_dict_is_the_released_one_minus_fnet():
-    released = [(k, s) for k, s in json.loads((REFERENCE / "cotracker2-state-dict.json").read_text())
-                if not k.startswith("fnet.")]
+    names = need_shared("reference", "cotracker2-state-dict.json")
+    released = [(k, s) for k, s in json.loads(names.read_text()) if not k.startswith("fnet.")]
     with torch.device("meta"):
         tracker = CoTracker2Tracker()
     ours = [(k, list(v.shape)) for k, v in tracker.state_dict().items()]
@@ -202,7 +210,7 @@ def test_full_size_state_dict_is_the_released_one_minus_fnet():
 
 
 def test_tiny_state_dict_is_the_fixture_order_minus_fnet(tiny_tracker):
-    order = [k for k, _ in json.loads((TINY / "state-dict-order.json").read_text()) if not k.startswith("fnet.")]
+    order = [k for k, _ in json.loads(tiny_file("state-dict-order.json").read_text()) if not k.startswith("fnet.")]
     assert list(tiny_tracker.state_dict()) == order
     # The embedding buffers we build are exactly the stored ones.
     fresh = CoTracker2Tracker(tiny_tracker.config)
@@ -300,7 +308,7 @@ def test_bad_inputs_raise_naming_the_shape(tiny_tracker, tiny_inputs):
 
 
 def test_load_weights_drops_fnet_casts_float16_and_reads_pth(tiny_tracker, tmp_path):
-    state = load_file(str(TINY / "weights.safetensors"))
+    state = load_file(str(tiny_file("weights.safetensors")))
     assert state["norm.weight"].dtype == torch.float16
     state["fnet.conv1.weight"] = torch.zeros(64, 3, 7, 7)  # the released checkpoint's encoder is ignored
     path = tmp_path / "cotracker2.pth"
@@ -314,7 +322,7 @@ def test_load_weights_drops_fnet_casts_float16_and_reads_pth(tiny_tracker, tmp_p
 def test_load_weights_into_a_meta_tracker(tiny_tracker):
     with torch.device("meta"):
         tracker = CoTracker2Tracker(tiny_tracker.config)
-    load_cotracker2_weights(tracker, TINY / "weights.safetensors")
+    load_cotracker2_weights(tracker, tiny_file("weights.safetensors"))
     assert not any(t.is_meta for t in tracker.state_dict().values())
     assert torch.equal(tracker.pos_emb, tiny_tracker.pos_emb)
 

@@ -3,6 +3,8 @@ policies, the predict path (npz + mp4) and a learning check against the "points 
 
 from __future__ import annotations
 
+import importlib.util
+import math
 from functools import partial
 
 import cv2
@@ -11,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from torch import Tensor
 from torch.utils.data import Dataset, default_collate
 
 from conftest import REPO
@@ -169,33 +172,139 @@ def _moving_task() -> TrackingTask:
     return _task(zero_init_updates=False).eval()
 
 
+def _cotracker_generators():
+    """The seeded weight generator of ``tests/fixtures/make_cotracker_fixtures.py`` (no reference code needed)."""
+    path = REPO / "tests" / "fixtures" / "make_cotracker_fixtures.py"
+    spec = importlib.util.spec_from_file_location("make_cotracker_fixtures", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+# The padded-tracks test's tracker weights: the CoTracker fixtures' generator (integer draws times powers of two,
+# the same bits on every machine; its scales keep CoTracker2 from amplifying rounding) for SMALL_TRACKER's shapes.
+SEEDED_TRACKER_SHA256 = "7306fd734b30805d289a4e71e59237303b0e8fd6edb6edd93392901549cb3f50"
+PROBE_EPS = 1e-7  # the chaos probe: a relative change of the tracker's inputs of ~1 float32 ulp (2^-23)
+MAX_ULPS = 128  # not chaotic: after every update the probe has moved the tracks by at most this many ulps
+MARGIN = 16  # bound = MARGIN x the largest change of a few draws (the compared runs' rounding is one draw)
+
+
+def _seeded_task() -> TrackingTask:
+    """A task whose tracker moves points (tens of pixels) but does not amplify rounding (checked by the test)."""
+    torch.manual_seed(0)
+    task = _task(zero_init_updates=False).eval()
+    gen = _cotracker_generators()
+    weights = gen.seeded_weights({k: tuple(v.shape) for k, v in task.tracker.state_dict().items()}, 0)
+    assert gen.sha256(weights) == SEEDED_TRACKER_SHA256, "the seeded generator's weights changed"
+    missing, unexpected = task.tracker.load_state_dict(weights, strict=False)
+    assert sorted(missing) == ["pos_emb", "time_emb"] and not unexpected  # the buffers are built, not drawn
+    return task
+
+
+def _ulp32(t: Tensor) -> float:
+    top = t.detach().abs().max().float()
+    return (torch.nextafter(top, torch.tensor(math.inf)) - top).item()
+
+
+def _tracker_inputs(task: TrackingTask, video: Tensor) -> Tensor:
+    """The fmaps ``task(video, ...)`` hands its tracker (the clip padded to whole windows, through VGGT)."""
+    T = video.shape[1]
+    pad = task.tracker.padded_length(T) - T
+    return task.features(torch.cat([video, video[:, -1:].expand(-1, pad, -1, -1, -1)], dim=1)).float()
+
+
+def _rounding_response(tracker, fmaps: Tensor, queries: Tensor, T: int, iters: int, eps: float, draws: int = 3):
+    """The largest change, over ``draws`` draws of ``eps`` relative noise on ``fmaps``, of the tracks after every
+    update of every window, of the output tracks and of the visibilities."""
+    clean_tracks, clean_vis, clean = tracker.forward_fmaps(fmaps, queries, T, iters=iters, return_all=True)
+    gen = torch.Generator().manual_seed(0)
+    updates, tracks, vis = None, 0.0, 0.0
+    for _ in range(draws):
+        noisy = fmaps * (1 + eps * torch.randn(fmaps.shape, generator=gen))
+        out_tracks, out_vis, out = tracker.forward_fmaps(noisy, queries, T, iters=iters, return_all=True)
+        moved = [(a - b).abs().max().item() for wa, wb in zip(clean.coords, out.coords) for a, b in zip(wa, wb)]
+        updates = moved if updates is None else [max(x, y) for x, y in zip(updates, moved)]
+        tracks = max(tracks, (out_tracks - clean_tracks).abs().max().item())
+        vis = max(vis, (out_vis - clean_vis).abs().max().item())
+    return updates, tracks, vis, clean_tracks
+
+
 def test_padded_tracks_do_not_change_real_tracks():
-    task = _moving_task()
+    """Padding a batch with invalid tracks (``track_valid`` False) changes the real tracks by rounding only.
+
+    Asked of a tracker whose updates move points (median 27 px) but do not amplify rounding: a 1e-7 relative
+    change of its input fmaps moves the tracks by at most ~25 ulps over the 2 windows x 6 updates (measured
+    here: 3.8e-6 px after the first update, <= 1e-4 px after any). With PyTorch's default init
+    (``_moving_task``) the same probe moves them by 35 px, so comparing two runs that round differently measures
+    luck: it gave 0 px here and 37.5 px on an AMD EPYC.
+
+    The compared runs differ in the tracker's inputs (VGGT's features of a batch of 2 or of 1 video: identical
+    at this machine's defaults, up to 2.7e-7 relative through MKL's AVX2 / SSE4.2 code paths) and in the
+    rounding of kernels run at other batch sizes. The bound is derived from both: ``MARGIN`` x the tracker's
+    largest change under relative input noise as large as the measured input difference (at least 1e-7), or
+    ``MARGIN`` ulps. Measured across 1 and 2 threads, ATen's AVX512 / AVX2 / scalar kernels and MKL's default /
+    AVX2 / SSE4.2 / CBWR=COMPATIBLE code paths: bounds 5.5e-4 .. 1.2e-3 px and 1.4e-5 .. 3.5e-5 (vis); the real
+    tracks moved by at most 9.3e-5 px and 2.2e-6 (0 px at this machine's defaults, and bit for bit nothing
+    with the same padding in every video, where the tracker gets the unpadded call); the phantom points of
+    unmasked padding move them by 1.34 px. Answer: padding, as TrackingTask masks it, changes nothing beyond
+    rounding.
+    """
+    task = _seeded_task()
     torch.manual_seed(1)
-    video = torch.rand(2, 6, 3, 56, 56)
+    video = torch.rand(2, 6, 3, 56, 56)  # the tracker's 56x56 already: queries are not rescaled
     real = torch.tensor([[[0.0, 10.0, 12.0], [1.0, 30.0, 40.0], [3.0, 44.0, 20.0]],
                          [[0.0, 20.0, 22.0], [2.0, 15.0, 35.0], [0.0, 50.0, 5.0]]])
     padded = torch.cat([real, torch.zeros(2, 2, 3)], dim=1)  # the datasets' padding: query (0, 0, 0)
+    T, iters = video.shape[1], task.eval_iters
     with torch.no_grad():
+        fmaps = _tracker_inputs(task, video)
+        updates, _, _, tracks = _rounding_response(task.tracker, fmaps, real, T, iters, PROBE_EPS)
+        # Not chaotic: the probe stays at float32 rounding through every update.
+        ulp = _ulp32(tracks)
+        print("1e-7 probe, px moved after each update:", [f"{m:.2g}" for m in updates])
+        assert max(updates) <= MAX_ULPS * ulp, f"the seeded tracker amplifies rounding: {updates} (ulp {ulp:.2g})"
+        assert (tracks - real[:, None, :, 1:]).norm(dim=-1).median() > 5, "the tracker should move points"
+        # The bound, from how much the compared runs' inputs differ and what the tracker makes of that.
+        delta = max(((fmaps[b:b + 1] - _tracker_inputs(task, video[b:b + 1])).abs().max() / fmaps.abs().max()).item()
+                    for b in range(2))
+        _, track_change, vis_change, _ = _rounding_response(task.tracker, fmaps, real, T, iters, max(PROBE_EPS, delta))
+        track_bound = MARGIN * max(track_change, ulp)
+        vis_bound = MARGIN * max(vis_change, _ulp32(torch.ones(1)))
+
+        unpadded = task(video, real)
         alone = [task(video[b:b + 1], real[b:b + 1]) for b in range(2)]
         # The same padding in every video (one tracker call) and different padding per video (one per video).
         same = task(video, padded, track_valid=torch.tensor([[True] * 3 + [False] * 2] * 2))
         mixed_q = torch.cat([padded[:1], torch.cat([real[1:], real[1:, :2]], dim=1)])
         mixed = task(video, mixed_q, track_valid=torch.tensor([[True] * 3 + [False] * 2, [True] * 5]))
+        mixed_alone = task(video[1:], mixed_q[1:])
         phantom = task(video, padded)  # what the tracker did before: padded queries attended to
+
+    errors = {}
+
+    def check(name: str, got: tuple, want: tuple) -> None:
+        errors[name] = ((got[0] - want[0]).abs().max().item(), (got[1] - want[1]).abs().max().item())
+        assert errors[name][0] <= track_bound, f"{name}: tracks moved {errors[name][0]:.3g} px > {track_bound:.3g}"
+        assert errors[name][1] <= vis_bound, f"{name}: visibility moved {errors[name][1]:.3g} > {vis_bound:.3g}"
+
+    real_part = lambda out, rows=slice(None): (out[0][rows, :, :3], out[1][rows, :, :3])  # noqa: E731
+    check("same padding vs unpadded batch", real_part(same), unpadded)  # the tracker gets the same call
     for b in range(2):
-        torch.testing.assert_close(same[0][b:b + 1, :, :3], alone[b][0], rtol=1e-5, atol=1e-4)
-        torch.testing.assert_close(same[1][b:b + 1, :, :3], alone[b][1], rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(mixed[0][:1, :, :3], alone[0][0], rtol=1e-5, atol=1e-4)
-    with torch.no_grad():
-        torch.testing.assert_close(mixed[0][1:], task(video[1:], mixed_q[1:])[0], rtol=1e-5, atol=1e-4)
+        check(f"same padding vs video {b} alone", real_part(same, slice(b, b + 1)), alone[b])
+    check("mixed padding vs video 0 alone", real_part(mixed, slice(0, 1)), alone[0])
+    check("unpadded row of a mixed batch vs alone", (mixed[0][1:], mixed[1][1:]), mixed_alone)
+    print(f"input difference {delta:.2g}, bounds {track_bound:.2g} px / {vis_bound:.2g}; errors (px, vis):",
+          {k: f"{t:.2g}, {v:.2g}" for k, (t, v) in errors.items()})
     # Padded tracks come back at their query position, invisible.
     assert (same[0][:, :, 3:] == 0).all() and (same[1][:, :, 3:] == 0).all()
-    # The test has teeth: phantom corner points do move the real tracks when they take part in attention.
-    assert (phantom[0][:, :, :3] - same[0][:, :, :3]).abs().max() > 1e-3
+    # The test has teeth: phantom corner points do move the real tracks when they take part in attention,
+    # by far more than the bound.
+    phantom_moved = (phantom[0][:, :, :3] - same[0][:, :, :3]).abs().max().item()
+    assert phantom_moved > 100 * track_bound, f"phantom points moved real tracks by {phantom_moved:.3g} px only"
 
     # Training: the losses of a batch with padded tracks are those of the batch without them, up to CoTracker2's
-    # division by the number of tracks N (padded ones included).
+    # division by the number of tracks N (padded ones included). The tracker gets the same call either way (the
+    # padded tracks are dropped), so only the losses' reductions round differently: 1e-5 is ~80 ulps.
     sample = SyntheticTracks(2, num_frames=6, height=56, width=56, num_tracks=5, seed=3)
     batch = default_collate([sample[0], sample[1]])
     k = int(batch["valid"].any(1).sum(-1).min())
