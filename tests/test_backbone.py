@@ -313,3 +313,26 @@ def test_readme_example_runs(capsys):
     code = section.split("```python\n", 1)[1].split("```", 1)[0]
     exec(compile(code, "README.md", "exec"), {"__name__": "__readme__"})
     assert "depth" in capsys.readouterr().out
+
+
+# ---------------------------------------------------------------------------------------------- task entry point
+def test_forward_features_is_the_aggregator_and_the_dense_feature_extractor():
+    from vggt_ft.backbone import VGGTBackbone
+
+    backbone = VGGTBackbone("tiny", heads=["track_features"], verbose=False).eval()
+    x = frames()
+    with torch.no_grad():
+        out = backbone.forward_features(x, dense=True)
+        tokens, start = backbone.model.aggregator(x)
+        dense = backbone.model.track_head.feature_extractor(tokens, x.shape[-2:], start)
+        replaced = backbone.forward_features(patch_tokens=backbone.embed_images(x), grid_hw=(3, 4), layers=[1])
+    assert out["patch_start_idx"] == start and out["image_hw"] == (42, 56)
+    assert set(out["tokens"]) == set(tokens)
+    for layer in tokens:
+        assert torch.equal(out["tokens"][layer], tokens[layer])
+    assert torch.equal(out["dense"], dense)
+    assert set(replaced["tokens"]) == {1} and torch.equal(replaced["tokens"][1], tokens[1])
+    with pytest.raises(ValueError, match="not both"):
+        backbone.forward_features(x, patch_tokens=backbone.embed_images(x), grid_hw=(3, 4))
+    with pytest.raises(ValueError, match="track_features"):
+        VGGTBackbone("tiny", heads=[], verbose=False).forward_features(x, dense=True)

@@ -18,6 +18,10 @@ Tensor conventions (every module of vggt-ft follows them):
 
 What downstream code consumes:
 
+- Tasks: ``VGGTBackbone.forward_features(images | patch_tokens=..., grid_hw=..., layers=..., dense=...)`` ->
+  ``{"tokens": {layer: [B, S, P, 2C]}, "patch_start_idx", "image_hw"[, "dense": [B, S, C, H/2, W/2]]}``, with
+  ``VGGTBackbone.embed_images`` for tasks that replace some frames' patch tokens; ``VGGTBackbone(images)`` for
+  VGGT's own predictions. The three built-in tasks use only these.
 - ``VGGT(config)(images, query_points)``: the reference's prediction dict.
 - ``model.aggregator(images, layers=[...])`` -> ``({layer: tokens}, patch_start_idx)``; camera tokens are
   ``tokens[..., 0, :]``; ``model.required_layers()`` names the layers the enabled heads read.

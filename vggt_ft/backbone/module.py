@@ -122,21 +122,62 @@ class VGGTBackbone(nn.Module):
         return 2 * self.config.embed_dim
 
     def forward(self, images: Tensor, query_points: Tensor | None = None, *, extra_layers: Iterable[int] = ()) -> dict:
-        """VGGT's prediction dict for the heads built here (see :meth:`VGGT.forward`)."""
+        """VGGT's prediction dict for the heads built here (see :meth:`VGGT.forward`): cameras, depth, points,
+        tracks. Tasks that read VGGT's representations instead use :meth:`forward_features`."""
         return self.model(images, query_points, extra_layers=extra_layers)
 
-    def aggregate(self, images: Tensor, layers: Iterable[int] | None = None) -> tuple[dict[int, Tensor], int]:
-        """``[B, S, 3, H, W]`` in [0, 1] -> (``{layer: [B, S, P, 2C]}``, ``patch_start_idx``)."""
-        return self.model.aggregator(images, layers=layers)
+    @property
+    def has_tracker(self) -> bool:
+        """Whether VGGT's own iterative tracker was built (``heads`` includes ``track``)."""
+        return self.model.track_head is not None and self.model.track_head.tracker is not None
 
-    def track_features(self, tokens: dict[int, Tensor], image_hw: tuple[int, int], patch_start_idx: int) -> Tensor:
-        """Dense tracking features ``[B, S, C, H/2, W/2]`` from the track head's DPT feature extractor."""
-        if self.model.track_head is None:
-            raise ValueError("track_features needs the backbone built with heads including 'track_features' or 'track'")
-        return self.model.track_head.feature_extractor(tokens, image_hw, patch_start_idx)
+    def embed_images(self, images: Tensor) -> Tensor:
+        """``[B, S, 3, H, W]`` in [0, 1] -> patch tokens ``[B, S, (H/p)(W/p), C]``, before any attention: a task may
+        replace some frames' tokens (NVS: Plücker-ray tokens of target views) and pass them to
+        :meth:`forward_features`."""
+        return self.model.aggregator.embed_images(images)
 
-    def track_feature_layers(self) -> list[int]:
-        return list(self.config.dense_head.intermediate_layer_idx)
+    def forward_features(self, images: Tensor | None = None, *, patch_tokens: Tensor | None = None,
+                         grid_hw: tuple[int, int] | None = None, layers: Iterable[int] | None = None,
+                         dense: bool = False) -> dict:
+        """The one entry point for tasks that consume the backbone's representations (timm's contract).
+
+        Args:
+            images: ``[B, S, 3, H, W]`` in [0, 1] (sides multiples of the patch size); or
+            patch_tokens: ``[B, S, N, C]`` from :meth:`embed_images` (some frames replaced), with
+            grid_hw: their patch grid ``(H/p, W/p)``.
+            layers: aggregated layers to return (``None``: all; with ``dense``, the DPT's layers are added).
+            dense: also run the track head's DPT feature extractor (built with ``heads`` including
+                ``track_features`` or ``track``); needs ``images``' size, so ``images`` or ``grid_hw``.
+
+        Returns:
+            ``{"tokens": {layer: [B, S, P, 2C]}, "patch_start_idx": int, "image_hw": (H, W)}`` (P = camera and
+            register tokens, then patches), plus ``"dense": [B, S, C_track, H/2, W/2]`` with ``dense=True``.
+        """
+        if (images is None) == (patch_tokens is None):
+            raise ValueError("forward_features takes images or patch_tokens (with grid_hw), not both or neither")
+        p = self.patch_size
+        if images is not None:
+            if images.ndim != 5 or images.shape[2] != 3:
+                raise ValueError(f"images must be [B, S, 3, H, W] in [0, 1], got {list(images.shape)}")
+            H, W = images.shape[-2:]
+            patch_tokens, grid_hw = self.embed_images(images), (H // p, W // p)
+        elif grid_hw is None:
+            raise ValueError("forward_features(patch_tokens=...) needs grid_hw, the tokens' patch grid")
+        image_hw = (grid_hw[0] * p, grid_hw[1] * p)
+        wanted = None if layers is None else set(layers)
+        if dense:
+            if self.model.track_head is None:
+                raise ValueError("dense features need the backbone built with heads including 'track_features' or "
+                                 f"'track'; got heads {self.heads}")
+            if wanted is not None:
+                wanted |= set(self.config.dense_head.intermediate_layer_idx)
+        tokens, patch_start_idx = self.model.aggregator.forward_tokens(patch_tokens, tuple(grid_hw),
+                                                                       layers=None if wanted is None else sorted(wanted))
+        out = {"tokens": tokens, "patch_start_idx": patch_start_idx, "image_hw": image_hw}
+        if dense:
+            out["dense"] = self.model.track_head.feature_extractor(tokens, image_hw, patch_start_idx)
+        return out
 
     # export -----------------------------------------------------------------------------------------
     def reference_state_dict(self) -> dict[str, Tensor]:

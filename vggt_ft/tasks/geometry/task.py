@@ -50,7 +50,7 @@ class GeometryTask(TaskModule):
     # ------------------------------------------------------------------------------------------------
     def _queries(self, batch: dict) -> tuple[Tensor | None, dict]:
         """Query points from the ground-truth tracks: those visible in frame 0 first, ``num_query_points`` of them."""
-        if self.backbone.model.track_head is None or self.backbone.model.track_head.tracker is None or "tracks" not in batch:
+        if not self.backbone.has_tracker or "tracks" not in batch:
             return None, batch
         tracks, visible = batch["tracks"], batch["track_visibility"].bool()
         order = torch.argsort((~visible[:, 0]).to(torch.int8), dim=1, stable=True)[:, : self.num_query_points]

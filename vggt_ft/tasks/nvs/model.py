@@ -117,10 +117,9 @@ class NVSNetwork(nn.Module):
             raise ValueError(f"target_rays {list(target_rays.shape)} must match context_images "
                              f"{list(context_images.shape)} in batch size and image size")
         St = target_rays.shape[1]
-        aggregator = backbone.model.aggregator
         grid = (H // self.patch_size, W // self.patch_size)
 
-        context = aggregator.embed_images(context_images)  # [B, Sc, N, C]
+        context = backbone.embed_images(context_images)  # [B, Sc, N, C]
         targets = self.ray_embed(target_rays.flatten(0, 1).to(context.dtype))
         targets = targets.reshape(B, St, *targets.shape[1:]).to(context.dtype)  # [B, St, N, C]
         if self.joint_targets:
@@ -129,7 +128,8 @@ class NVSNetwork(nn.Module):
             # One sequence per target: the context tokens are computed once and repeated (as LVSM does).
             repeated = context[:, None].expand(B, St, *context.shape[1:]).flatten(0, 1)  # [B*St, Sc, N, C]
             sequence = torch.cat([repeated, targets.flatten(0, 1)[:, None]], dim=1)  # [B*St, Sc + 1, N, C]
-        tokens, patch_start = aggregator.forward_tokens(sequence, grid, layers=self.head.layers)
+        features = backbone.forward_features(patch_tokens=sequence, grid_hw=grid, layers=self.head.layers)
+        tokens, patch_start = features["tokens"], features["patch_start_idx"]
         # Only the target frames reach the head: context frames would cost DPT time and train nothing.
         tokens = {layer: t[:, Sc:].reshape(B, St, *t.shape[2:]) for layer, t in tokens.items()}
         return self.head(tokens, (H, W), patch_start)

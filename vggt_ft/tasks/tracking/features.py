@@ -143,12 +143,11 @@ class VGGTTrackingFeatures(nn.Module):
             video = F.interpolate(video.flatten(0, 1), size=size, mode="bilinear", align_corners=False,
                                   antialias=H > size[0] or W > size[1]).unflatten(0, (B, T))
         backbone = self.vggt
-        layers = backbone.track_feature_layers()
         parts = []
         for k, idx in enumerate(chunk_frame_indices(T, self.max_frames_per_chunk)):
             clip = video if len(idx) == T else video[:, idx]
-            tokens, patch_start_idx = backbone.aggregate(clip, layers)
-            feats = backbone.track_features(tokens, size, patch_start_idx)  # [B, n, C_vggt, h/2, w/2]
+            # Only the DPT's layers: the aggregator keeps no other.
+            feats = backbone.forward_features(clip, layers=(), dense=True)["dense"]  # [B, n, C_vggt, h/2, w/2]
             if k > 0:
                 feats = feats[:, 1:]  # the shared reference frame: its features come from chunk 0
             n = feats.shape[1]
