@@ -729,6 +729,8 @@ def make_cases(n: int, seed: int, marker_dir: Path) -> list[Case]:
 
 _CAUSES = [  # (regular expression on the message, cause): how refusals came about, for the summary
     (r"^(APPENDS?|SETITEMS?|ADDITEMS) on|^BUILD on|\w+ with an odd number|OBJ without", "container / BUILD target"),
+    (r"the pickled object array|an object array inside|object array of shape", "object holder check"),
+    (r".*code points beyond U\+10FFFF", "U data beyond U+10FFFF"),
     (r"not a valid \.npy|\.npy header|truncated \.npy|unreadable \.npy", ".npy header / data size"),
     (r"truncated pickle", "truncated, or a length beyond the file"),
     (r"forbidden global", "forbidden global"),
@@ -751,7 +753,6 @@ _CAUSES = [  # (regular expression on the message, cause): how refusals came abo
     (r"dict key or set member|more than \d+ dict keys", "dict key / set member bound"),
     (r"builds far more data", "work budget"),
     (r"with a \d+-character number|LONG4 of|index .* out of range|negative length", "number / memo index bound"),
-    (r"object array|holds .*expected a dict", "object holder check"),
 ]
 
 

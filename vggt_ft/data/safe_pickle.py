@@ -188,8 +188,9 @@ _INT_HASH_MODULUS = (1 << 61) - 1
 # hash recursion and the cost of an exponential DAG of tuples.
 _MAX_STRUCTURED_KEYS = 1024
 _MAX_KEY_TUPLE_NODES = 256
-# Ints: the Python parser's own limit for decimal text, and 8192 bits for binary LONG4 (so their hash and repr stay
-# cheap). Memo indices fit 32 bits, as LONG_BINPUT writes them.
+# Ints: about Python's default int_max_str_digits (4300) for decimal text, also where a process lifted that limit
+# (parsing is quadratic), and 8192 bits for binary LONG4 (so their hash and repr stay cheap). Memo indices fit 32
+# bits, as LONG_BINPUT writes them.
 _MAX_INT_TEXT = 4400
 _MAX_LONG_BYTES = 1024
 _MAX_MEMO_INDEX = 1 << 32
@@ -198,6 +199,7 @@ _MAX_MEMO_INDEX = 1 << 32
 # hostile one could otherwise copy one memoised megabyte a million times.
 _WORK_PER_BYTE = 4
 _WORK_SLACK = 16 << 20
+# A read of up to this many bytes cannot allocate much; a longer one is first checked against what is left.
 _READ_CHUNK = 1 << 20
 
 _OPCODE_NAMES = {ord(op.code): op.name for op in pickletools.opcodes}
