@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from vggt_ft.backbone.geometry import mat_to_quat, project_points
+from vggt_ft.cameras import mat_to_quat, project_points
 from vggt_ft.data.colmap import ColmapScenes, read_depth_map
 from vggt_ft.data.synthetic import SceneConfig, render_scene
 

@@ -1,11 +1,11 @@
-"""Tests for vggt_ft.backbone.geometry."""
+"""Tests for vggt_ft.cameras."""
 
 import math
 
 import pytest
 import torch
 
-from vggt_ft.backbone import geometry as geo
+from vggt_ft import cameras as geo
 
 
 def random_rotations(n: int, generator: torch.Generator, dtype=torch.float64) -> torch.Tensor:

@@ -8,7 +8,7 @@ import pytest
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from vggt_ft.backbone.geometry import (
+from vggt_ft.cameras import (
     camera_to_world,
     depth_to_camera_points,
     extri_intri_to_pose_encoding,

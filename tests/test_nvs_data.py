@@ -11,7 +11,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from vggt_ft.backbone.geometry import project_points
+from vggt_ft.cameras import project_points
 from vggt_ft.data.synthetic import SceneConfig, render_scene
 from vggt_ft.tasks.nvs.data import (
     NVSDataError,

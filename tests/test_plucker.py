@@ -8,7 +8,7 @@ import pytest
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from vggt_ft.backbone.geometry import closed_form_inverse_se3, project_points
+from vggt_ft.cameras import closed_form_inverse_se3, project_points
 from vggt_ft.tasks.nvs.rays import camera_centers, normalize_cameras, plucker_rays
 
 F64 = torch.float64

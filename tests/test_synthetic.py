@@ -7,7 +7,7 @@ import dataclasses
 import pytest
 import torch
 
-from vggt_ft.backbone.geometry import project_points, world_to_camera
+from vggt_ft.cameras import project_points, world_to_camera
 from vggt_ft.data import SceneConfig, SyntheticScenes, project_fisheye, render_scene, unproject_fisheye
 
 SMALL = dict(num_frames=3, height=56, width=70, num_objects=4, num_tracks=64)

@@ -3,9 +3,6 @@ policies, parameter groups, export, and DDP on CPU (gloo)."""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import lightning as L

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from vggt_ft.backbone.geometry import depth_to_world_points, project_points
+from vggt_ft.cameras import depth_to_world_points, project_points
 from vggt_ft.data.synthetic import SceneConfig, render_scene
 from vggt_ft.data.transforms import crop_to_centre_principal_point, reference_target_hw, resize_crop
 

@@ -1,4 +1,5 @@
-"""Camera geometry shared by the whole toolkit.
+"""Camera geometry shared by the whole toolkit (datasets, losses, metrics, the backbone): `vggt_ft.cameras`, below
+both `vggt_ft.data` and `vggt_ft.backbone`.
 
 Conventions (the same as VGGT's):
 

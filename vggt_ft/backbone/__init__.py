@@ -31,7 +31,7 @@ What downstream code consumes:
 
 from .aggregator import Aggregator
 from .config import VGGTConfig, available_presets
-from .geometry import (
+from vggt_ft.cameras import (
     depth_to_world_points,
     extri_intri_to_pose_encoding,
     pose_encoding_to_extri_intri,

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..backbone.geometry import quat_to_mat
+from ..cameras import quat_to_mat
 from ..images import read_rgb
 from .transforms import reference_target_hw, resize_nearest, sample_frames, scene_item, views_to_scene
 

@@ -6,7 +6,7 @@ point maps, cameras, fisheye distortion and 2D tracks with visibility.
 
 World frame: z is up. Cameras follow the toolkit's conventions (OpenCV camera-from-world ``[R | t]``,
 pixels ``(x, y)`` with integer values at pixel centres, principal point ``(W / 2, H / 2)`` as
-:func:`vggt_ft.backbone.geometry.pose_encoding_to_extri_intri` builds it).
+:func:`vggt_ft.cameras.pose_encoding_to_extri_intri` builds it).
 
 Rendering runs in float64 and returns float32 tensors.
 """
@@ -21,7 +21,7 @@ import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch.utils.data import Dataset
 
-from vggt_ft.backbone.geometry import align_to_points, camera_to_world, closed_form_inverse_se3, project_points, world_to_camera
+from vggt_ft.cameras import align_to_points, camera_to_world, closed_form_inverse_se3, project_points, world_to_camera
 
 __all__ = ["SceneConfig", "SyntheticScenes", "project_fisheye", "render_scene", "unproject_fisheye"]
 

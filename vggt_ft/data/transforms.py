@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..backbone.geometry import camera_to_world, depth_to_camera_points
+from ..cameras import camera_to_world, depth_to_camera_points
 
 __all__ = [
     "REFERENCE_ASPECT_RANGE", "crop_to_centre_principal_point", "reference_target_hw", "resize_crop",

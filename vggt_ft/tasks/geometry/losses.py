@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vggt_ft.backbone.geometry import extri_intri_to_pose_encoding
+from vggt_ft.cameras import extri_intri_to_pose_encoding
 
 __all__ = [
     "GeometryLoss",

@@ -32,7 +32,7 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
-from vggt_ft.backbone.geometry import closed_form_inverse_se3, mat_to_quat
+from vggt_ft.cameras import closed_form_inverse_se3, mat_to_quat
 
 __all__ = [
     "CameraPoseAUC",

@@ -17,7 +17,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
-from vggt_ft.backbone.geometry import closed_form_inverse_se3, world_to_camera
+from vggt_ft.cameras import closed_form_inverse_se3, world_to_camera
 
 __all__ = ["normalize_scene"]
 

@@ -16,7 +16,7 @@ import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
 from torch import Tensor, nn
 
-from vggt_ft.backbone.geometry import pose_encoding_to_extri_intri
+from vggt_ft.cameras import pose_encoding_to_extri_intri
 from vggt_ft.backbone.module import VGGTBackbone
 from vggt_ft.io import predictions_dir, save_npz_atomic
 from vggt_ft.loggers import colorize, log_images, to_uint8

@@ -99,7 +99,7 @@ def _camera_json(path: Path, keys: Sequence[str]) -> dict:
 
 def load_rgb(path: str | Path, background: float = 1.0) -> torch.Tensor:
     """An image file as ``[3, H, W]`` float32 RGB in [0, 1], alpha composited onto ``background`` (white by default):
-    :func:`vggt_ft.backbone.images.read_rgb` as a tensor."""
+    :func:`vggt_ft.images.read_rgb` as a tensor."""
     try:
         rgb = read_rgb(path, background)
     except ValueError as err:

@@ -4,7 +4,7 @@ Pixel-centre convention (read this before feeding intrinsics from elsewhere):
 
 - vggt-ft's intrinsics put integer pixel coordinates at pixel centres (see :mod:`vggt_ft.backbone`), so the ray of
   pixel index ``(u, v)`` (column ``u``, row ``v``) goes through the image point ``(u, v)``: ``d_cam = K^-1 [u, v, 1]``.
-  This is the point :func:`vggt_ft.backbone.geometry.project_points` maps the ray's 3D points back to.
+  This is the point :func:`vggt_ft.cameras.project_points` maps the ray's 3D points back to.
 - LVSM (``utils/data_utils.py``, ``compute_rays``) writes ``(u + 0.5 - cx) / fx``: its ``cx, cy`` are measured
   from the image *corner* (the top-left pixel spans ``[0, 1)``), where pixel ``u``'s centre is at ``u + 0.5``.
   Both describe the same ray when ``cx_lvsm = cx_ours + 0.5`` (likewise ``cy``); focal lengths are equal.
@@ -19,7 +19,7 @@ import torch
 from kornia.geometry import create_meshgrid
 from kornia.geometry.camera import unproject_points
 
-from vggt_ft.backbone.geometry import closed_form_inverse_se3
+from vggt_ft.cameras import closed_form_inverse_se3
 
 __all__ = ["SCALE_MODES", "camera_centers", "normalize_cameras", "plucker_rays"]
 
