@@ -228,6 +228,8 @@ def recipe_paths(argv: list[str]) -> list[str]:
 def run_lightning(argv: list[str]) -> int:
     """Run LightningCLI on ``argv`` (``[subcommand, --config, recipe.yaml, ...]``); 2 on a user error."""
     import_tasks()
+    # The arguments are passed explicitly (recipes expanded); LightningCLI warns when sys.argv holds others too.
+    saved_argv, sys.argv = sys.argv, sys.argv[:1]
     try:
         VGGTLightningCLI(TaskModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
                          args=argv, seed_everything_default=0, save_config_kwargs={"overwrite": True},
@@ -238,4 +240,6 @@ def run_lightning(argv: list[str]) -> int:
             raise
         print(f"vggt-ft {argv[0]}: error: {cause}\n(set VGGT_FT_TRACEBACK=1 for the traceback)", file=sys.stderr)
         return 2
+    finally:
+        sys.argv = saved_argv
     return 0
