@@ -207,7 +207,7 @@ def push(rng: random.Random, v) -> bytes:
             return op("MARK") + items + op("DICT")
         return op("EMPTY_DICT") + op("MARK") + items + op("SETITEMS")
     if type(v) in (set, frozenset):
-        items = b"".join(push(rng, x) for x in v)
+        items = b"".join(push(rng, x) for x in sorted(v, key=repr))  # not hash order: that changes per process
         if type(v) is frozenset:
             return op("MARK") + items + op("FROZENSET")
         return op("EMPTY_SET") + op("MARK") + items + op("ADDITEMS")
@@ -906,12 +906,28 @@ def test_seed_files_load_as_numpy_loads_them(tmp_path):
         _assert_same(out, _reference_load(kind, data))
 
 
+def _digest(cases: list[Case]) -> str:
+    import hashlib
+
+    return hashlib.sha256(b"".join(c.generator.encode() + c.kind.encode() + c.data for c in cases)).hexdigest()
+
+
 def test_generators_are_deterministic(tmp_path):
+    """Case k of a generator depends only on the seed and k: not on the number of cases, nor on the process (string
+    hashes, and so set order, change with PYTHONHASHSEED)."""
     a = make_cases(60, 1, tmp_path)
     b = make_cases(90, 1, tmp_path)
     by_gen = lambda cases: {g: [c.data for c in cases if c.generator == g][:20] for g in GENERATORS}  # noqa: E731
     assert by_gen(a) == by_gen(b)
     assert len({c.data for c in a}) > 50  # and varied
+    code = (f"import importlib.util, sys; from pathlib import Path; spec = importlib.util.spec_from_file_location("
+            f"'fuzz', {str(Path(__file__))!r}); m = importlib.util.module_from_spec(spec); sys.modules['fuzz'] = m; "
+            f"spec.loader.exec_module(m); print(m._digest(m.make_cases(300, 1, Path({str(tmp_path)!r}))))")
+    for hash_seed in ("1", "2"):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                             env=dict(os.environ, PYTHONHASHSEED=hash_seed))
+        assert out.returncode == 0, out.stderr
+        assert out.stdout.strip() == _digest(make_cases(300, 1, tmp_path))
 
 
 def test_fuzz(tmp_path):
