@@ -59,6 +59,8 @@ def test_bad_sampler_arguments_are_named():
 
 
 class _Echo(Dataset):
+    takes_frame_count = True  # items are (index, num_frames)
+
     def __len__(self):
         return 20
 

@@ -20,6 +20,7 @@ import importlib
 import os
 import pickle
 import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -228,8 +229,9 @@ def recipe_paths(argv: list[str]) -> list[str]:
 def run_lightning(argv: list[str]) -> int:
     """Run LightningCLI on ``argv`` (``[subcommand, --config, recipe.yaml, ...]``); 2 on a user error."""
     import_tasks()
-    # The arguments are passed explicitly (recipes expanded); LightningCLI warns when sys.argv holds others too.
-    saved_argv, sys.argv = sys.argv, sys.argv[:1]
+    # The arguments are passed explicitly (recipes expanded), and LightningCLI warns when sys.argv holds others too.
+    # sys.argv itself must stay: Lightning's DDP launcher starts the other ranks by re-running it.
+    warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended to run from within Python")
     try:
         VGGTLightningCLI(TaskModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
                          args=argv, seed_everything_default=0, save_config_kwargs={"overwrite": True},
@@ -240,6 +242,4 @@ def run_lightning(argv: list[str]) -> int:
             raise
         print(f"vggt-ft {argv[0]}: error: {cause}\n(set VGGT_FT_TRACEBACK=1 for the traceback)", file=sys.stderr)
         return 2
-    finally:
-        sys.argv = saved_argv
     return 0
