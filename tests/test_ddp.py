@@ -23,8 +23,12 @@ REL_TOL = 1e-6
 
 
 def _run(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(REPO / "tests"), "WANDB_MODE": "offline", "HF_HUB_OFFLINE": "1",
-           "OMP_NUM_THREADS": "1"}
+    # A cluster's or launcher's variables would make Lightning pick their environment instead of spawning 2 ranks.
+    launcher = ("SLURM_", "MASTER_", "TORCHELASTIC_", "PMI_", "OMPI_")
+    env = {k: v for k, v in os.environ.items()
+           if not k.startswith(launcher) and k not in ("WORLD_SIZE", "RANK", "LOCAL_RANK", "NODE_RANK", "GROUP_RANK")}
+    env.update({"PYTHONPATH": str(REPO / "tests"), "WANDB_MODE": "offline", "HF_HUB_OFFLINE": "1",
+                "OMP_NUM_THREADS": "1"})
     return subprocess.run([sys.executable, "-m", "vggt_ft.cli", *args], cwd=cwd, env=env, capture_output=True,
                           text=True, timeout=900)
 

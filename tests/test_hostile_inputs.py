@@ -297,8 +297,54 @@ def test_export_of_a_broken_checkpoint_is_one_line(kind, checkpoints, tmp_path, 
 def test_bad_numbers_fail_before_anything_is_built(recipe, flag, needle, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert exit_code(["fit", recipe, fast_overrides(tmp_path), flag]) == 2
-    assert_one_line_error(capsys.readouterr().err, needle)
+    captured = capsys.readouterr()
+    assert_one_line_error(captured.err, needle)
+    assert "vggt-ft backbone:" not in captured.out, "the model was built before the check"
     assert not (tmp_path / "run" / "csv").exists(), "logging started before the check"
+
+
+def test_trainer_checks_accept_what_lightning_accepts():
+    from vggt_ft.lightning_cli import check_trainer
+
+    for interval in (0.5, 1.0, "00:00:10:00", {"minutes": 5}, 3):
+        trainer = {"max_steps": 10, "val_check_interval": interval, "check_val_every_n_epoch": None,
+                   "log_every_n_steps": 0}
+        check_trainer(trainer)
+        if isinstance(interval, float):
+            assert trainer["check_val_every_n_epoch"] == 1, "a fraction of an epoch needs epochs to count in"
+        else:
+            assert trainer["check_val_every_n_epoch"] is None
+
+
+def test_output_folders_derive_from_the_run_folder_for_a_single_logger_too(tmp_path):
+    from vggt_ft.lightning_cli import derive_output_dirs
+
+    trainer = {"default_root_dir": "~/runs/x",
+               "logger": {"class_path": "vggt_ft.loggers.CSVLogger", "init_args": {"save_dir": None}},
+               "callbacks": [{"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+                              "init_args": {"dirpath": None}}]}
+    derive_output_dirs(trainer)
+    home = os.path.expanduser("~")
+    assert trainer["logger"]["init_args"]["save_dir"] == f"{home}/runs/x"
+    assert trainer["callbacks"][0]["init_args"]["dirpath"] == f"{home}/runs/x/checkpoints"
+    remote = {"default_root_dir": "s3://bucket/run", "callbacks": [{"init_args": {"dirpath": None}}]}
+    derive_output_dirs(remote)
+    assert remote["callbacks"][0]["init_args"]["dirpath"] == "s3://bucket/run/checkpoints"
+
+
+def test_stale_temporaries_of_other_hosts_and_live_writers_are_kept(tmp_path):
+    from vggt_ft.io import _HOST, _TMP_TAG, remove_stale_temporaries
+
+    dead = subprocess.run([PY, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    names = {"dead": f".last.ckpt.{_HOST}.{int(dead.stdout)}{_TMP_TAG}a.tmp",
+             "mine": f".last.ckpt.{_HOST}.{os.getpid()}{_TMP_TAG}b.tmp",
+             "live": f".last.ckpt.{_HOST}.{os.getppid()}{_TMP_TAG}c.tmp",
+             "other-host": f".last.ckpt.otherhost.{int(dead.stdout)}{_TMP_TAG}d.tmp",
+             "not-ours": ".last.ckpt.tmp"}
+    for name in names.values():
+        (tmp_path / name).write_bytes(b"")
+    removed = {p.name for p in remove_stale_temporaries(tmp_path)}
+    assert removed == {names["dead"], names["mine"]}
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")

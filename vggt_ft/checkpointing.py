@@ -57,9 +57,12 @@ def load_checkpoint_file(path: str | Path, map_location: Any = "cpu", mmap: bool
         obj = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except pickle.UnpicklingError as err:
         found = re.search(r"(?:unsupported|Unsupported global:) GLOBAL ([\w.]+)", str(err))
-        what = f"the Python global {found.group(1)}" if found else "objects other than tensors and plain values"
-        raise CheckpointError(f"{path}: refused: it asks to load {what}, which no vggt-ft checkpoint contains "
-                              "(read with weights_only=True, so nothing in it ran)") from None
+        if found:
+            raise CheckpointError(f"{path}: refused: it asks to load the Python global {found.group(1)}, which no "
+                                  "vggt-ft checkpoint contains (read with weights_only=True, so nothing in it ran)"
+                                  ) from None
+        raise CheckpointError(f"{path}: not a readable torch checkpoint ({size} bytes; truncated or corrupt?): "
+                              f"{_first_line(err)}") from None
     except (RuntimeError, EOFError, OSError, ValueError, KeyError, IndexError, TypeError, AttributeError,
             UnicodeDecodeError, zipfile.BadZipFile) as err:
         raise CheckpointError(f"{path}: not a readable torch checkpoint ({size} bytes; truncated or corrupt?): "

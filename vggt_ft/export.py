@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 
 from vggt_ft.backbone.weights import read_state_dict
-from vggt_ft.checkpointing import load_checkpoint_file, loading_source
+from vggt_ft.checkpointing import CheckpointError, load_checkpoint_file, loading_source
 from vggt_ft.io import save_safetensors_atomic, write_text_atomic
 
 
@@ -37,6 +37,11 @@ def load_task(checkpoint: str | Path, map_location: str = "cpu"):
     token = loading_source.set(str(checkpoint))
     try:
         return TaskModule.load_from_checkpoint(checkpoint, map_location=map_location, weights_only=True)
+    except RuntimeError as err:
+        if "state_dict" not in str(err):
+            raise
+        lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()]
+        raise CheckpointError(f"{checkpoint} does not fit its task: " + "; ".join(lines[:3])[:1500]) from None
     finally:
         loading_source.reset(token)
 

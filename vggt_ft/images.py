@@ -28,10 +28,13 @@ def _jpeg_problem(data: bytes) -> str | None:
     while True:
         while pos < n and data[pos] == 0xFF and pos + 1 < n and data[pos + 1] == 0xFF:
             pos += 1  # fill bytes
+        if pos < n and data[pos] != 0xFF:
+            # Stray bytes between segments: libjpeg skips to the next marker (with a warning), and so do we.
+            nxt = data.find(b"\xff", pos)
+            pos = n if nxt < 0 else nxt
+            continue
         if pos + 4 > n:
             return f"truncated JPEG: the file ends inside its headers (at byte {pos} of {n})"
-        if data[pos] != 0xFF:
-            return f"corrupt JPEG: expected a marker at byte {pos}, found 0x{data[pos]:02x}"
         marker = data[pos + 1]
         if marker == 0xD9:
             return "corrupt JPEG: end of image before any scan"
@@ -62,7 +65,7 @@ def incomplete_image(data: bytes) -> str | None:
     if data[:2] == b"\xff\xd8":
         return _jpeg_problem(data)
     if data[:8] == b"\x89PNG\r\n\x1a\n":
-        if b"IEND" not in data[-64:]:
+        if data.rfind(b"IEND\xaeB`\x82") < 0:  # the IEND chunk type and its fixed CRC; data may follow it
             return f"truncated PNG: no IEND chunk at the end of the file ({len(data)} bytes)"
         return None
     if data[:2] == b"BM" and len(data) >= 6:

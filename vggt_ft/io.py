@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import re
+import socket
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -19,7 +20,8 @@ def _umask() -> int:
 
 
 _TMP_TAG = ".vggt-ft-tmp."
-_TMP_NAME = re.compile(r"^\.(?P<target>.+)\.(?P<pid>\d+)" + re.escape(_TMP_TAG) + r"[^/]*$")
+_HOST = re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname())[:64] or "host"
+_TMP_NAME = re.compile(r"^\.(?P<target>.+)\.(?P<host>[A-Za-z0-9-]+)\.(?P<pid>\d+)" + re.escape(_TMP_TAG) + r"[^/]*$")
 
 
 def _pid_alive(pid: int) -> bool:
@@ -34,14 +36,19 @@ def _pid_alive(pid: int) -> bool:
 
 def remove_stale_temporaries(folder: str | Path) -> list[Path]:
     """Remove the temporary files :func:`atomic_write` left in ``folder`` when its process was killed (``kill -9``
-    mid-write); files of writers still running on this machine are kept. Returns what was removed."""
+    mid-write): those of this host whose pid is gone, or is this process's own (a restarted container often gets
+    the same pid; this process has nothing in flight when it calls this). Other hosts' files (a shared
+    filesystem) are never touched. Returns what was removed."""
     folder = Path(folder)
     removed = []
     if not folder.is_dir():
         return removed
     for entry in folder.iterdir():
         match = _TMP_NAME.match(entry.name)
-        if match and entry.is_file() and not _pid_alive(int(match["pid"])):
+        if not match or match["host"] != _HOST or not entry.is_file():
+            continue
+        pid = int(match["pid"])
+        if pid == os.getpid() or not _pid_alive(pid):
             entry.unlink(missing_ok=True)
             removed.append(entry)
     return removed
@@ -54,8 +61,9 @@ def atomic_write(path: str | Path, write: Callable[[str], None], suffix: str = "
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    # The writer's pid in the name lets remove_stale_temporaries tell a crashed writer's file from a live one's.
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{os.getpid()}{_TMP_TAG}", suffix=suffix)
+    # The writer's host and pid in the name let remove_stale_temporaries tell a killed writer's file from a live one's.
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.{_HOST}.{os.getpid()}{_TMP_TAG}",
+                               suffix=suffix)
     os.close(fd)
     try:
         write(tmp)

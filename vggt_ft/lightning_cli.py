@@ -57,7 +57,7 @@ def _raised_by_us(err: BaseException) -> bool:
     last = None
     while tb is not None:
         last, tb = tb, tb.tb_next
-    return last is not None and last.tb_frame.f_code.co_filename.startswith(PACKAGE_DIR)
+    return last is not None and os.path.realpath(last.tb_frame.f_code.co_filename).startswith(PACKAGE_DIR)
 
 
 def user_error(err: BaseException) -> BaseException | None:
@@ -68,12 +68,17 @@ def user_error(err: BaseException) -> BaseException | None:
     Only explicit causes and unsuppressed contexts are followed: an error raised ``from None`` hides the
     lower-level one it replaced (e.g. an allow-list's ``KeyError``) on purpose.
     """
+    from vggt_ft.data.module import DataError
     from vggt_ft.tasks.nvs.metrics import LPIPSUnavailableError
 
     seen = set()
     while err is not None and id(err) not in seen:
         seen.add(id(err))
-        if isinstance(err, LPIPSUnavailableError) or (
+        if isinstance(err, DataError) and not _raised_by_us(err):
+            # Re-raised by a DataLoader worker: torch puts the worker's traceback in the message; keep its last line.
+            lines = [line for line in str(err).strip().splitlines() if line.strip()]
+            return DataError(lines[-1].split("DataError: ", 1)[-1] if lines else str(err))
+        if isinstance(err, (LPIPSUnavailableError, DataError)) or (
                 isinstance(err, (ValueError, OSError, KeyError, pickle.UnpicklingError)) and _raised_by_us(err)):
             return err
         err = err.__cause__ or (None if err.__suppress_context__ else err.__context__)
@@ -123,47 +128,96 @@ def check_trainer(trainer: Any) -> None:
     integer("max_steps", -1, allow_none=False)
     integer("max_epochs", -1)
     integer("min_steps", 0)
-    integer("log_every_n_steps", 1)
+    integer("log_every_n_steps", 0)
     integer("accumulate_grad_batches", 1)
     interval = _get(trainer, "val_check_interval")
-    if interval is not None and not (isinstance(interval, (int, float)) and not isinstance(interval, bool)
-                                     and interval > 0):
-        raise ValueError(f"trainer.val_check_interval must be > 0 (steps, or a fraction of an epoch), got {interval!r}")
+    if isinstance(interval, (int, float)) and not isinstance(interval, bool):
+        if interval <= 0:
+            raise ValueError(f"trainer.val_check_interval must be > 0 (steps, or a fraction of an epoch), got "
+                             f"{interval!r}")
+        if isinstance(interval, float) and _get(trainer, "check_val_every_n_epoch") is None:
+            # A fraction of an epoch needs epochs to count in; the framework's default (None) is for step counts.
+            _set(trainer, "check_val_every_n_epoch", 1)
+    # Anything else (a duration string, timedelta or dict) is Lightning's to check.
+
+
+def _items(value: Any) -> list:
+    """A logger / callbacks setting as a list (one class may be given alone)."""
+    if value is None or isinstance(value, bool):
+        return []
+    return list(value) if isinstance(value, (list, tuple)) else [value]
+
+
+def _join(root: str, sub: str) -> str:
+    if not sub:
+        return root
+    return root.rstrip("/") + "/" + sub if "://" in root else str(Path(root) / sub)
 
 
 def derive_output_dirs(trainer: Any) -> None:
-    """Fill every logger / callback output folder left unset from ``trainer.default_root_dir``."""
+    """Fill every logger / callback output folder left unset from ``trainer.default_root_dir``.
+
+    Only classes whose folder may be ``None`` take part (``vggt_ft.loggers``, ``ModelCheckpoint``, our prediction
+    writers); Lightning's own CSV / TensorBoard loggers require a ``save_dir`` of their own.
+    """
     root = _get(trainer, "default_root_dir") or os.getcwd()
+    root = str(root) if "://" in str(root) else os.path.expanduser(str(root))
     for field, keys in OUTPUT_DIRS.items():
-        items = _get(trainer, field)
-        for item in items if isinstance(items, list) else []:
+        for item in _items(_get(trainer, field)):
             init_args = _get(item, "init_args")
             if init_args is None:
                 continue
             for key, sub in keys:
                 has_key = key in init_args if isinstance(init_args, dict) else hasattr(init_args, key)
                 if has_key and _get(init_args, key) is None:
-                    _set(init_args, key, str(Path(root) / sub) if sub else str(root))
+                    _set(init_args, key, _join(root, sub))
 
 
 def output_dirs(trainer: Any) -> list[tuple[str, str]]:
     """``(what, folder)`` for every folder the run writes to."""
-    out = [("trainer.default_root_dir", _get(trainer, "default_root_dir") or os.getcwd())]
+    out = [("trainer.default_root_dir", os.path.expanduser(str(_get(trainer, "default_root_dir") or os.getcwd())))]
     for field, keys in OUTPUT_DIRS.items():
-        items = _get(trainer, field)
-        for i, item in enumerate(items if isinstance(items, list) else []):
+        for i, item in enumerate(_items(_get(trainer, field))):
             init_args = _get(item, "init_args")
             for key, _ in keys:
                 value = _get(init_args, key)
                 if isinstance(value, (str, os.PathLike)) and "://" not in str(value):
+                    value = os.path.expanduser(str(value))
                     out.append((f"trainer.{field}[{i}] ({_get(item, 'class_path', '?')}) {key}", value))
     return out
+
+
+def _resolve_class(class_path: Any) -> type | None:
+    if not isinstance(class_path, str) or "." not in class_path:
+        return None
+    module, _, name = class_path.rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError):
+        return None
+    return cls if isinstance(cls, type) else None
+
+
+def check_data(data: Any) -> None:
+    """A ``SceneDataModule``'s numbers and frame protocol, from the recipe, before the model is built (jsonargparse
+    builds the model first)."""
+    from vggt_ft.data.module import SceneDataModule, check_args
+
+    cls = _resolve_class(_get(data, "class_path"))
+    init = _get(data, "init_args")
+    if cls is None or not issubclass(cls, SceneDataModule) or init is None:
+        return
+    splits = {s: _resolve_class(_get(_get(init, s), "class_path")) for s in ("train", "val", "test")}
+    check_args(splits["train"], splits["val"], splits["test"], frames=_get(init, "frames", (2, 24)),
+               max_images=_get(init, "max_images", 48), batch_size=_get(init, "batch_size", 1),
+               eval_frames=_get(init, "eval_frames"), num_workers=_get(init, "num_workers", 0))
 
 
 def check_ckpt_path(ckpt_path: str | None, model_class_path: str | None) -> dict | None:
     """A ``--ckpt_path`` file must be a readable checkpoint of this recipe's task (read memory-mapped, with
     ``weights_only=True``); returns it, or ``None`` for an alias (``last``, ``best``) or a remote URL."""
-    if ckpt_path in (None, "") or str(ckpt_path) in CHECKPOINT_ALIASES or "://" in str(ckpt_path):
+    if ckpt_path in (None, "") or str(ckpt_path) in CHECKPOINT_ALIASES or "://" in str(ckpt_path) \
+            or str(ckpt_path).startswith("registry"):
         return None
     from vggt_ft.checkpointing import check_task_matches, load_checkpoint_file
 
@@ -194,6 +248,7 @@ class VGGTLightningCLI(LightningCLI):
         derive_output_dirs(trainer)
         for what, folder in output_dirs(trainer):
             check_writable_dir(folder, what)
+        check_data(_get(config, "data"))
 
     def _parse_ckpt_path(self) -> None:
         """Lightning's: the model config is updated from the hyper-parameters a ``--ckpt_path`` checkpoint holds (so
@@ -204,6 +259,9 @@ class VGGTLightningCLI(LightningCLI):
         if not subcommand:
             return
         config = self.config[subcommand]
+        if str(config.get("ckpt_path")) == "best" and subcommand != "fit":
+            raise ValueError(f"--ckpt_path best means the best checkpoint of a fit in this same process; for "
+                             f"`vggt-ft {subcommand}` give its file (e.g. <run>/checkpoints/best-*.ckpt) or `last`")
         checkpoint = check_ckpt_path(config.get("ckpt_path"), _get(config.get("model"), "class_path"))
         hparams = dict((checkpoint or {}).get("hyper_parameters") or {})
         hparams.pop("_instantiator", None)

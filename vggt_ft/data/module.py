@@ -2,7 +2,7 @@
 
 Training batches come from :class:`~vggt_ft.data.batching.FrameBudgetBatchSampler` when ``frames`` is a range
 (a variable number of frames per batch under ``max_images``), else in fixed ``batch_size`` batches. The module
-shards every split across ranks itself: set ``trainer.use_distributed_sampler: false`` (the recipes do). Evaluation
+shards every split across ranks itself: ``trainer.use_distributed_sampler`` must be false (``vggt-ft`` sets it). Evaluation
 batches have a fixed size (and ``eval_frames`` frames per scene when given), so metrics are comparable.
 """
 
@@ -41,9 +41,14 @@ class _NamedSamples(Dataset):
                             f"{type(err).__name__}: {err}") from err
 
 
-def takes_frame_count(dataset: Dataset) -> bool:
-    """Whether ``dataset[(index, num_frames)]`` works: datasets declare it with ``takes_frame_count = True``."""
+def takes_frame_count(dataset: Dataset | type) -> bool:
+    """Whether ``dataset[(index, num_frames)]`` works: datasets declare it with ``takes_frame_count = True``
+    (a dataset class may be given: the CLI checks before building anything)."""
     return bool(getattr(dataset, "takes_frame_count", False))
+
+
+def _name(dataset: Dataset | type) -> str:
+    return dataset.__name__ if isinstance(dataset, type) else type(dataset).__name__
 
 
 class _WithFrames(Dataset):
@@ -61,7 +66,8 @@ class _WithFrames(Dataset):
 
 def check_args(train: Dataset | None, val: Dataset | None = None, test: Dataset | None = None, *,
                frames, max_images: int, batch_size: int, eval_frames: int | None, num_workers: int) -> None:
-    """The data module's arguments, checked when it is built (before any model, logger or step)."""
+    """The data module's arguments, checked when it is built, and by the CLI from the recipe before anything is
+    built (``train`` / ``val`` / ``test`` may then be dataset classes)."""
     where = "data.init_args"
     for name, value in (("max_images", max_images), ("batch_size", batch_size)):
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -75,13 +81,13 @@ def check_args(train: Dataset | None, val: Dataset | None = None, test: Dataset 
             raise ValueError(f"{where}.max_images={max_images} is below the smallest frame count frames[0]="
                              f"{frames[0]}: a batch could not hold one scene")
         if train is not None and not takes_frame_count(train):
-            raise ValueError(f"{where}.frames={list(frames)}, but the train dataset {type(train).__name__} takes no "
+            raise ValueError(f"{where}.frames={list(frames)}, but the train dataset {_name(train)} takes no "
                              "frame count (its samples have a fixed size): set `frames: null` and `batch_size`")
     if eval_frames is not None:
         for split, dataset in (("val", val), ("test", test)):
             if dataset is not None and not takes_frame_count(dataset):
                 raise ValueError(f"{where}.eval_frames={eval_frames}, but the {split} dataset "
-                                 f"{type(dataset).__name__} takes no frame count: set `eval_frames: null`")
+                                 f"{_name(dataset)} takes no frame count: set `eval_frames: null`")
 
 
 class SceneDataModule(L.LightningDataModule):
@@ -116,6 +122,14 @@ class SceneDataModule(L.LightningDataModule):
         if dataset is None:
             raise ValueError(f"this run needs a {split} dataset: set data.init_args.{split} in the recipe")
         return dataset
+
+    def setup(self, stage: str) -> None:
+        trainer = self.trainer
+        if trainer is not None and trainer.world_size > 1 and getattr(
+                trainer._accelerator_connector, "use_distributed_sampler", False):
+            # Lightning would add a DistributedSampler on top of this module's own sharding.
+            raise ValueError("SceneDataModule shards every split across ranks itself: build the Trainer with "
+                             "use_distributed_sampler=False (vggt-ft sets it)")
 
     def _rank(self) -> tuple[int, int]:
         trainer = self.trainer

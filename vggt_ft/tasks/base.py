@@ -62,7 +62,10 @@ def _finish_epoch_on_resume(checkpoint: dict) -> None:
     epochs = loop.get("epoch_progress", {}).get("total", {})
     mid_epoch = epochs.get("started", 0) == epochs.get("ready", 0) and epochs.get("processed", 0) == epochs.get(
         "started", 0) - 1
-    if isinstance(batch, dict) and batch.get("is_last_batch") and mid_epoch:
+    # Only where the loader's position was saved (ResumableDataLoader): a loader that cannot resume replays the
+    # epoch from its start, and Lightning's own handling is then the right one.
+    resumable = bool((loop.get("state_dict") or {}).get("combined_loader"))
+    if isinstance(batch, dict) and batch.get("is_last_batch") and mid_epoch and resumable:
         batch["is_last_batch"] = False
 
 
@@ -245,7 +248,7 @@ class TaskModule(L.LightningModule):
         strategy = trainer.strategy
         if type(strategy.checkpoint_io) is TorchCheckpointIO:  # the default: make its writes atomic
             strategy.checkpoint_io = AtomicCheckpointIO()
-        if trainer.is_global_zero:
+        if trainer.is_global_zero and stage == "fit":
             folders = {trainer.default_root_dir, *(cb.dirpath for cb in trainer.checkpoint_callbacks
                                                    if getattr(cb, "dirpath", None))}
             for folder in folders:
@@ -279,7 +282,10 @@ class TaskModule(L.LightningModule):
                      or "checkpoint")
         check_task_matches(checkpoint, type(self), source)
         fill_slim_state_dict(checkpoint, self.backbone, source=source)
-        check_state_dict_fits(checkpoint["state_dict"], self, source)
+        # A Trainer restore loads strictly (unless the module opts out); load_from_checkpoint's own `strict` is not
+        # visible to this hook, so that path is left to Lightning (vggt-ft export words its error).
+        if trainer is not None and self.strict_loading:
+            check_state_dict_fits(checkpoint["state_dict"], self, source)
         _finish_epoch_on_resume(checkpoint)
         counters = checkpoint.get("vggt_ft_counters", {})
         self.nonfinite_total = counters.get("nonfinite_total", 0)
