@@ -307,7 +307,9 @@ def test_no_weight_decay_names_exist():
     assert model.no_weight_decay() and all(n in names for n in model.no_weight_decay())
 
 
-def test_readme_example_runs(capsys):
+def test_readme_example_runs(capsys, monkeypatch):
+    need_shared("images", "kitchen")  # the example reads ../shared/images/kitchen from the repository root
+    monkeypatch.chdir(REPO)
     readme = (REPO / "README.md").read_text()
     section = readme.split("## The backbone in ten lines", 1)[1]
     code = section.split("```python\n", 1)[1].split("```", 1)[0]
