@@ -398,6 +398,16 @@ def test_a_yaml_syntax_error_names_the_file_and_line(tmp_path, capsys):
     assert_one_line_error(capsys.readouterr().err, f"{bad}:")
 
 
+def test_config_flags_resolve_like_positional_recipes(tmp_path, monkeypatch):
+    from vggt_ft.cli import RECIPES_DIR, expand_recipes
+
+    monkeypatch.chdir(tmp_path)  # no recipes/ here: found in the installed package
+    argv = expand_recipes(["fit", "--config", "recipes/nvs.yaml", "--config={trainer: {max_steps: 3}}"])
+    assert argv == ["fit", "--config", str(RECIPES_DIR / "nvs.yaml"), "--config={trainer: {max_steps: 3}}"]
+    with pytest.raises(FileNotFoundError, match="missing.yaml"):
+        expand_recipes(["fit", "--config", "missing.yaml"])
+
+
 # -- faults ----------------------------------------------------------------------------------------------------------
 KILLER = '''
 import os, signal, sys

@@ -201,16 +201,23 @@ def expand_recipes(argv: list[str]) -> list[str]:
         check_yaml(path)
         out += ["--config", str(path)]
         i += 1
-    rest = rest[i:]
+    rest = list(rest[i:])
     for j, arg in enumerate(rest):
-        value = rest[j + 1] if arg == "--config" and j + 1 < len(rest) else arg.partition("=")[2] \
-            if arg.startswith("--config=") else None
-        if value:
-            path = Path(value).expanduser()
-            if not path.is_file():
-                raise FileNotFoundError(f"--config file not found: {value}")
-            check_yaml(path)
+        if arg == "--config" and j + 1 < len(rest):
+            rest[j + 1] = _config_file(rest[j + 1])
+        elif arg.startswith("--config="):
+            rest[j] = "--config=" + _config_file(arg.partition("=")[2])
     return out + rest
+
+
+def _config_file(value: str) -> str:
+    """A ``--config`` value: a file (checked, and found in the installed package like positional recipes), or an
+    inline YAML string left to jsonargparse."""
+    if any(c in value for c in "{}:\n") and not Path(value).expanduser().is_file():
+        return value  # inline YAML (e.g. --config '{trainer: {max_steps: 3}}')
+    path = resolve_recipe(value)
+    check_yaml(path)
+    return str(path)
 
 
 if __name__ == "__main__":
