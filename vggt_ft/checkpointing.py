@@ -95,10 +95,10 @@ def check_task_matches(checkpoint: dict, task_cls: type, source: str) -> None:
     mine = task_class_path(task_cls)
     if recorded == mine:
         return
-    resolved = _resolve(recorded)
+    resolved = resolve_class(recorded)
     if resolved is None and recorded.rsplit(".", 1)[-1] == task_cls.__name__:
         return  # a short class_path (``GeometryTask``) naming this task
-    if isinstance(resolved, type) and issubclass(resolved, task_cls):
+    if resolved is not None and issubclass(resolved, task_cls):
         return  # TaskModule.load_from_checkpoint(...) builds whichever task the checkpoint names
     recipe = (checkpoint.get(TASK_KEY) or {}).get("recipe") or []
     made_by = f" by the recipe {', '.join(recipe)}" if recipe else ""
@@ -106,14 +106,18 @@ def check_task_matches(checkpoint: dict, task_cls: type, source: str) -> None:
                           "give a checkpoint of the same task (or run the recipe it came from)")
 
 
-def _resolve(class_path: str) -> Any:
+def resolve_class(class_path: Any) -> type | None:
+    """The class a dotted ``class_path`` names, or ``None`` (not dotted, not importable, not a class)."""
     import importlib
 
+    if not isinstance(class_path, str) or "." not in class_path:
+        return None
     module, _, name = class_path.rpartition(".")
     try:
-        return getattr(importlib.import_module(module), name) if module else None
+        cls = getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError, ValueError):
         return None
+    return cls if isinstance(cls, type) else None
 
 
 # The file being loaded, for error messages of loads that do not go through a Trainer (``vggt-ft export``).

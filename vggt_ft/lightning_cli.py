@@ -27,6 +27,7 @@ from typing import Any
 from lightning.pytorch import LightningDataModule
 from lightning.pytorch.cli import LightningCLI
 
+from vggt_ft.checkpointing import resolve_class
 from vggt_ft.tasks.base import TaskModule
 
 # Imported so that recipes may name their classes briefly (``class_path: GeometryTask``).
@@ -187,27 +188,16 @@ def output_dirs(trainer: Any) -> list[tuple[str, str]]:
     return out
 
 
-def _resolve_class(class_path: Any) -> type | None:
-    if not isinstance(class_path, str) or "." not in class_path:
-        return None
-    module, _, name = class_path.rpartition(".")
-    try:
-        cls = getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError):
-        return None
-    return cls if isinstance(cls, type) else None
-
-
 def check_data(data: Any) -> None:
     """A ``SceneDataModule``'s numbers and frame protocol, from the recipe, before the model is built (jsonargparse
     builds the model first)."""
     from vggt_ft.data.module import SceneDataModule, check_args
 
-    cls = _resolve_class(_get(data, "class_path"))
+    cls = resolve_class(_get(data, "class_path"))
     init = _get(data, "init_args")
     if cls is None or not issubclass(cls, SceneDataModule) or init is None:
         return
-    splits = {s: _resolve_class(_get(_get(init, s), "class_path")) for s in ("train", "val", "test")}
+    splits = {s: resolve_class(_get(_get(init, s), "class_path")) for s in ("train", "val", "test")}
     check_args(splits["train"], splits["val"], splits["test"], frames=_get(init, "frames", (2, 24)),
                max_images=_get(init, "max_images", 48), batch_size=_get(init, "batch_size", 1),
                eval_frames=_get(init, "eval_frames"), num_workers=_get(init, "num_workers", 0))
@@ -222,14 +212,9 @@ def check_ckpt_path(ckpt_path: str | None, model_class_path: str | None) -> dict
     from vggt_ft.checkpointing import check_task_matches, load_checkpoint_file
 
     checkpoint = load_checkpoint_file(ckpt_path, mmap=True)
-    if model_class_path:
-        module, _, name = str(model_class_path).rpartition(".")
-        try:
-            cls = getattr(importlib.import_module(module), name) if module else None
-        except (ImportError, AttributeError):
-            cls = None
-        if isinstance(cls, type):
-            check_task_matches(checkpoint, cls, str(ckpt_path))
+    cls = resolve_class(model_class_path)
+    if cls is not None:
+        check_task_matches(checkpoint, cls, str(ckpt_path))
     return checkpoint
 
 
