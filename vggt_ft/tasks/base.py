@@ -274,7 +274,7 @@ class TaskModule(L.LightningModule):
             checkpoint[SLIM_KEY] = record
         checkpoint["vggt_ft_counters"] = {"nonfinite_total": self.nonfinite_total,
                                           "nonfinite_in_row": self.nonfinite_in_row}
-        checkpoint[TASK_KEY] = {"class": task_class_path(type(self)), "recipe": list(getattr(self, "recipe", []))}
+        checkpoint[TASK_KEY] = {"class": task_class_path(type(self)), "recipe": list(self.recipe)}
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         trainer = self._trainer
