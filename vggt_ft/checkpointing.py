@@ -55,16 +55,13 @@ def load_checkpoint_file(path: str | Path, map_location: Any = "cpu", mmap: bool
         mmap = False  # legacy (pre-1.6) torch files cannot be mapped; the load below then reports what it is
     try:
         obj = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
-    except pickle.UnpicklingError as err:
+    except (pickle.UnpicklingError, RuntimeError, EOFError, OSError, ValueError, KeyError, IndexError, TypeError,
+            AttributeError, UnicodeDecodeError, zipfile.BadZipFile) as err:
         found = re.search(r"(?:unsupported|Unsupported global:) GLOBAL ([\w.]+)", str(err))
-        if found:
+        if isinstance(err, pickle.UnpicklingError) and found:
             raise CheckpointError(f"{path}: refused: it asks to load the Python global {found.group(1)}, which no "
                                   "vggt-ft checkpoint contains (read with weights_only=True, so nothing in it ran)"
                                   ) from None
-        raise CheckpointError(f"{path}: not a readable torch checkpoint ({size} bytes; truncated or corrupt?): "
-                              f"{_first_line(err)}") from None
-    except (RuntimeError, EOFError, OSError, ValueError, KeyError, IndexError, TypeError, AttributeError,
-            UnicodeDecodeError, zipfile.BadZipFile) as err:
         raise CheckpointError(f"{path}: not a readable torch checkpoint ({size} bytes; truncated or corrupt?): "
                               f"{_first_line(err)}") from None
     if not isinstance(obj, dict) or not isinstance(obj.get("state_dict"), dict):

@@ -21,16 +21,9 @@ from vggt_ft.io import save_npz_atomic
 
 def infer(args: argparse.Namespace) -> int:
     from vggt_ft.backbone import VGGT, load_and_preprocess_images, pose_encoding_to_extri_intri
-    from vggt_ft.lightning_cli import check_writable_dir
-
     # Everything that can be checked before the model runs: the device, the output, the images.
     check_device(args.device)
-    out_path = Path(args.out)
-    if out_path.suffix != ".npz":
-        raise ValueError(f"--out must end in .npz, got {out_path}")
-    if out_path.is_dir():
-        raise ValueError(f"--out {out_path} is a folder; give a file name ending in .npz")
-    check_writable_dir(out_path.parent, "--out folder")
+    check_out_file(args.out, ".npz")
     if args.size < 14 or args.size % 14:
         raise ValueError(f"--size must be a positive multiple of 14 (the patch size), got {args.size}")
     paths = args.images[0] if len(args.images) == 1 else args.images
@@ -60,6 +53,18 @@ def infer(args: argparse.Namespace) -> int:
         print(f"{name:18s} {tuple(value.shape)}")
     print(f"wrote {args.out}")
     return 0
+
+
+def check_out_file(out: str, suffix: str) -> None:
+    """``--out`` is a file name ending in ``suffix`` whose folder is, or can be made, writable."""
+    from vggt_ft.lightning_cli import check_writable_dir
+
+    path = Path(out)
+    if path.suffix != suffix:
+        raise ValueError(f"--out must end in {suffix}, got {out}")
+    if path.is_dir():
+        raise ValueError(f"--out {out} is a folder; give a file name ending in {suffix}")
+    check_writable_dir(path.parent, "--out folder")
 
 
 def check_device(device: str) -> None:
@@ -100,11 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def export(args: argparse.Namespace) -> int:
     from vggt_ft.export import export_checkpoint
-    from vggt_ft.lightning_cli import check_writable_dir
 
-    if Path(args.out).suffix != ".safetensors":
-        raise ValueError(f"--out must end in .safetensors, got {args.out}")
-    check_writable_dir(Path(args.out).parent, "--out folder")
+    check_out_file(args.out, ".safetensors")
     written = export_checkpoint(args.checkpoint, args.out)
     for kind, path in written.items():
         print(f"{kind:8s} {path}")
@@ -141,7 +143,6 @@ def main(argv: list[str] | None = None) -> int:
 # Package data: in a checkout these are links to the top-level recipes/ and configs/ (one copy of each file).
 PACKAGE_DIR = Path(__file__).resolve().parent
 RECIPES_DIR = PACKAGE_DIR / "recipes"
-CONFIGS_DIR = PACKAGE_DIR / "configs"
 
 
 def builtin_recipes() -> list[str]:

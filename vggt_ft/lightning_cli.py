@@ -27,7 +27,7 @@ from typing import Any
 from lightning.pytorch import LightningDataModule
 from lightning.pytorch.cli import LightningCLI
 
-from vggt_ft.checkpointing import resolve_class
+from vggt_ft.checkpointing import check_task_matches, load_checkpoint_file, resolve_class
 from vggt_ft.tasks.base import TaskModule
 
 # Imported so that recipes may name their classes briefly (``class_path: GeometryTask``).
@@ -155,37 +155,44 @@ def _join(root: str, sub: str) -> str:
     return root.rstrip("/") + "/" + sub if "://" in root else str(Path(root) / sub)
 
 
+def _run_folder(trainer: Any) -> str:
+    root = str(_get(trainer, "default_root_dir") or os.getcwd())
+    return root if "://" in root else os.path.expanduser(root)
+
+
+def _output_slots(trainer: Any):
+    """``(what, init_args, key, subfolder)`` for every output-folder argument of the trainer's loggers and callbacks
+    that the class has (the one walk :func:`derive_output_dirs` and :func:`output_dirs` share)."""
+    for field, keys in OUTPUT_DIRS.items():
+        for i, item in enumerate(_items(_get(trainer, field))):
+            init_args = _get(item, "init_args")
+            if init_args is None:
+                continue
+            for key, sub in keys:
+                if key in init_args if isinstance(init_args, dict) else hasattr(init_args, key):
+                    yield f"trainer.{field}[{i}] ({_get(item, 'class_path', '?')}) {key}", init_args, key, sub
+
+
 def derive_output_dirs(trainer: Any) -> None:
     """Fill every logger / callback output folder left unset from ``trainer.default_root_dir``.
 
     Only classes whose folder may be ``None`` take part (``vggt_ft.loggers``, ``ModelCheckpoint``, our prediction
     writers); Lightning's own CSV / TensorBoard loggers require a ``save_dir`` of their own.
     """
-    root = _get(trainer, "default_root_dir") or os.getcwd()
-    root = str(root) if "://" in str(root) else os.path.expanduser(str(root))
-    for field, keys in OUTPUT_DIRS.items():
-        for item in _items(_get(trainer, field)):
-            init_args = _get(item, "init_args")
-            if init_args is None:
-                continue
-            for key, sub in keys:
-                has_key = key in init_args if isinstance(init_args, dict) else hasattr(init_args, key)
-                if has_key and _get(init_args, key) is None:
-                    _set(init_args, key, _join(root, sub))
+    root = _run_folder(trainer)
+    for _, init_args, key, sub in _output_slots(trainer):
+        if _get(init_args, key) is None:
+            _set(init_args, key, _join(root, sub))
 
 
 def output_dirs(trainer: Any) -> list[tuple[str, str]]:
-    """``(what, folder)`` for every folder the run writes to."""
-    out = [("trainer.default_root_dir", os.path.expanduser(str(_get(trainer, "default_root_dir") or os.getcwd())))]
-    for field, keys in OUTPUT_DIRS.items():
-        for i, item in enumerate(_items(_get(trainer, field))):
-            init_args = _get(item, "init_args")
-            for key, _ in keys:
-                value = _get(init_args, key)
-                if isinstance(value, (str, os.PathLike)) and "://" not in str(value):
-                    value = os.path.expanduser(str(value))
-                    out.append((f"trainer.{field}[{i}] ({_get(item, 'class_path', '?')}) {key}", value))
-    return out
+    """``(what, folder)`` for every local folder the run writes to."""
+    out = [("trainer.default_root_dir", _run_folder(trainer))]
+    for what, init_args, key, _ in _output_slots(trainer):
+        value = _get(init_args, key)
+        if isinstance(value, (str, os.PathLike)) and "://" not in str(value):
+            out.append((what, os.path.expanduser(str(value))))
+    return [(what, folder) for what, folder in out if "://" not in folder]
 
 
 def check_data(data: Any) -> None:
@@ -209,8 +216,6 @@ def check_ckpt_path(ckpt_path: str | None, model_class_path: str | None) -> dict
     if ckpt_path in (None, "") or str(ckpt_path) in CHECKPOINT_ALIASES or "://" in str(ckpt_path) \
             or str(ckpt_path).startswith("registry"):
         return None
-    from vggt_ft.checkpointing import check_task_matches, load_checkpoint_file
-
     checkpoint = load_checkpoint_file(ckpt_path, mmap=True)
     cls = resolve_class(model_class_path)
     if cls is not None:
