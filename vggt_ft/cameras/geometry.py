@@ -1,17 +1,4 @@
-"""Camera geometry shared by the whole toolkit (datasets, losses, metrics, the backbone): `vggt_ft.cameras`, below
-both `vggt_ft.data` and `vggt_ft.backbone`.
-
-Conventions (the same as VGGT's):
-
-- extrinsics are OpenCV camera-from-world ``[..., 3, 4]`` matrices ``[R | t]`` (x right, y down, z forward);
-- intrinsics are ``[..., 3, 3]`` pinhole matrices in pixels;
-- pixel ``(x, y)`` is (column, row) and integer coordinates are pixel centres, so pixel ``(0, 0)`` is the centre
-  of the top-left pixel;
-- quaternions are ``xyzw`` (scalar last);
-- the 9-d pose encoding ``absT_quaR_FoV`` is ``[t (3), quaternion xyzw (4), fov_h, fov_w]`` with angles in radians.
-
-All functions take torch tensors, batch over any leading dims and are differentiable.
-"""
+"""Rigid transforms, VGGT's pose encoding and pinhole depth unprojection (conventions: :mod:`vggt_ft.cameras`)."""
 
 from __future__ import annotations
 
