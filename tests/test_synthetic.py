@@ -7,8 +7,10 @@ import dataclasses
 import pytest
 import torch
 
-from vggt_ft.cameras import project_points, world_to_camera
-from vggt_ft.data import SceneConfig, SyntheticScenes, project_fisheye, render_scene, unproject_fisheye
+import math
+
+from vggt_ft.cameras import CAMERA_MODELS, Equirectangular, KannalaBrandt, project_points, ray_angle, world_to_camera
+from vggt_ft.data import SceneConfig, SyntheticScenes, render_scene
 
 SMALL = dict(num_frames=3, height=56, width=70, num_objects=4, num_tracks=64)
 
@@ -22,6 +24,7 @@ EXPECTED = {  # key: (shape as a function of S, H, W, N, dtype)
     "extrinsics": (lambda S, H, W, N: (S, 3, 4), torch.float32),
     "intrinsics": (lambda S, H, W, N: (S, 3, 3), torch.float32),
     "distortion": (lambda S, H, W, N: (S, 4), torch.float32),
+    "camera_model": (lambda S, H, W, N: (S,), torch.int64),
     "tracks": (lambda S, H, W, N: (S, N, 2), torch.float32),
     "track_visibility": (lambda S, H, W, N: (S, N), torch.bool),
     "track_points_world": (lambda S, H, W, N: (S, N, 3), torch.float32),
@@ -124,32 +127,15 @@ def test_fisheye_geometry(motion, background):
     S, H, W = valid.shape
     K = out["intrinsics"]
     dist = out["distortion"]
-    pixels = project_fisheye(out["cam_points"], K, dist)
+    lens = KannalaBrandt.from_matrix(K, dist)
+    pixels = lens.project(out["cam_points"].flatten(1, 2)).unflatten(1, (H, W))
     grid = _pixel_grid(H, W).expand(S, H, W, 2)
     assert (pixels[valid] - grid[valid]).abs().max() < 1e-3
     cam = world_to_camera(out["world_points"], out["extrinsics"])
-    pixels_world = project_fisheye(cam, K, dist)
+    pixels_world = lens.project(cam.flatten(1, 2)).unflatten(1, (H, W))
     assert (pixels_world[valid] - grid[valid]).abs().max() < 1e-3
     assert (out["ray_depth"] >= out["depth"] - 1e-5).all()
     torch.testing.assert_close(out["cam_points"][..., 2], out["depth"])
-
-
-def test_fisheye_round_trip():
-    gen = torch.Generator().manual_seed(0)
-    K = torch.tensor([[80.0, 0.0, 56.0], [0.0, 82.0, 50.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
-    dist = torch.tensor([0.04, -0.015, 0.004, -0.001], dtype=torch.float64)
-    directions = torch.randn(500, 3, generator=gen, dtype=torch.float64)
-    directions[:, 2] = directions[:, 2].abs() + 0.3  # within ~75 degrees of the optical axis
-    directions[0] = torch.tensor([0.0, 0.0, 2.0], dtype=torch.float64)  # on the axis
-    points = directions * (1 + 4 * torch.rand(500, 1, generator=gen, dtype=torch.float64))
-    back = unproject_fisheye(project_fisheye(points, K, dist), K, dist)
-    torch.testing.assert_close(back, points / points.norm(dim=-1, keepdim=True), rtol=0, atol=1e-9)
-    # With zero distortion the model is the equidistant fisheye: r = f * theta.
-    pix = project_fisheye(torch.tensor([[1.0, 0.0, 1.0]], dtype=torch.float64), K, torch.zeros(4, dtype=torch.float64))
-    torch.testing.assert_close(pix, torch.tensor([[56.0 + 80.0 * torch.pi / 4, 50.0]], dtype=torch.float64))
-    # Batched cameras line up with the points' leading dims.
-    many = project_fisheye(points.reshape(2, 250, 3), K.expand(2, 3, 3), dist.expand(2, 4))
-    torch.testing.assert_close(many.reshape(500, 2), project_fisheye(points, K, dist))
 
 
 @pytest.mark.parametrize("camera", ["pinhole", "fisheye"])
@@ -165,7 +151,7 @@ def test_track_visibility_depth_test(camera, motion):
     if camera == "pinhole":
         pixels, _ = project_points(world, out["extrinsics"], out["intrinsics"])
     else:
-        pixels = project_fisheye(cam, out["intrinsics"], out["distortion"])
+        pixels = KannalaBrandt.from_matrix(out["intrinsics"], out["distortion"]).project(cam)
     torch.testing.assert_close(pixels, out["tracks"], rtol=1e-5, atol=1e-3)
     x, y = out["tracks"][vis].unbind(-1)
     assert (x > -0.5).all() and (x < W - 0.5).all() and (y > -0.5).all() and (y < H - 0.5).all()
@@ -203,10 +189,60 @@ def test_tracks_stay_on_the_surface(motion):
     assert (share > 0.15).all(), share
 
 
-@pytest.mark.parametrize("fov_deg", [120.0, 160.0])
-def test_wide_fisheye_stays_in_front(fov_deg):
-    out = render_scene(_cfg(camera="fisheye", fov_deg=fov_deg, num_frames=1))
-    assert out["valid"].all() and (out["depth"] > 0).all()
+@pytest.mark.parametrize("fov_deg", [120.0, 200.0, 240.0])
+def test_wide_fisheye_sees_past_90_degrees(fov_deg):
+    """Fields of view past 180 degrees: rays behind the image plane have negative z-depth and positive range; pixels
+    outside the image circle (max_ray_deg) are black and invalid; the lens stays one-to-one over the circle."""
+    cfg = _cfg(camera="fisheye", fov_deg=fov_deg, num_frames=1, height=56, width=56)
+    out = render_scene(cfg)
+    lens = KannalaBrandt.from_matrix(out["intrinsics"].double(), out["distortion"].double())
+    assert float(lens.max_angle()[0]) > math.radians(cfg.max_ray_deg)
+    rays, has_ray = lens.rays(56, 56)
+    angle = torch.rad2deg(ray_angle(rays))
+    # Half the field of view lies W / 2 from the principal point (W / 2, H / 2): at pixel (0, H / 2).
+    edge = torch.rad2deg(ray_angle(lens.unproject(torch.tensor([[[0.0, 28.0]]], dtype=torch.float64)))).float()
+    torch.testing.assert_close(edge, torch.full_like(edge, fov_deg / 2), atol=1e-3, rtol=0)
+    inside = has_ray & (angle <= cfg.max_ray_deg)
+    # The room surrounds the camera: every ray in the circle hits (pixels on the circle itself may go either way).
+    on_circle = (angle - cfg.max_ray_deg).abs() < 1e-4
+    assert torch.equal(out["valid"][~on_circle], inside[~on_circle])
+    assert (out["images"][:, :, ~inside[0] & ~on_circle[0]] == 0).all()
+    assert (out["ray_depth"][out["valid"]] > 0).all()
+    if fov_deg > 180:
+        behind = out["valid"] & (angle > 90)
+        assert behind.any() and (out["depth"][behind] < 0).all()
+        assert (~inside).any()
+
+
+@pytest.mark.parametrize("motion", ["static", "deform"])
+def test_panorama_geometry(motion):
+    """Equirectangular scenes: every pixel sees the room; the points project back to their pixels; tracks follow the
+    panorama's projection and pass a range test."""
+    out = render_scene(_cfg(camera="panorama", motion=motion, height=56, width=112, num_tracks=64, seed=3))
+    S, H, W = out["valid"].shape
+    assert out["valid"].all()
+    assert CAMERA_MODELS[int(out["camera_model"][0])] == "equirectangular"
+    lens = Equirectangular(W, H)
+    pixels = lens.project(out["cam_points"].flatten(1, 2)).unflatten(1, (H, W))
+    grid = _pixel_grid(H, W).expand(S, H, W, 2)
+    assert (pixels - grid).abs().max() < 1e-3
+    assert (out["depth"] < 0).any()  # the half-sphere behind the camera
+    cam = world_to_camera(out["track_points_world"], out["extrinsics"])
+    torch.testing.assert_close(lens.project(cam), out["tracks"], rtol=0, atol=1e-3)
+    assert out["track_visibility"].any()
+
+
+def test_fov_range_draws_per_scene_and_keeps_the_scene():
+    cfg = _cfg(camera="fisheye", fov_deg=180.0, fov_deg_max=220.0, num_frames=1, height=56, width=56)
+    focals = {float(render_scene(dataclasses.replace(cfg, seed=seed))["intrinsics"][0, 0, 0]) for seed in range(4)}
+    assert len(focals) == 4
+    fixed = render_scene(dataclasses.replace(cfg, fov_deg_max=None))
+    ranged = render_scene(cfg)
+    torch.testing.assert_close(fixed["extrinsics"], ranged["extrinsics"], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="fov_deg_max"):
+        _cfg(fov_deg=60.0, fov_deg_max=50.0)
+    with pytest.raises(ValueError, match="fov_deg must be in"):
+        _cfg(camera="fisheye", fov_deg=250.0)
 
 
 def test_dynamic_scene_has_occluded_and_leaving_tracks():

@@ -4,7 +4,7 @@
 from .batching import FrameBudgetBatchSampler, ResumableDataLoader
 from .folder import ImageFolders
 from .module import SceneDataModule
-from .synthetic import SceneConfig, SyntheticScenes, project_fisheye, render_scene, unproject_fisheye
+from .synthetic import SceneConfig, SyntheticScenes, render_scene
 
 __all__ = ["FrameBudgetBatchSampler", "ImageFolders", "ResumableDataLoader", "SceneConfig", "SceneDataModule", "SyntheticScenes",
-           "project_fisheye", "render_scene", "unproject_fisheye"]
+           "render_scene"]

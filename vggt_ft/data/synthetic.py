@@ -21,19 +21,27 @@ import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch.utils.data import Dataset
 
-from vggt_ft.cameras import align_to_points, camera_to_world, closed_form_inverse_se3, project_points, world_to_camera
+from vggt_ft.cameras import (
+    Equirectangular,
+    KannalaBrandt,
+    camera_model_id,
+    camera_to_world,
+    closed_form_inverse_se3,
+    project_points,
+    world_to_camera,
+)
 
-__all__ = ["SceneConfig", "SyntheticScenes", "project_fisheye", "render_scene", "unproject_fisheye"]
+__all__ = ["SceneConfig", "SyntheticScenes", "render_scene"]
 
 _MOTIONS = ("static", "rigid", "deform")
-_CAMERAS = ("pinhole", "fisheye")
+_CAMERAS = ("pinhole", "fisheye", "panorama")
+_CAMERA_MODEL = {"pinhole": "pinhole", "fisheye": "kannala_brandt", "panorama": "equirectangular"}
 _BACKGROUNDS = ("room", "white")
 _EPS = 1e-9
 _LIGHT = (0.35, 0.25, 1.0)  # fixed world-frame light direction (from above)
 _ROOM_CENTER = (0.0, 0.0, 1.0)
 _ROOM_HALF = (5.0, 5.0, 2.5)
 _TRACK_DEPTH_TOL = 0.02  # relative tolerance of the occlusion depth test
-_FISHEYE_MAX_THETA = math.radians(85.0)  # widest ray angle a fisheye pixel may have
 
 
 @dataclass(frozen=True)
@@ -46,12 +54,18 @@ class SceneConfig:
         num_objects: primitives (spheres/ellipsoids and boxes) in the scene (>= 1).
         motion: ``"static"`` (only the camera moves), ``"rigid"`` (objects translate and rotate) or
             ``"deform"`` (rigid motion plus time-varying anisotropic radii / box extents).
-        camera: ``"pinhole"`` or ``"fisheye"`` (Kannala-Brandt, k1..k4 drawn per scene; the fov is narrowed
-            where needed so that every pixel's ray stays within 85 degrees of the optical axis).
+        camera: ``"pinhole"``, ``"fisheye"`` (Kannala-Brandt, k1..k4 drawn per scene near the equidistant lens,
+            kept monotone past the image circle) or ``"panorama"`` (equirectangular over the full sphere; give
+            ``width = 2 * height``).
         background: ``"room"`` (a textured box around the scene: every ray hits something) or ``"white"``
             (objects on white, cameras on a sphere looking at the origin).
         num_tracks: ``N`` surface points tracked over the frames (>= 0).
-        fov_deg: horizontal field of view in degrees, in (0, 170).
+        fov_deg: horizontal field of view in degrees (edge to edge through the principal point): in (0, 170) for
+            pinhole cameras, (0, 2 * max_ray_deg] for fisheye ones; unused for panoramas.
+        fov_deg_max: if set, each scene draws its field of view uniformly in ``[fov_deg, fov_deg_max]`` (from a
+            generator of its own, so the rest of the scene is the one ``fov_deg`` alone gives).
+        max_ray_deg: fisheye only: the image circle. Pixels whose ray is further than this from the optical axis
+            see nothing (black, invalid), as on a circular fisheye lens; at most 135.
         seed: seed of the scene's private generator.
     """
 
@@ -64,6 +78,8 @@ class SceneConfig:
     background: str = "room"
     num_tracks: int = 64
     fov_deg: float = 60.0
+    fov_deg_max: float | None = None
+    max_ray_deg: float = 120.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -83,67 +99,19 @@ class SceneConfig:
             raise ValueError(f"camera must be one of {_CAMERAS}, got {self.camera!r}")
         if self.background not in _BACKGROUNDS:
             raise ValueError(f"background must be one of {_BACKGROUNDS}, got {self.background!r}")
-        if not 0.0 < float(self.fov_deg) < 170.0:
-            raise ValueError(f"fov_deg must be in (0, 170), got {self.fov_deg}")
-
-
-# --------------------------------------------------------------------------------------------------------------
-# Kannala-Brandt fisheye (OpenCV's fisheye model). kornia 0.9 has no Kannala-Brandt camera model, hence these.
-# --------------------------------------------------------------------------------------------------------------
-
-
-def _kb_theta_d(theta: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
-    t2 = theta * theta
-    k1, k2, k3, k4 = dist.unbind(-1)
-    return theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
-
-
-def project_fisheye(points_cam: torch.Tensor, K: torch.Tensor, dist: torch.Tensor) -> torch.Tensor:
-    """Project camera-frame points with the Kannala-Brandt model.
-
-    ``theta = atan2(sqrt(X^2 + Y^2), Z)``, ``theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 +
-    k4 theta^8)``, pixel ``= (fx theta_d X / r + cx, fy theta_d Y / r + cy)`` with ``r = sqrt(X^2 + Y^2)``.
-
-    Args:
-        points_cam: ``[..., 3]`` camera-frame points (OpenCV axes).
-        K: ``[*C, 3, 3]`` intrinsics in pixels; ``C`` lines up with the points' leading dims (e.g. ``[S, 3, 3]``
-            against ``[S, H, W, 3]``).
-        dist: ``[*C, 4]`` coefficients k1..k4, lined up likewise.
-
-    Returns:
-        ``[..., 2]`` pixels ``(x, y)``.
-    """
-    K = align_to_points("K", K, points_cam, 2)
-    dist = align_to_points("dist", dist, points_cam, 1)
-    x, y, z = points_cam.unbind(-1)
-    rho = torch.sqrt(x * x + y * y)
-    theta = torch.atan2(rho, z)
-    scale = _kb_theta_d(theta, dist) / rho.clamp_min(1e-12)
-    u = K[..., 0, 0] * scale * x + K[..., 0, 2]
-    v = K[..., 1, 1] * scale * y + K[..., 1, 2]
-    return torch.stack([u, v], dim=-1)
-
-
-def unproject_fisheye(pixels: torch.Tensor, K: torch.Tensor, dist: torch.Tensor, iters: int = 20) -> torch.Tensor:
-    """Unit ray directions ``[..., 3]`` (camera frame) of pixels ``[..., 2]`` under the Kannala-Brandt model.
-
-    Inverts ``theta_d(theta)`` with vectorised Newton iterations started at ``theta = theta_d``. ``K [*C, 3, 3]`` and
-    ``dist [*C, 4]`` line up with the pixels' leading dims as in :func:`project_fisheye`.
-    """
-    K = align_to_points("K", K, pixels, 2)
-    dist = align_to_points("dist", dist, pixels, 1)
-    a = (pixels[..., 0] - K[..., 0, 2]) / K[..., 0, 0]
-    b = (pixels[..., 1] - K[..., 1, 2]) / K[..., 1, 1]
-    theta_d = torch.sqrt(a * a + b * b)
-    k1, k2, k3, k4 = dist.unbind(-1)
-    theta = theta_d.clone()
-    for _ in range(iters):
-        t2 = theta * theta
-        f = _kb_theta_d(theta, dist) - theta_d
-        df = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
-        theta = (theta - f / df).clamp(0.0, math.pi)
-    s = torch.sin(theta) / theta_d.clamp_min(1e-12)
-    return torch.stack([s * a, s * b, torch.cos(theta)], dim=-1)
+        if not 0.0 < float(self.max_ray_deg) <= 135.0:
+            raise ValueError(f"max_ray_deg must be in (0, 135], got {self.max_ray_deg}")
+        widest = 2 * float(self.max_ray_deg) if self.camera == "fisheye" else 170.0
+        for name in ("fov_deg", "fov_deg_max"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            inside = 0.0 < float(value) <= widest if self.camera == "fisheye" else 0.0 < float(value) < widest
+            if not inside:
+                raise ValueError(f"{name} must be in (0, {widest:g}{']' if self.camera == 'fisheye' else ')'} for a "
+                                 f"{self.camera} camera, got {value}")
+        if self.fov_deg_max is not None and self.fov_deg_max < self.fov_deg:
+            raise ValueError(f"fov_deg_max ({self.fov_deg_max}) must be >= fov_deg ({self.fov_deg})")
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -204,19 +172,36 @@ def _sample_cameras(cfg: SceneConfig, gen: torch.Generator, times: torch.Tensor)
     return _look_at(position, target.expand(S, 3))
 
 
+def _scene_fov_deg(cfg: SceneConfig) -> float:
+    if cfg.fov_deg_max is None:
+        return float(cfg.fov_deg)
+    # A generator of its own: drawing from the scene's would change every later draw of the scene.
+    gen = torch.Generator().manual_seed(int(cfg.seed) * 7919 + 104729)
+    return float(_uniform(gen, (), float(cfg.fov_deg), float(cfg.fov_deg_max)))
+
+
 def _sample_intrinsics(cfg: SceneConfig, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """Intrinsics ``[3, 3]`` (square pixels, principal point ``(W / 2, H / 2)``) and k1..k4 ``[4]``."""
-    half_fov = math.radians(cfg.fov_deg) / 2
-    # Drawn for both camera kinds so a seed gives the same scene through either camera.
-    # The ranges keep theta_d(theta) increasing up to 85 degrees.
+    """Intrinsics ``[3, 3]`` (square pixels, principal point ``(W / 2, H / 2)``) and k1..k4 ``[4]``.
+
+    Panoramas get the angular intrinsics of the equirectangular grid (``fx = fy = W / (2 pi)`` pixels per radian,
+    centre ``(W / 2, H / 2)``), which no computation reads but a reader of the data can.
+    """
+    half_fov = math.radians(_scene_fov_deg(cfg)) / 2
+    # Drawn for every camera kind so a seed gives the same scene through any camera.
     dist = torch.cat([_uniform(gen, (1,), -0.05, 0.05), _uniform(gen, (1,), -0.01, 0.01),
                       _uniform(gen, (1,), -0.002, 0.002), _uniform(gen, (1,), -0.0005, 0.0005)])
     if cfg.camera == "fisheye":
-        focal = (cfg.width / 2) / _kb_theta_d(torch.tensor(half_fov, dtype=torch.float64), dist)
-        # Keep every pixel's ray within _FISHEYE_MAX_THETA of the axis (z > 0): a narrower fov where needed.
-        corner = math.hypot(cfg.width / 2 + 0.5, cfg.height / 2 + 0.5)
-        max_theta = torch.tensor(_FISHEYE_MAX_THETA, dtype=torch.float64)
-        focal = torch.maximum(focal, corner / _kb_theta_d(max_theta, dist))
+        # The lens must stay one-to-one past the image circle: shrink the drawn coefficients towards the
+        # equidistant lens (k = 0, monotone up to 180 degrees) until it is.
+        circle = math.radians(cfg.max_ray_deg) + 0.05
+        for _ in range(30):
+            if float(KannalaBrandt(torch.cat([torch.ones(4, dtype=torch.float64), dist])).max_angle()) >= circle:
+                break
+            dist = dist / 2
+        focal = (cfg.width / 2) / KannalaBrandt.distort(torch.tensor(half_fov, dtype=torch.float64), dist)
+    elif cfg.camera == "panorama":
+        dist = torch.zeros(4, dtype=torch.float64)
+        focal = torch.tensor(cfg.width / (2 * math.pi), dtype=torch.float64)
     else:
         dist = torch.zeros(4, dtype=torch.float64)
         focal = torch.tensor((cfg.width / 2) / math.tan(half_fov), dtype=torch.float64)
@@ -370,6 +355,21 @@ def _texture(q: torch.Tensor, idx: torch.Tensor, tex: dict) -> torch.Tensor:
 # --------------------------------------------------------------------------------------------------------------
 
 
+def _lens(cfg: SceneConfig, K: torch.Tensor, dist: torch.Tensor):
+    """The scene's wide-angle camera model, or None for a pinhole camera (rendered with the pinhole formula)."""
+    if cfg.camera == "fisheye":
+        return KannalaBrandt.from_matrix(K, dist)
+    if cfg.camera == "panorama":
+        return Equirectangular(cfg.width, cfg.height, dtype=K.dtype)
+    return None
+
+
+def _within_circle(cfg: SceneConfig, directions: torch.Tensor) -> torch.Tensor:
+    """Whether camera-frame directions ``[..., 3]`` lie inside the fisheye's image circle (``max_ray_deg``)."""
+    angle = torch.atan2(directions[..., :2].norm(dim=-1), directions[..., 2])
+    return angle <= math.radians(cfg.max_ray_deg)
+
+
 def render_scene(cfg: SceneConfig) -> dict[str, torch.Tensor]:
     """Render one scene.
 
@@ -378,9 +378,11 @@ def render_scene(cfg: SceneConfig) -> dict[str, torch.Tensor]:
     - ``images [S, 3, H, W]`` in [0, 1] (Lambertian shading of procedural textures; exactly 1.0 on white background);
     - ``depth [S, H, W]`` camera z, ``ray_depth [S, H, W]`` distance along the ray (both 0 where invalid);
     - ``world_points [S, H, W, 3]``, ``cam_points [S, H, W, 3]`` (0 where invalid);
-    - ``valid [S, H, W]`` bool: the pixel's ray hit a surface;
+    - ``valid [S, H, W]`` bool: the pixel's ray hit a surface (fisheye: and lies inside the image circle, outside
+      which images are black);
     - ``extrinsics [S, 3, 4]`` OpenCV camera-from-world, ``intrinsics [S, 3, 3]`` pixels,
-      ``distortion [S, 4]`` Kannala-Brandt k1..k4 (zeros for pinhole);
+      ``distortion [S, 4]`` Kannala-Brandt k1..k4 (zeros for pinhole and panorama),
+      ``camera_model [S]`` int64 index into :data:`vggt_ft.cameras.CAMERA_MODELS`;
     - ``tracks [S, N, 2]`` pixels ``(x, y)`` of surface points attached to objects / the room (meaningless where the
       point is behind the camera), ``track_visibility [S, N]`` bool (in the image, in front of the camera and
       passing a depth test against the rendered depth at the nearest pixel, 2 % relative tolerance),
@@ -413,12 +415,18 @@ def render_scene(cfg: SceneConfig) -> dict[str, torch.Tensor]:
     # Per-pixel camera-frame unit rays (the same intrinsics for every frame).
     ys, xs = torch.meshgrid(torch.arange(H, dtype=f64), torch.arange(W, dtype=f64), indexing="ij")
     pixels = torch.stack([xs, ys], dim=-1).reshape(-1, 2)
-    if cfg.camera == "fisheye":
-        rays_cam = unproject_fisheye(pixels, K, dist)
-    else:
+    lens = _lens(cfg, K, dist)
+    if lens is None:
         rays_cam = torch.stack([(pixels[:, 0] - K[0, 2]) / K[0, 0], (pixels[:, 1] - K[1, 2]) / K[1, 1],
                                 torch.ones(H * W, dtype=f64)], dim=-1)
         rays_cam = rays_cam / rays_cam.norm(dim=-1, keepdim=True)
+        in_circle = torch.ones(H * W, dtype=torch.bool)
+    else:
+        rays_cam, in_circle = lens.unproject(pixels, return_valid=True)
+        if cfg.camera == "fisheye":
+            in_circle &= _within_circle(cfg, rays_cam)
+        # Pixels outside the image circle see nothing; cast them along the axis and mask them afterwards.
+        rays_cam = torch.where(in_circle[:, None], rays_cam, torch.tensor([0.0, 0.0, 1.0], dtype=f64))
 
     world_from_cam = closed_form_inverse_se3(extrinsics)
     light = torch.tensor(_LIGHT, dtype=f64)
@@ -428,11 +436,12 @@ def render_scene(cfg: SceneConfig) -> dict[str, torch.Tensor]:
         origin = world_from_cam[s, :, 3]
         dirs = rays_cam @ world_from_cam[s, :, :3].T
         t, idx, q, n = _cast(origin, dirs, ent.R[s], ent.c[s], ent.scale[s], ent.is_box, ent.is_room)
-        valid = idx >= 0
+        valid = (idx >= 0) & in_circle
         albedo = _texture(q, idx.clamp_min(0), ent.tex)
         ambient = torch.where(ent.is_room[idx.clamp_min(0)], 0.55, 0.35)[:, None]
         shade = ambient + (1 - ambient) * (n @ light).clamp_min(0)[:, None]
         rgb = torch.where(valid[:, None], (albedo * shade).clamp(0.0, 1.0), torch.ones_like(albedo))
+        rgb = torch.where(in_circle[:, None], rgb, torch.zeros_like(rgb))  # black outside the image circle
         images.append(rgb.T.reshape(3, H, W))
         ray_depths.append(torch.where(valid, t, torch.zeros_like(t)).reshape(H, W))
         valids.append(valid.reshape(H, W))
@@ -446,19 +455,23 @@ def render_scene(cfg: SceneConfig) -> dict[str, torch.Tensor]:
 
     intrinsics = K.expand(S, 3, 3)
     distortion = dist.expand(S, 4)
-    if cfg.camera == "fisheye":
-        track_z = world_to_camera(track_world, extrinsics)
-        tracks = project_fisheye(track_z, intrinsics, distortion)
-        track_z = track_z[..., 2]
+    if lens is None:
+        tracks, track_depth = project_points(track_world, extrinsics, intrinsics)
+        in_view, sampled_depth = track_depth > _EPS, depth
     else:
-        tracks, track_z = project_points(track_world, extrinsics, intrinsics)
+        # Wide-angle views test occlusion on range: z-depth is negative past 90 degrees.
+        track_cam = world_to_camera(track_world, extrinsics)
+        tracks, in_view = lens.project(track_cam, return_valid=True)
+        if cfg.camera == "fisheye":
+            in_view &= _within_circle(cfg, track_cam)
+        track_depth, sampled_depth = track_cam.norm(dim=-1), ray_depth
     x, y = tracks.unbind(-1)
-    inside = (x > -0.5) & (x < W - 0.5) & (y > -0.5) & (y < H - 0.5) & (track_z > _EPS)
+    inside = (x > -0.5) & (x < W - 0.5) & (y > -0.5) & (y < H - 0.5) & in_view
     xi = torch.round(x).clamp(0, W - 1).long()
     yi = torch.round(y).clamp(0, H - 1).long()
     frame = torch.arange(S)[:, None].expand_as(xi)
-    sampled = depth[frame, yi, xi]
-    visible = inside & valid[frame, yi, xi] & ((sampled - track_z).abs() <= _TRACK_DEPTH_TOL * track_z.abs())
+    sampled = sampled_depth[frame, yi, xi]
+    visible = inside & valid[frame, yi, xi] & ((sampled - track_depth).abs() <= _TRACK_DEPTH_TOL * track_depth.abs())
 
     f32 = torch.float32
     return {
@@ -471,6 +484,7 @@ def render_scene(cfg: SceneConfig) -> dict[str, torch.Tensor]:
         "extrinsics": extrinsics.to(f32).contiguous(),
         "intrinsics": intrinsics.to(f32).contiguous(),
         "distortion": distortion.to(f32).contiguous(),
+        "camera_model": torch.full((S,), camera_model_id(_CAMERA_MODEL[cfg.camera]), dtype=torch.int64),
         "tracks": tracks.to(f32).contiguous(),
         "track_visibility": visible.contiguous(),
         "track_points_world": track_world.to(f32).contiguous(),
