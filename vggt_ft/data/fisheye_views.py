@@ -133,7 +133,8 @@ class FisheyeViews(Dataset):
     source's ``extrinsics`` and ``name``; with depth ``ray_depth [S, H, W]`` (range), ``depth [S, H, W]`` (z, negative
     past 90 degrees), ``world_points [S, H, W, 3]`` (0 where invalid); with ``keep_source`` also
     ``source_images [S, 3, Hs, Ws]``, ``source_intrinsics [S, 3, 3]``, ``source_pixels [S, H, W, 2]`` (the source pixel
-    ``(x, y)`` each output pixel samples; -1 where its ray misses the source camera's front) and ``source_valid [S, H, W]`` (it lies inside the source image).
+    ``(x, y)`` each output pixel samples; -1 where its ray misses the source camera's front) and
+    ``source_valid [S, H, W]`` (it lies inside the source image).
     """
 
     def __init__(self, dataset: Dataset, out_hw: tuple[int, int] | None = None,
