@@ -88,6 +88,37 @@ def save_npz_atomic(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
     return atomic_write(path, write)
 
 
+def save_ply_atomic(path: str | Path, points: np.ndarray, colors: np.ndarray | None = None) -> Path:
+    """A point cloud as binary little-endian PLY (``plyfile``): one ``vertex`` element with float32 ``x, y, z``
+    and, given ``colors``, uint8 ``red, green, blue`` (the names MeshLab, Open3D and CloudCompare read).
+
+    Args:
+        points: ``[N, 3]`` float coordinates (stored as float32).
+        colors: ``[N, 3]`` uint8 RGB, or ``None`` for an uncoloured cloud.
+    """
+    from plyfile import PlyData, PlyElement
+
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 3 or not np.issubdtype(points.dtype, np.number):
+        raise ValueError(f"{path}: points must be numeric [N, 3], got {points.dtype} {list(points.shape)}")
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if colors is not None:
+        colors = np.asarray(colors)
+        # uint8 only: a float colour in [0, 1] cast silently would come out black.
+        if colors.shape != points.shape or colors.dtype != np.uint8:
+            raise ValueError(f"{path}: colors must be uint8 [N, 3] matching points {list(points.shape)}, got "
+                             f"{colors.dtype} {list(colors.shape)}")
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    vertex = np.empty(len(points), dtype=fields)
+    for i, axis in enumerate("xyz"):
+        vertex[axis] = points[:, i]
+    if colors is not None:
+        for i, channel in enumerate(("red", "green", "blue")):
+            vertex[channel] = colors[:, i]
+    ply = PlyData([PlyElement.describe(vertex, "vertex")], text=False, byte_order="<")
+    return atomic_write(path, lambda tmp: ply.write(tmp))
+
+
 def save_safetensors_atomic(path: str | Path, tensors: dict, metadata: dict[str, str] | None = None) -> Path:
     from safetensors.torch import save_file
 
