@@ -1,0 +1,204 @@
+"""The fisheye task: released-weights invariance, losses that see the lens, ray and range metrics by angle band,
+panoramas through the same losses, and the learning check on held-out scenes wider than 180 degrees."""
+
+from __future__ import annotations
+
+import math
+from functools import partial
+
+import lightning as L
+import pytest
+import torch
+from safetensors.torch import save_file
+from torch.utils.data import default_collate
+
+from vggt_ft.backbone import VGGTBackbone
+from vggt_ft.cameras import PINHOLE_AS_KANNALA_BRANDT, KannalaBrandt, Pinhole, ray_angle
+from vggt_ft.data import SceneConfig, SceneDataModule, SyntheticScenes
+from vggt_ft.optim import WarmupCosine
+from vggt_ft.tasks.fisheye import (
+    FisheyeLoss,
+    FisheyeTask,
+    RangeMetrics,
+    RayErrorMetrics,
+    normalize_wide_scene,
+    ray_loss,
+)
+
+QUIET = dict(logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+             accelerator="cpu", devices=1)
+WIDE = dict(height=56, width=56, num_objects=3, num_tracks=0, camera="fisheye", fov_deg=180.0, fov_deg_max=220.0)
+
+
+def _batch(n: int = 2, **cfg) -> dict:
+    scenes = SyntheticScenes(n, SceneConfig(**{"num_frames": 3, **WIDE, **cfg}))
+    return default_collate([scenes[i] for i in range(n)])
+
+
+def _task(**kwargs) -> FisheyeTask:
+    return FisheyeTask(VGGTBackbone("tiny", heads=["camera", "depth", "point"], trainable="full", verbose=False),
+                       **kwargs)
+
+
+def test_released_weights_without_fine_tuning_give_vggt_unchanged(tmp_path):
+    """With released weights and zero fine-tuning every VGGT output is the released model's, bit for bit, and the
+    predicted lens is VGGT's pinhole camera in Kannala-Brandt form."""
+    torch.manual_seed(3)
+    released = VGGTBackbone("tiny", heads=["camera", "depth", "point"], verbose=False)
+    path = tmp_path / "model.safetensors"
+    save_file(released.reference_state_dict(), str(path))
+    plain = VGGTBackbone("tiny", weights=str(path), heads=["camera", "depth", "point"], verbose=False).eval()
+    task = FisheyeTask(VGGTBackbone("tiny", weights=str(path), heads=["camera", "depth", "point"],
+                                    verbose=False)).eval()
+    images = _batch(1)["images"]
+    with torch.no_grad():
+        expected, got = plain(images), task(images)
+    for key in ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf"):
+        assert torch.equal(expected[key], got[key]), key
+    for a, b in zip(expected["pose_enc_list"], got["pose_enc_list"]):
+        assert torch.equal(a, b)
+    torch.testing.assert_close(got["distortion"], torch.tensor(PINHOLE_AS_KANNALA_BRANDT).expand(1, 3, 4))
+    # The lens it predicts sends each pixel where VGGT's pinhole camera does, to 0.1 % of the angle up to 45 deg.
+    H, W = images.shape[-2:]
+    fx = got["kb_params"][0, 0, 0]
+    kb_rays, _ = KannalaBrandt(got["kb_params"][0, :1]).rays(H, W)
+    pin_rays, _ = Pinhole(got["kb_params"][0, :1, :4]).rays(H, W)
+    angle = ray_angle(pin_rays)
+    near = angle < math.radians(45)
+    assert near.any() and float(fx) > 0
+    assert ((ray_angle(kb_rays) - angle).abs()[near] <= 1e-3 * angle[near] + 1e-6).all()
+
+
+def test_the_task_needs_its_heads_and_a_teacher_for_teacher_supervision():
+    with pytest.raises(ValueError, match="camera, depth and point"):
+        FisheyeTask(VGGTBackbone("tiny", heads=["camera", "depth"], verbose=False))
+    with pytest.raises(ValueError, match="needs a teacher"):
+        _task(supervision="teacher")
+    with pytest.raises(ValueError, match="supervision must be one of"):
+        _task(supervision="labels")
+
+
+def test_ray_loss_is_zero_for_the_true_lens_and_pulls_a_wrong_one():
+    target, _ = normalize_wide_scene(_batch())
+    K, k = target["intrinsics"], target["distortion"]
+    true = torch.cat([K[..., 0, 0:1], K[..., 1, 1:2], K[..., 0, 2:3], K[..., 1, 2:3], k], dim=-1)
+    assert float(ray_loss(true, target["rays"], target["valid"])) < 1e-5
+    wrong = true.clone()
+    wrong[..., 4] += 0.05
+    wrong.requires_grad_(True)
+    loss = ray_loss(wrong, target["rays"], target["valid"])
+    loss.backward()
+    assert float(loss.detach()) > 1e-3
+    assert (wrong.grad[..., 4] > 0).all()  # k1 too large: the gradient says lower it
+    # A lens that cannot reach the image's outer rays (max_angle ~ 35 deg) still gets a finite, pulling loss.
+    short = true.clone().detach()
+    short[..., 4] = -0.9
+    short.requires_grad_(True)
+    loss = ray_loss(short, target["rays"], target["valid"])
+    loss.backward()
+    assert math.isfinite(float(loss.detach())) and float(loss.detach()) > 0.1 and torch.isfinite(short.grad).all()
+
+
+def test_loss_terms_and_gradients_reach_the_distortion_head():
+    task = _task()
+    losses, _ = task.compute_loss(_batch(), "train")
+    expected = {"loss_camera", "loss_distortion", "loss_ray", "loss_range", "loss_point", "loss"}
+    assert expected <= set(losses) and all(torch.isfinite(v) for v in losses.values())
+    losses["loss"].backward()
+    assert task.distortion_head.mlp[-1].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="no term could be computed"):
+        FisheyeLoss(0, 0, 0, 0, 0)({}, normalize_wide_scene(_batch(1))[0])
+
+
+def test_panoramas_go_through_the_same_losses_and_metrics():
+    """Equirectangular frames: their rays are known, so the ray and distortion terms leave them out; range, points
+    and pose are supervised as for any lens."""
+    pano = _batch(1, camera="panorama", height=28, width=56, fov_deg=60.0, fov_deg_max=None)
+    target, _ = normalize_wide_scene(pano)
+    assert target["valid"].all()
+    torch.testing.assert_close(target["rays"].norm(dim=-1), torch.ones(1, 3, 28, 56))
+    task = _task()
+    losses, outputs = task.compute_loss(pano, "val")
+    assert float(losses["loss_ray"]) == 0 and float(losses["loss_distortion"]) == 0
+    assert float(losses["loss_range"]) > 0 and float(losses["loss_point"]) > 0
+    task.update_metrics(pano, outputs, "val")
+    range_metrics = task.metrics["val"]["range"].compute()
+    assert {"abs_rel", "abs_rel/90-180"} <= set(range_metrics)  # the back half of the sphere is scored too
+    assert task.metrics["val"]["rays"].compute() == {}  # no lens frame to score
+
+
+def test_ray_metrics_by_angle_band():
+    metric = RayErrorMetrics()
+    theta = torch.deg2rad(torch.tensor([10.0, 40.0, 70.0, 100.0, 110.0]))
+    gt = torch.stack([torch.sin(theta), torch.zeros(5), torch.cos(theta)], -1)
+    tilt = torch.deg2rad(torch.tensor([1.0, 2.0, 3.0, 4.0, 6.0]))
+    pred = torch.stack([torch.sin(theta + tilt), torch.zeros(5), torch.cos(theta + tilt)], -1)
+    has_ray = torch.tensor([True, True, True, True, False])
+    metric.update(pred[None], has_ray[None], gt[None], torch.ones(1, 5, dtype=torch.bool))
+    out = metric.compute()
+    assert out["ray_error_mean"] == pytest.approx(2.5, abs=1e-4)
+    assert out["ray_error_median/0-30"] == pytest.approx(1.0, abs=0.01)
+    assert out["ray_error_mean/90-180"] == pytest.approx(4.0, abs=1e-4)
+    assert out["ray_missing/90-180"] == pytest.approx(0.5) and out["ray_missing"] == pytest.approx(0.2)
+    assert out["ray_error_median"] == pytest.approx(2.0, abs=0.01)
+
+
+def test_range_metrics_by_angle_band():
+    theta = torch.deg2rad(torch.tensor([10.0, 40.0, 70.0, 100.0]))
+    rays = torch.stack([torch.sin(theta), torch.zeros(4), torch.cos(theta)], -1)[None, None, None]
+    gt = torch.tensor([[[[1.0, 2.0, 3.0, 4.0]]]])
+    pred = gt * torch.tensor([1.0, 1.0, 1.0, 1.5])
+    metric = RangeMetrics(align="none")
+    metric.update(pred, gt, torch.ones_like(gt, dtype=torch.bool), rays)
+    out = metric.compute()
+    assert out["abs_rel/90-180"] == pytest.approx(0.5) and out["abs_rel/0-30"] == pytest.approx(0.0)
+    assert out["abs_rel"] == pytest.approx(0.125) and out["delta_1.25"] == pytest.approx(0.75)
+    aligned = RangeMetrics()
+    aligned.update(2 * gt, gt, torch.ones_like(gt, dtype=torch.bool), rays)
+    assert aligned.compute()["abs_rel"] == pytest.approx(0.0, abs=1e-9)
+
+
+def _mean_ray_field_error(train: SyntheticScenes, val: SyntheticScenes) -> tuple[float, float]:
+    """The best constant prediction: the training set's mean ray per pixel and mean normalised range per pixel,
+    scored like the model (median ray error in degrees, range AbsRel with per-frame median alignment)."""
+    ray_sum, range_sum, count = 0.0, 0.0, 0.0
+    for i in range(len(train)):
+        target, _ = normalize_wide_scene(default_collate([train[i]]))
+        valid = target["valid"][0].float()
+        ray_sum = ray_sum + (target["rays"][0] * valid[..., None]).sum(0)
+        range_sum = range_sum + (target["ray_depth"][0] * valid).sum(0)
+        count = count + valid.sum(0)
+    mean_ray = ray_sum / count.clamp_min(1)[..., None]
+    mean_range = range_sum / count.clamp_min(1)
+    rays, ranges = RayErrorMetrics(), RangeMetrics()
+    for i in range(len(val)):
+        target, _ = normalize_wide_scene(default_collate([val[i]]))
+        S = target["rays"].shape[1]
+        pred_rays = mean_ray.expand(1, S, *mean_ray.shape)
+        rays.update(pred_rays, torch.ones(pred_rays.shape[:-1], dtype=torch.bool), target["rays"], target["valid"])
+        ranges.update(mean_range.expand(1, S, *mean_range.shape), target["ray_depth"], target["valid"],
+                      target["rays"])
+    return float(rays.compute()["ray_error_median"]), float(ranges.compute()["abs_rel"])
+
+
+@pytest.mark.slow
+def test_learning_check_on_held_out_scenes_wider_than_180_degrees():
+    """Fine-tuned on 32 scenes (fields of view 150-220 degrees), validated on 6 unseen ones (180-220 degrees): the
+    median ray error and range AbsRel beat the same model at step 0 and the best constant prediction."""
+    L.seed_everything(0)
+    cfg = dict(WIDE, num_frames=3, fov_deg=150.0)
+    train = SyntheticScenes(32, SceneConfig(**cfg), seed=0)
+    val = SyntheticScenes(6, SceneConfig(**{**cfg, "fov_deg": 180.0}), seed=100000)
+    data = SceneDataModule(train=train, val=val, frames=None, batch_size=4)
+    task = _task(optimizer=partial(torch.optim.AdamW, lr=2e-3, weight_decay=0.0),
+                 lr_scheduler=partial(WarmupCosine, warmup_steps=10, min_lr_ratio=0.05), log_images_every_n_epochs=0)
+    before = L.Trainer(**QUIET).validate(task, datamodule=data, verbose=False)[0]
+    L.Trainer(max_steps=150, limit_val_batches=0, **QUIET).fit(task, datamodule=data)
+    after = L.Trainer(**QUIET).validate(task, datamodule=data, verbose=False)[0]
+    constant_ray, constant_range = _mean_ray_field_error(train, val)
+    print(f"median ray error (deg): step 0 {before['val/ray_error_median']:.2f}, constant {constant_ray:.2f}, "
+          f"trained {after['val/ray_error_median']:.2f}; range AbsRel: step 0 {before['val/abs_rel']:.3f}, "
+          f"constant {constant_range:.3f}, trained {after['val/abs_rel']:.3f}; >90 deg ray error "
+          f"{before['val/ray_error_median/90-180']:.2f} -> {after['val/ray_error_median/90-180']:.2f}")
+    assert after["val/ray_error_median"] < min(before["val/ray_error_median"], constant_ray), (before, after)
+    assert after["val/abs_rel"] < min(before["val/abs_rel"], constant_range), (before, after)
