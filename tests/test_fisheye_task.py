@@ -202,3 +202,49 @@ def test_learning_check_on_held_out_scenes_wider_than_180_degrees():
           f"{before['val/ray_error_median/90-180']:.2f} -> {after['val/ray_error_median/90-180']:.2f}")
     assert after["val/ray_error_median"] < min(before["val/ray_error_median"], constant_ray), (before, after)
     assert after["val/abs_rel"] < min(before["val/abs_rel"], constant_range), (before, after)
+
+
+class _OracleTeacher(torch.nn.Module):
+    """A 'pinhole VGGT' that predicts the source scenes' true cameras, depth and points: the teacher target must
+    then be the warp's ground truth (up to bilinear vs nearest sampling)."""
+
+    def __init__(self, scenes: list[dict]) -> None:
+        super().__init__()
+        from vggt_ft.cameras import extri_intri_to_pose_encoding
+        from vggt_ft.tasks.geometry.normalize import normalize_scene
+
+        batch = default_collate(scenes)
+        target, _ = normalize_scene(batch)
+        self.out = {"pose_enc": extri_intri_to_pose_encoding(target["extrinsics"], batch["intrinsics"],
+                                                             batch["images"].shape[-2:]),
+                    "depth": target["depth"][..., None], "world_points": target["world_points"]}
+
+    def forward(self, images):
+        return self.out
+
+
+def test_teacher_supervision_labels_fisheye_views_from_the_perspective_originals():
+    from vggt_ft.data import FisheyeViews
+
+    source = SyntheticScenes(2, SceneConfig(num_frames=2, height=56, width=56, num_objects=3, num_tracks=0,
+                                            fov_deg=90.0))
+    views = FisheyeViews(source, keep_source=True)
+    batch = default_collate([views[0], views[1]])
+    task = _task(supervision="teacher", teacher=_OracleTeacher([source[0], source[1]]))
+    unlabelled = {k: v for k, v in batch.items() if k not in ("ray_depth", "depth", "world_points", "extrinsics")}
+    pseudo, _ = normalize_wide_scene(task._teacher_target(unlabelled))
+    truth, _ = normalize_wide_scene(batch)
+    torch.testing.assert_close(pseudo["extrinsics"][..., :3], truth["extrinsics"][..., :3], atol=1e-4, rtol=0)
+    # Translations carry the scene scale, a mean over slightly different valid pixels: equal within 1 %.
+    torch.testing.assert_close(pseudo["extrinsics"][..., 3], truth["extrinsics"][..., 3], atol=1e-3, rtol=1e-2)
+    both = pseudo["valid"] & truth["valid"]
+    assert both.float().mean() > 0.8
+    relative = (pseudo["ray_depth"][both] - truth["ray_depth"][both]).abs() / truth["ray_depth"][both]
+    assert relative.median() < 0.01  # bilinear teacher depth vs the nearest source pixel's exact range
+    # Without ground truth the loss runs on teacher labels; with it (validation) on the ground truth.
+    losses, outputs = task.compute_loss(unlabelled, "train")
+    assert torch.isfinite(losses["loss"])
+    _, outputs = task.compute_loss(batch, "val")
+    assert torch.equal(outputs["target"]["valid"], truth["valid"])
+    with pytest.raises(KeyError, match="keep_source: true"):
+        task._teacher_target({k: v for k, v in unlabelled.items() if not k.startswith("source_")})

@@ -17,6 +17,7 @@ and every output folder (writable).
 from __future__ import annotations
 
 import importlib
+import inspect
 import os
 import pickle
 import sys
@@ -195,6 +196,16 @@ def output_dirs(trainer: Any) -> list[tuple[str, str]]:
     return [(what, folder) for what, folder in out if "://" not in folder]
 
 
+def _dataset_class(node: Any) -> type | None:
+    """The class of a recipe's dataset node; for a wrapper (a dataset whose ``takes_frame_count`` is a property
+    that asks the dataset it wraps, such as ``FisheyeViews``), the wrapped dataset's class."""
+    cls = resolve_class(_get(node, "class_path"))
+    while cls is not None and isinstance(inspect.getattr_static(cls, "takes_frame_count", None), property):
+        node = _get(_get(node, "init_args"), "dataset")
+        cls = resolve_class(_get(node, "class_path"))
+    return cls
+
+
 def check_data(data: Any) -> None:
     """A ``SceneDataModule``'s numbers and frame protocol, from the recipe, before the model is built (jsonargparse
     builds the model first)."""
@@ -204,7 +215,7 @@ def check_data(data: Any) -> None:
     init = _get(data, "init_args")
     if cls is None or not issubclass(cls, SceneDataModule) or init is None:
         return
-    splits = {s: resolve_class(_get(_get(init, s), "class_path")) for s in ("train", "val", "test")}
+    splits = {s: _dataset_class(_get(init, s)) for s in ("train", "val", "test")}
     check_args(splits["train"], splits["val"], splits["test"], frames=_get(init, "frames", (2, 24)),
                max_images=_get(init, "max_images", 48), batch_size=_get(init, "batch_size", 1),
                eval_frames=_get(init, "eval_frames"), num_workers=_get(init, "num_workers", 0))

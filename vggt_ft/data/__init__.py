@@ -2,9 +2,10 @@
 (:class:`SceneDataModule`, :class:`FrameBudgetBatchSampler`) every scene task shares."""
 
 from .batching import FrameBudgetBatchSampler, ResumableDataLoader
+from .fisheye_views import DEFAULT_LENSES, FisheyeViews
 from .folder import ImageFolders
 from .module import SceneDataModule
 from .synthetic import SceneConfig, SyntheticScenes, render_scene
 
-__all__ = ["FrameBudgetBatchSampler", "ImageFolders", "ResumableDataLoader", "SceneConfig", "SceneDataModule", "SyntheticScenes",
+__all__ = ["DEFAULT_LENSES", "FisheyeViews", "FrameBudgetBatchSampler", "ImageFolders", "ResumableDataLoader", "SceneConfig", "SceneDataModule", "SyntheticScenes",
            "render_scene"]

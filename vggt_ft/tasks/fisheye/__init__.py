@@ -5,6 +5,7 @@ from .losses import FisheyeLoss, ray_angle_error, ray_loss
 from .metrics import ANGLE_BANDS, RangeMetrics, RayErrorMetrics
 from .normalize import normalize_wide_scene
 from .task import DistortionHead, FisheyeTask, lens_from_predictions
+from .writer import FisheyePredictionWriter
 
-__all__ = ["ANGLE_BANDS", "DistortionHead", "FisheyeLoss", "FisheyeTask", "RangeMetrics", "RayErrorMetrics",
+__all__ = ["ANGLE_BANDS", "DistortionHead", "FisheyeLoss", "FisheyePredictionWriter", "FisheyeTask", "RangeMetrics", "RayErrorMetrics",
            "lens_from_predictions", "normalize_wide_scene", "ray_angle_error", "ray_loss"]

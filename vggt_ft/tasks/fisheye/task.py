@@ -83,7 +83,8 @@ class FisheyeTask(TaskModule):
         backbone: a :class:`VGGTBackbone` with the ``camera``, ``depth`` and ``point`` heads.
         loss: :class:`FisheyeLoss` (its defaults when ``None``).
         distortion_hidden: hidden width of the :class:`DistortionHead` (``None``: a quarter of the token width).
-        supervision: ``"ground_truth"`` or ``"teacher"`` (label-free; needs ``teacher``).
+        supervision: ``"ground_truth"`` or ``"teacher"`` (label-free; needs ``teacher``): batches without ground
+            truth (no ``ray_depth``) are then labelled by the teacher, those with it (validation) use it.
         teacher: the frozen pinhole VGGT for ``"teacher"`` supervision (usually the released weights). It is not
             part of the checkpoint: the recipe rebuilds it from its weights.
         auc_thresholds: pose AUC thresholds in degrees.
@@ -164,7 +165,10 @@ class FisheyeTask(TaskModule):
         return target
 
     def compute_loss(self, batch: dict, stage: str) -> tuple[dict[str, Tensor], dict]:
-        source = self._teacher_target(batch) if self.supervision == "teacher" else batch
+        # Teacher labels stand in for missing ground truth only: validation on scenes with ground truth measures
+        # the true error, also in a label-free run.
+        use_teacher = self.supervision == "teacher" and "ray_depth" not in batch
+        source = self._teacher_target(batch) if use_teacher else batch
         target, _ = normalize_wide_scene(source)
         predictions = self(batch["images"])
         losses = self.loss(predictions, target)

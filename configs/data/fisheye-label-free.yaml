@@ -1,0 +1,33 @@
+# Label-free fisheye adaptation (Fisheye3R's teacher-student mode, arXiv 2603.28896), for users with perspective
+# photos but no fisheye ground truth; layered on the fisheye recipe (and, for VGGT-1B, its paper preset):
+#
+#   vggt-ft fit fisheye configs/paper/fisheye-scannetpp.yaml configs/data/fisheye-label-free.yaml \
+#     --data.init_args.train.init_args.dataset.init_args.folders='[/photos/scene1, /photos/scene2]'
+#
+# Each training scene is a folder of perspective photos, warped into Kannala-Brandt fisheye views (random lens
+# per scene and epoch, vggt_ft.data.FisheyeViews). The frozen pinhole VGGT (the teacher) predicts cameras, depth
+# and points on the perspective originals; sampled where each fisheye pixel came from they supervise the
+# student, and the warp's known lens supervises the rays and distortion. Validation keeps the recipe's
+# synthetic fisheye scenes with true ground truth, so the logged errors are real ones.
+# Photos without intrinsics are assumed to have source_fov_deg of horizontal field of view: set it to your
+# camera's (a phone's main camera is about 65-70 degrees).
+model:
+  init_args:
+    supervision: teacher
+    teacher:
+      class_path: vggt_ft.backbone.VGGTBackbone
+      init_args: {config: vggt-1b, weights: facebook/VGGT-1B, heads: [camera, depth, point], trainable: frozen}
+
+data:
+  init_args:
+    train:
+      class_path: vggt_ft.data.FisheyeViews
+      init_args:
+        keep_source: true
+        source_fov_deg: 65.0
+        coverage: [1.0, 1.3]          # up to a 30 % empty margin around the warped photo, as a circular fisheye has
+        dataset:
+          class_path: vggt_ft.data.ImageFolders
+          init_args: {folders: [/YOUR/PHOTOS], size: 518}
+    frames: null                    # a folder is one scene of fixed size
+    batch_size: 1
