@@ -9,7 +9,8 @@ Tensor conventions (every module of vggt-ft follows them):
 - cameras: extrinsics ``[..., 3, 4]`` OpenCV camera-from-world ``[R | t]`` (x right, y down, z forward);
   intrinsics ``[..., 3, 3]`` in pixels. Predicted cameras live in frame 0's camera coordinates.
 - pose encoding: ``[..., 9]`` = translation (3), quaternion xyzw (scalar last) (4), FoV (h, w) in radians.
-- depth: ``[B, S, H, W, 1]`` z-depth; point maps ``[B, S, H, W, 3]`` in world (frame-0) coordinates;
+- depth: ``[B, S, H, W, 1]`` z-depth (the fisheye task reads the same channel as range, the distance along the
+  pixel's ray; camera models and ray conventions are in :mod:`vggt_ft.cameras`); point maps ``[B, S, H, W, 3]`` in world (frame-0) coordinates;
   confidences ``[B, S, H, W]`` (> 1 for ``1 + exp``).
 - tokens: aggregated layer ``l`` is ``[B, S, P, 2C]`` (frame-attention state ‖ global-attention state),
   ``P = 1 camera token + R register tokens + (H/14)(W/14) patch tokens``; patch tokens start at
