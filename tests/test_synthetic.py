@@ -25,6 +25,8 @@ EXPECTED = {  # key: (shape as a function of S, H, W, N, dtype)
     "intrinsics": (lambda S, H, W, N: (S, 3, 3), torch.float32),
     "distortion": (lambda S, H, W, N: (S, 4), torch.float32),
     "camera_model": (lambda S, H, W, N: (S,), torch.int64),
+    "dynamic_mask": (lambda S, H, W, N: (S, H, W), torch.bool),
+    "motion": (lambda S, H, W, N: (S, H, W), torch.float32),
     "tracks": (lambda S, H, W, N: (S, N, 2), torch.float32),
     "track_visibility": (lambda S, H, W, N: (S, N), torch.bool),
     "track_points_world": (lambda S, H, W, N: (S, N, 3), torch.float32),
@@ -310,3 +312,20 @@ def test_dataset():
     loader = torch.utils.data.DataLoader(data, batch_size=3)
     batch = next(iter(loader))
     assert batch["images"].shape == (3, 2, 3, 56, 70)
+
+
+@pytest.mark.parametrize("motion", ["static", "rigid", "deform"])
+def test_dynamic_mask_and_motion(motion):
+    """Objects of moving scenes are dynamic and their pixels' surface points move; the room never does. A pixel's
+    motion bounds how far its tracked surface point travels (tracks are surface points too)."""
+    out = render_scene(_cfg(motion=motion, num_tracks=0, seed=6))
+    valid, dyn, moved = out["valid"], out["dynamic_mask"], out["motion"]
+    assert not (dyn & ~valid).any()
+    if motion == "static":
+        assert not dyn.any() and (moved == 0).all()
+        return
+    assert dyn.any() and (~dyn & valid).any()
+    assert (moved[dyn] > 1e-3).all() and (moved[~dyn] == 0).all()
+    # Frame 0's dynamic point cloud, moved by its entities' motion to the last frame, lands on the last frame's
+    # surfaces: its maximum motion is at least the straight distance between first and last frame.
+    assert float(moved[0][dyn[0]].max()) > 0.05

@@ -383,6 +383,9 @@ def render_scene(cfg: SceneConfig) -> dict[str, torch.Tensor]:
     - ``extrinsics [S, 3, 4]`` OpenCV camera-from-world, ``intrinsics [S, 3, 3]`` pixels,
       ``distortion [S, 4]`` Kannala-Brandt k1..k4 (zeros for pinhole and panorama),
       ``camera_model [S]`` int64 index into :data:`vggt_ft.cameras.CAMERA_MODELS`;
+    - ``dynamic_mask [S, H, W]`` bool: the pixel sees an object of a moving scene (``rigid`` / ``deform``), the
+      room and everything of a ``static`` scene being static; ``motion [S, H, W]`` the largest distance, over all
+      frames, of the pixel's surface point from where it is at this frame (world units, 0 for static surfaces);
     - ``tracks [S, N, 2]`` pixels ``(x, y)`` of surface points attached to objects / the room (meaningless where the
       point is behind the camera), ``track_visibility [S, N]`` bool (in the image, in front of the camera and
       passing a depth test against the rendered depth at the nearest pixel, 2 % relative tolerance),
@@ -431,7 +434,7 @@ def render_scene(cfg: SceneConfig) -> dict[str, torch.Tensor]:
     world_from_cam = closed_form_inverse_se3(extrinsics)
     light = torch.tensor(_LIGHT, dtype=f64)
     light = light / light.norm()
-    images, ray_depths, valids = [], [], []
+    images, ray_depths, valids, dynamic, motion = [], [], [], [], []
     for s in range(S):
         origin = world_from_cam[s, :, 3]
         dirs = rays_cam @ world_from_cam[s, :, :3].T
@@ -445,6 +448,15 @@ def render_scene(cfg: SceneConfig) -> dict[str, torch.Tensor]:
         images.append(rgb.T.reshape(3, H, W))
         ray_depths.append(torch.where(valid, t, torch.zeros_like(t)).reshape(H, W))
         valids.append(valid.reshape(H, W))
+        # What moves: pixels on an object of a moving scene; how far: the largest distance the pixel's surface point
+        # (fixed canonical coordinates on its entity) is from where it is now, over all frames.
+        e = idx.clamp_min(0)
+        on_object = valid & ~ent.is_room[e]
+        dynamic.append((on_object & (cfg.motion != "static")).reshape(H, W))
+        local = ent.scale[:, e] * q  # [S, P, 3] the point in its entity's frame, at every frame
+        trajectory = ent.c[:, e] + (ent.R[:, e] @ local[..., None]).squeeze(-1)
+        moved = (trajectory - trajectory[s]).norm(dim=-1).amax(0)
+        motion.append(torch.where(on_object, moved, torch.zeros_like(moved)).reshape(H, W))
     images = torch.stack(images)
     ray_depth = torch.stack(ray_depths)
     valid = torch.stack(valids)
@@ -484,6 +496,8 @@ def render_scene(cfg: SceneConfig) -> dict[str, torch.Tensor]:
         "extrinsics": extrinsics.to(f32).contiguous(),
         "intrinsics": intrinsics.to(f32).contiguous(),
         "distortion": distortion.to(f32).contiguous(),
+        "dynamic_mask": torch.stack(dynamic).contiguous(),
+        "motion": torch.stack(motion).to(f32).contiguous(),
         "camera_model": torch.full((S,), camera_model_id(_CAMERA_MODEL[cfg.camera]), dtype=torch.int64),
         "tracks": tracks.to(f32).contiguous(),
         "track_visibility": visible.contiguous(),
