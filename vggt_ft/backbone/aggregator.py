@@ -7,7 +7,7 @@ caller asks for are kept (the reference keeps all ``depth`` of them, which domin
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 
 import torch
 from torch import Tensor, nn
@@ -16,6 +16,9 @@ from torch.utils.checkpoint import checkpoint
 from .config import VGGTConfig
 from .layers import Block, RopeTables, rope_tables
 from .patch_embed import build_patch_embed
+
+# (global block index, tokens [B, S, P, C]) -> additive key bias [B, S, P], or None for no bias.
+GlobalBias = Callable[[int, Tensor], "Tensor | None"]
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -77,17 +80,26 @@ class Aggregator(nn.Module):
         tokens = self.patch_embed(self.normalize(images).reshape(B * S, 3, H, W))
         return tokens.reshape(B, S, tokens.shape[1], tokens.shape[2])
 
-    def forward(self, images: Tensor, layers: Iterable[int] | None = None) -> tuple[dict[int, Tensor], int]:
+    def forward(self, images: Tensor, layers: Iterable[int] | None = None,
+                global_bias: GlobalBias | None = None) -> tuple[dict[int, Tensor], int]:
         """``[B, S, 3, H, W]`` in [0, 1] -> (``{layer: [B, S, P, 2C]}``, ``patch_start_idx``).
 
         ``layers``: which aggregated layers to return (default: all, like the reference).
+        ``global_bias``: see :meth:`forward_tokens`.
         """
         _, _, _, H, W = images.shape
-        return self.forward_tokens(self.embed_images(images), (H // self.patch_size, W // self.patch_size), layers)
+        return self.forward_tokens(self.embed_images(images), (H // self.patch_size, W // self.patch_size), layers,
+                                   global_bias)
 
     def forward_tokens(self, patch_tokens: Tensor, grid_hw: tuple[int, int],
-                       layers: Iterable[int] | None = None) -> tuple[dict[int, Tensor], int]:
-        """Alternating attention over given patch tokens ``[B, S, grid_h * grid_w, C]`` (row-major grid)."""
+                       layers: Iterable[int] | None = None,
+                       global_bias: GlobalBias | None = None) -> tuple[dict[int, Tensor], int]:
+        """Alternating attention over given patch tokens ``[B, S, grid_h * grid_w, C]`` (row-major grid).
+
+        ``global_bias(block_index, tokens [B, S, P, C]) -> [B, S, P] or None`` is asked before each global block for
+        an additive bias on the attention *to* each token (every query, every head): how a task tells global
+        attention which tokens to trust (the dynamic task down-weights moving ones). ``None``: VGGT unchanged.
+        """
         B, S, N, C = patch_tokens.shape
         gh, gw = grid_hw
         if N != gh * gw:
@@ -119,7 +131,11 @@ class Aggregator(nn.Module):
                     global_idx += self.aa_block_size
                 states[kind] = []
                 for i in range(idx, idx + self.aa_block_size):
-                    x = self._run_block(blocks[i], x, r)
+                    bias = None
+                    if kind == "global" and global_bias is not None:
+                        key_bias = global_bias(i, x.reshape(B, S, P, C))
+                        bias = None if key_bias is None else key_bias.reshape(B, 1, 1, S * P)
+                    x = self._run_block(blocks[i], x, r, bias)
                     states[kind].append(x.reshape(B, S, P, C))
                 tokens = states[kind][-1]
             first_layer = frame_idx - self.aa_block_size
@@ -128,10 +144,10 @@ class Aggregator(nn.Module):
                     outputs[first_layer + j] = torch.cat([states["frame"][j], states["global"][j]], dim=-1)
         return outputs, self.patch_start_idx
 
-    def _run_block(self, block: Block, x: Tensor, rope: RopeTables | None) -> Tensor:
+    def _run_block(self, block: Block, x: Tensor, rope: RopeTables | None, bias: Tensor | None = None) -> Tensor:
         if self.grad_checkpointing and torch.is_grad_enabled():
-            return checkpoint(block, x, rope, use_reentrant=False)
-        return block(x, rope)
+            return checkpoint(block, x, rope, bias, use_reentrant=False)
+        return block(x, rope, bias)
 
     def _rope(self, gh: int, gw: int, device: torch.device) -> RopeTables:
         # Patch (y, x) positions start at 1; the camera and register tokens all sit at position 0.

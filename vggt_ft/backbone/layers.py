@@ -106,14 +106,16 @@ class Attention(nn.Module):
         self.k_norm = nn.LayerNorm(self.head_dim) if qk_norm else nn.Identity()
         self.proj = nn.Linear(dim, dim, bias=proj_bias)
 
-    def forward(self, x: Tensor, rope: RopeTables | None = None) -> Tensor:
+    def forward(self, x: Tensor, rope: RopeTables | None = None, attn_bias: Tensor | None = None) -> Tensor:
+        """``attn_bias``: an additive attention bias broadcasting to ``[B, heads, N, N]`` (e.g. ``[B, 1, 1, N]``, one
+        value per key), or ``None``."""
         B, N, C = x.shape
         qkv = self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
         q, k, v = qkv.unbind(0)
         q, k = self.q_norm(q), self.k_norm(k)
         if rope is not None:
             q, k = apply_rope(q, rope), apply_rope(k, rope)
-        x = F.scaled_dot_product_attention(q, k, v)
+        x = F.scaled_dot_product_attention(q, k, v, attn_mask=None if attn_bias is None else attn_bias.to(q.dtype))
         return self.proj(x.transpose(1, 2).reshape(B, N, C))
 
 
@@ -130,6 +132,6 @@ class Block(nn.Module):
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
         self.ls2 = LayerScale(dim, init_values) if init_values else nn.Identity()
 
-    def forward(self, x: Tensor, rope: RopeTables | None = None) -> Tensor:
-        x = x + self.ls1(self.attn(self.norm1(x), rope))
+    def forward(self, x: Tensor, rope: RopeTables | None = None, attn_bias: Tensor | None = None) -> Tensor:
+        x = x + self.ls1(self.attn(self.norm1(x), rope, attn_bias))
         return x + self.ls2(self.mlp(self.norm2(x)))

@@ -73,7 +73,7 @@ class VGGT(nn.Module):
 
     # ------------------------------------------------------------------------------------------------
     def forward(self, images: Tensor, query_points: Tensor | None = None, *,
-                extra_layers: Iterable[int] = ()) -> dict:
+                extra_layers: Iterable[int] = (), global_bias=None) -> dict:
         """Predict cameras, depth, points and (with queries) tracks.
 
         Returns a dict with
@@ -84,6 +84,7 @@ class VGGT(nn.Module):
         ``vis`` and ``conf`` [B, S, N] in (0, 1), ``track_list`` (every iteration, for training);
         ``aggregated_tokens`` {layer: [B, S, P, 2C]} when
         ``extra_layers`` asks for layers; and in eval mode ``images`` (the input), as the reference does.
+        ``global_bias``: a bias on global attention, see :meth:`Aggregator.forward_tokens` (``None``: VGGT's own).
         """
         images = check_images(images, self.config.patch_size)
         if query_points is not None:
@@ -93,7 +94,7 @@ class VGGT(nn.Module):
         H, W = images.shape[-2:]
         extra = sorted(set(extra_layers))
         layers = set(self.required_layers(with_track=query_points is not None)) | set(extra)
-        tokens, patch_start_idx = self.aggregator(images, layers=layers)
+        tokens, patch_start_idx = self.aggregator(images, layers=layers, global_bias=global_bias)
 
         out: dict = {}
         # Like the reference, the camera and dense heads run in float32 even under autocast.

@@ -121,10 +121,13 @@ class VGGTBackbone(nn.Module):
         """Channels of an aggregated token: ``2 * embed_dim`` (frame ‖ global state)."""
         return 2 * self.config.embed_dim
 
-    def forward(self, images: Tensor, query_points: Tensor | None = None, *, extra_layers: Iterable[int] = ()) -> dict:
+    def forward(self, images: Tensor, query_points: Tensor | None = None, *, extra_layers: Iterable[int] = (),
+                global_bias=None) -> dict:
         """VGGT's prediction dict for the heads built here (see :meth:`VGGT.forward`): cameras, depth, points,
-        tracks. Tasks that read VGGT's representations instead use :meth:`forward_features`."""
-        return self.model(images, query_points, extra_layers=extra_layers)
+        tracks. ``global_bias``: an additive bias on global attention (see
+        :meth:`~vggt_ft.backbone.aggregator.Aggregator.forward_tokens`). Tasks that read VGGT's representations
+        instead use :meth:`forward_features`."""
+        return self.model(images, query_points, extra_layers=extra_layers, global_bias=global_bias)
 
     @property
     def has_tracker(self) -> bool:
