@@ -14,7 +14,15 @@ Facts about COLMAP used here (from its documentation):
 
 Camera models: SIMPLE_PINHOLE and PINHOLE are used as they are. SIMPLE_RADIAL, RADIAL and OPENCV (whose radial and
 tangential terms are OpenCV's) are undistorted with OpenCV onto a pinhole camera with the same focal lengths and
-principal point (images bilinearly, MVS depth nearest-neighbour). Other models raise ``ValueError`` naming the model.
+principal point (images bilinearly, MVS depth nearest-neighbour). With ``fisheye="native"`` the fisheye models that
+are Kannala-Brandt (OPENCV_FISHEYE: ``fx fy cx cy k1 k2 k3 k4``; SIMPLE_RADIAL_FISHEYE ``f cx cy k`` and
+RADIAL_FISHEYE ``f cx cy k1 k2``, COLMAP's ``theta (1 + k1 theta^2 + k2 theta^4)``; SIMPLE_FISHEYE ``f cx cy`` and
+FISHEYE ``fx fy cx cy``, equidistant) are read as they are, without undistortion, as
+:class:`~vggt_ft.cameras.KannalaBrandt` frames. Other models raise ``ValueError`` naming the model.
+
+pycolmap (``pycolmap.Reconstruction``) reads the same files with the same parameter order (``Camera.params_info``)
+and COLMAP's pixel convention (``img_from_cam`` of the optical axis is ``(cx, cy)`` unshifted); tests/test_colmap.py
+compares this reader with it.
 """
 
 from __future__ import annotations
@@ -24,30 +32,45 @@ import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from ..cameras import CAMERA_MODELS as TOOLKIT_CAMERA_MODELS
 from ..cameras import quat_to_mat
 from ..images import read_rgb
-from .transforms import reference_target_hw, resize_nearest, sample_frames, scene_item, views_to_scene
+from .transforms import (
+    camera_views_to_scene,
+    reference_target_hw,
+    resize_nearest,
+    sample_frames,
+    scene_item,
+    views_to_scene,
+)
 
 __all__ = [
-    "CAMERA_MODELS", "ColmapCamera", "ColmapImage", "ColmapModel", "ColmapScenes", "camera_intrinsics",
-    "find_sparse_dir", "image_extrinsics", "read_cameras", "read_depth_map", "read_images", "read_model",
-    "read_points3d",
+    "CAMERA_MODELS", "FISHEYE_MODELS", "ColmapCamera", "ColmapImage", "ColmapModel", "ColmapScenes",
+    "camera_intrinsics", "find_sparse_dir", "fisheye_camera", "image_extrinsics", "read_cameras", "read_depth_map",
+    "read_images", "read_model", "read_points3d",
 ]
 
-# COLMAP model id -> (name, number of parameters).
+# COLMAP model id -> (name, number of parameters), as colmap/src/colmap/sensor/models.h numbers them.
 CAMERA_MODELS = {
     0: ("SIMPLE_PINHOLE", 3), 1: ("PINHOLE", 4), 2: ("SIMPLE_RADIAL", 4), 3: ("RADIAL", 5), 4: ("OPENCV", 8),
     5: ("OPENCV_FISHEYE", 8), 6: ("FULL_OPENCV", 12), 7: ("FOV", 5), 8: ("SIMPLE_RADIAL_FISHEYE", 4),
-    9: ("RADIAL_FISHEYE", 5), 10: ("THIN_PRISM_FISHEYE", 12),
+    9: ("RADIAL_FISHEYE", 5), 10: ("THIN_PRISM_FISHEYE", 12), 11: ("RAD_TAN_THIN_PRISM_FISHEYE", 16),
+    12: ("SIMPLE_DIVISION", 4), 13: ("DIVISION", 5), 14: ("SIMPLE_FISHEYE", 3), 15: ("FISHEYE", 4),
+    16: ("EUCM", 6), 17: ("EQUIRECTANGULAR", 2),
 }
 _MODEL_PARAMS = {name: count for name, count in CAMERA_MODELS.values()}
 SUPPORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+# Fisheye models that are Kannala-Brandt with some coefficients fixed at zero: read natively with fisheye="native".
+FISHEYE_MODELS = ("OPENCV_FISHEYE", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "SIMPLE_FISHEYE", "FISHEYE")
+_KANNALA_BRANDT = TOOLKIT_CAMERA_MODELS.index("kannala_brandt")
+_PINHOLE = TOOLKIT_CAMERA_MODELS.index("pinhole")
 
 
 @dataclass
@@ -178,10 +201,12 @@ def read_cameras(path: str | os.PathLike) -> dict[int, ColmapCamera]:
     return cameras
 
 
-def read_images(path: str | os.PathLike) -> dict[int, ColmapImage]:
-    """Read ``images.bin`` or ``images.txt`` (by suffix)."""
+def read_images(path: str | os.PathLike, with_points: bool = True) -> dict[int, ColmapImage]:
+    """Read ``images.bin`` or ``images.txt`` (by suffix). ``with_points=False`` skips the 2D observations (empty
+    ``xys`` / ``point3d_ids``): much faster for models with many, such as ScanNet++'s."""
     path = Path(path)
     images = {}
+    no_xys, no_ids = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
     if path.suffix == ".bin":
         data = _Bytes(path)
         for _ in range(data.read("Q", "the image count")[0]):
@@ -189,9 +214,12 @@ def read_images(path: str | os.PathLike) -> dict[int, ColmapImage]:
             name = data.string(f"image {image_id}'s name")
             count = data.read("Q", f"image {image_id}'s observation count")[0]
             raw = data.read(f"{count * 24}s", f"image {image_id}'s {count} observations")[0]
-            obs = np.frombuffer(raw, dtype=np.dtype([("xy", "<f8", 2), ("id", "<i8")]))
+            xys, ids = no_xys, no_ids
+            if with_points:
+                obs = np.frombuffer(raw, dtype=np.dtype([("xy", "<f8", 2), ("id", "<i8")]))
+                xys, ids = obs["xy"].copy(), obs["id"].copy()
             images[image_id] = ColmapImage(image_id, np.array([qw, qx, qy, qz]), np.array([tx, ty, tz]), camera_id,
-                                           name, obs["xy"].copy(), obs["id"].copy())
+                                           name, xys, ids)
         data.finish()
         return images
     lines = _text_lines(path)
@@ -209,6 +237,10 @@ def read_images(path: str | os.PathLike) -> dict[int, ColmapImage]:
         except (IndexError, ValueError):
             raise _parse_error(path, number, "IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME", line) from None
         obs_number, obs_line = lines[i + 1] if i + 1 < len(lines) else (number + 1, "")
+        if not with_points:
+            images[image_id] = ColmapImage(image_id, pose[:4], pose[4:], camera_id, name.strip(), no_xys, no_ids)
+            i += 2
+            continue
         try:
             values = obs_line.split()
             xys = np.array([float(v) for v in values[0::3] + values[1::3]], dtype=np.float64)
@@ -323,12 +355,31 @@ def camera_intrinsics(camera: ColmapCamera, source: str | os.PathLike = "cameras
     elif model == "OPENCV":
         fx, fy, cx, cy, *dist = p
     else:
+        hint = " without fisheye='native', which reads it as Kannala-Brandt" if model in FISHEYE_MODELS else ""
         raise ValueError(
-            f"{source}: camera {camera.id} uses camera model {model}, which is not supported "
-            f"(supported: {', '.join(SUPPORTED_MODELS)})"
+            f"{source}: camera {camera.id} uses camera model {model}, which is not supported{hint} "
+            f"(supported: {', '.join(SUPPORTED_MODELS)}; with fisheye='native' also {', '.join(FISHEYE_MODELS)})"
         )
     K = np.array([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0.0, 0.0, 1.0]], dtype=np.float64)
     return K, np.asarray(dist, dtype=np.float64)
+
+
+def fisheye_camera(camera: ColmapCamera, source: str | os.PathLike = "cameras") -> tuple[np.ndarray, np.ndarray]:
+    """``(K [3, 3], distortion [4])`` of a fisheye camera (:data:`FISHEYE_MODELS`) as Kannala-Brandt: ``K`` in
+    vggt-ft pixels (principal point shifted by -0.5), ``k1..k4``. ``source`` names the file in errors."""
+    p, model = camera.params, camera.model
+    if model == "OPENCV_FISHEYE":
+        fx, fy, cx, cy, *k = p
+    elif model in ("SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "SIMPLE_FISHEYE"):
+        (fx, cx, cy), fy = p[:3], p[0]
+        k = (*p[3:], 0, 0, 0, 0)[:4]
+    elif model == "FISHEYE":
+        (fx, fy, cx, cy), k = p, (0, 0, 0, 0)
+    else:
+        raise ValueError(f"{source}: camera {camera.id} uses camera model {model}, which is not a Kannala-Brandt "
+                         f"fisheye model (expected one of {', '.join(FISHEYE_MODELS)})")
+    K = np.array([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0.0, 0.0, 1.0]], dtype=np.float64)
+    return K, np.asarray(k, dtype=np.float64)
 
 
 def image_extrinsics(image: ColmapImage) -> np.ndarray:
@@ -367,10 +418,20 @@ class ColmapScenes(Dataset):
             otherwise scale-and-centre-crop.
         use_mvs_depth: read ``stereo/depth_maps/<name>.geometric.bin`` when present; else (or when absent) depth
             is sparse: each image's observed 3D points projected into the final frame, at their rounded pixels.
+        fisheye: ``"refuse"`` (fisheye models are an error, as are all models not listed in the module docstring)
+            or ``"native"``: the fisheye models of :data:`FISHEYE_MODELS` are read as Kannala-Brandt frames without
+            undistortion, and every item gains the keys of wide-angle tasks (below); pinhole-like models are read
+            as with ``"refuse"`` (undistorted onto a pinhole when they have distortion) and are pinhole frames.
+            COLMAP's MVS runs on undistorted images, so a depth map beside a fisheye image is taken as z-depth on
+            that image's own pixel grid (a rendered one, say); it becomes range along each pixel's ray where the
+            ray is below 90 degrees.
 
     Items: ``index`` or ``(index, num_frames)`` (the framework's batch sampler). Returned tensors (``S`` frames):
     ``images [S, 3, H, W]``, ``depth [S, H, W]``, ``world_points`` / ``cam_points [S, H, W, 3]``,
-    ``valid [S, H, W]`` bool, ``extrinsics [S, 3, 4]`` (the model's world frame), ``intrinsics [S, 3, 3]``.
+    ``valid [S, H, W]`` bool, ``extrinsics [S, 3, 4]`` (the model's world frame), ``intrinsics [S, 3, 3]``; with
+    ``fisheye="native"`` also ``ray_depth [S, H, W]`` (range along the ray), ``distortion [S, 4]`` (Kannala-Brandt
+    k1..k4, zeros for pinhole frames) and ``camera_model [S]`` int64 (index into ``vggt_ft.cameras.CAMERA_MODELS``),
+    as :func:`~vggt_ft.data.transforms.camera_views_to_scene` returns them.
     """
 
     takes_frame_count = True  # items may be (index, num_frames): see SceneDataModule
@@ -384,15 +445,19 @@ class ColmapScenes(Dataset):
         seed: int = 0,
         centre_principal_point: bool = True,
         use_mvs_depth: bool = True,
+        fisheye: Literal["refuse", "native"] = "refuse",
     ) -> None:
         if isinstance(roots, (str, os.PathLike)):
             roots = [roots]
         if not roots:
             raise ValueError("ColmapScenes needs at least one scene folder")
+        if fisheye not in ("refuse", "native"):
+            raise ValueError(f"ColmapScenes fisheye must be 'refuse' or 'native', got {fisheye!r}")
         self.roots = [Path(root) for root in roots]
         self.num_frames, self.out_hw, self.long_side = int(num_frames), out_hw, int(long_side)
         self.seed, self.epoch = int(seed), 0
         self.centre_principal_point, self.use_mvs_depth = centre_principal_point, use_mvs_depth
+        self.native = fisheye == "native"
         self.models, self.frames = [], []
         for root in self.roots:
             model = read_model(find_sparse_dir(root))
@@ -400,7 +465,7 @@ class ColmapScenes(Dataset):
                 raise ValueError(f"{model.path}: the model has no registered images")
             cameras_file = _model_file(model.path, "cameras")
             for camera_id in {image.camera_id for image in model.images.values()}:
-                camera_intrinsics(model.cameras[camera_id], cameras_file)  # reject unsupported models up front
+                self._camera(model.cameras[camera_id], cameras_file)  # reject unsupported models up front
             self.models.append(model)
             self.frames.append(sorted(model.images, key=lambda i: model.images[i].name))
 
@@ -411,13 +476,21 @@ class ColmapScenes(Dataset):
         """Draw different frames for the same item in a new epoch."""
         self.epoch = int(epoch)
 
+    def _camera(self, camera: ColmapCamera, source: Path) -> tuple[int, np.ndarray, np.ndarray]:
+        """``(camera_model, K, distortion)``: Kannala-Brandt k1..k4 for native fisheye frames, else OpenCV's
+        ``k1 k2 p1 p2`` to undistort with (zeros for pinhole models)."""
+        if self.native and camera.model in FISHEYE_MODELS:
+            return (_KANNALA_BRANDT, *fisheye_camera(camera, source))
+        return (_PINHOLE, *camera_intrinsics(camera, source))
+
     def load_view(self, scene: int, image_id: int) -> dict:
         """One frame at its own resolution: ``image [3, H, W]``, ``intrinsics``, ``extrinsics`` and either
-        ``depth [H, W]`` (MVS) or ``sparse_points [N, 3]`` (camera frame)."""
+        ``depth [H, W]`` (MVS) or ``sparse_points [N, 3]`` (camera frame); with ``fisheye="native"`` also
+        ``camera_model`` and ``distortion [4]`` (Kannala-Brandt, zeros for pinhole frames)."""
         root, model = self.roots[scene], self.models[scene]
         info = model.images[image_id]
         camera = model.cameras[info.camera_id]
-        K, dist = camera_intrinsics(camera, _model_file(model.path, "cameras"))
+        camera_model, K, dist = self._camera(camera, _model_file(model.path, "cameras"))
         image = read_rgb(root / "images" / info.name)
         if image.shape[:2] != (camera.height, camera.width):
             raise ValueError(
@@ -431,14 +504,17 @@ class ColmapScenes(Dataset):
             if depth.shape != image.shape[:2]:
                 # COLMAP may compute depth at a reduced size (max_image_size): same camera, scaled.
                 depth = resize_nearest(torch.from_numpy(depth), image.shape[:2]).numpy()
-        if dist.any():
+        if camera_model == _PINHOLE and dist.any():
             image, depth = _undistort(image, depth, K, dist)
+            dist = np.zeros(4)
         extrinsics = image_extrinsics(info)
         view = {
             "image": torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1),
             "intrinsics": torch.from_numpy(K),
             "extrinsics": torch.from_numpy(extrinsics),
         }
+        if self.native:
+            view["camera_model"], view["distortion"] = camera_model, torch.from_numpy(dist)
         if depth is not None:
             view["depth"] = torch.from_numpy(depth)
         else:
@@ -461,4 +537,6 @@ class ColmapScenes(Dataset):
         out_hw = self.out_hw
         if out_hw is None:
             out_hw = reference_target_hw(*views[0]["image"].shape[1:], long_side=self.long_side)
+        if self.native:
+            return camera_views_to_scene(views, out_hw, self.centre_principal_point)
         return views_to_scene(views, out_hw, self.centre_principal_point)

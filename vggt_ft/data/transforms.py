@@ -19,11 +19,11 @@ import cv2
 import numpy as np
 import torch
 
-from ..cameras import camera_to_world, depth_to_camera_points
+from ..cameras import CAMERA_MODELS, KannalaBrandt, Pinhole, camera_to_world, depth_to_camera_points
 
 __all__ = [
-    "REFERENCE_ASPECT_RANGE", "crop_to_centre_principal_point", "reference_target_hw", "resize_crop",
-    "resize_nearest", "sample_frames", "scene_item", "splat_depth", "views_to_scene",
+    "REFERENCE_ASPECT_RANGE", "camera_views_to_scene", "crop_to_centre_principal_point", "reference_target_hw",
+    "resize_crop", "resize_nearest", "sample_frames", "scene_item", "splat_depth", "views_to_scene",
 ]
 
 # The reference trainer samples the short/long side ratio from this range (training/config/default_dataset.yaml).
@@ -309,3 +309,136 @@ def views_to_scene(
     scene["cam_points"] = cam_points.masked_fill(invalid, 0.0)
     scene["world_points"] = world_points.masked_fill(invalid, 0.0)
     return {key: value if value.dtype == torch.bool else value.float().contiguous() for key, value in scene.items()}
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Views of any camera model (pinhole, Kannala-Brandt fisheye) -> one scene dict with ray depth
+# --------------------------------------------------------------------------------------------------------------
+
+# Below this ray z (cos of the ray's angle, about 89.94 degrees) a z-depth no longer gives a usable range.
+_MIN_RAY_Z = 1e-3
+
+
+def _camera(model: int, intrinsics: torch.Tensor, distortion: torch.Tensor):
+    if model == CAMERA_MODELS.index("pinhole"):
+        return Pinhole.from_matrix(intrinsics)
+    if model == CAMERA_MODELS.index("kannala_brandt"):
+        return KannalaBrandt.from_matrix(intrinsics, distortion)
+    raise ValueError(f"camera_model {model} ({CAMERA_MODELS[model] if 0 <= model < len(CAMERA_MODELS) else '?'}) "
+                     "is not supported for loaded views: expected pinhole (0) or kannala_brandt (1)")
+
+
+def _splat_range(points_cam: torch.Tensor, camera, hw: tuple[int, int]) -> torch.Tensor:
+    """Sparse range ``[H, W]`` float64 from camera-frame points ``[N, 3]``: each projectable point writes its distance
+    at its rounded pixel, the nearest point winning; 0 elsewhere."""
+    h, w = hw
+    points = points_cam.double().reshape(-1, 3)
+    pixels, ok = camera.project(points, return_valid=True)
+    distance = torch.linalg.vector_norm(points, dim=-1)
+    x, y = pixels[:, 0].round().long(), pixels[:, 1].round().long()
+    inside = ok & (distance > 1e-9) & (x >= 0) & (x < w) & (y >= 0) & (y < h)
+    flat = torch.full((h * w,), torch.inf, dtype=torch.float64)
+    flat.scatter_reduce_(0, (y * w + x)[inside], distance[inside], reduce="amin")
+    return torch.where(torch.isfinite(flat), flat, 0.0).reshape(h, w)
+
+
+def camera_views_to_scene(
+    views: Sequence[dict],
+    out_hw: Sequence[int],
+    centre_principal_point: bool = True,
+) -> dict[str, torch.Tensor]:
+    """Bring loaded views of pinhole or Kannala-Brandt cameras to one size and stack them into a scene dict whose
+    depth is range along each pixel's ray (``ray_depth``), as wide-angle tasks need.
+
+    Args:
+        views: per frame a dict with ``image [3, H, W]`` float in [0, 1], ``intrinsics [3, 3]`` pixels,
+            ``extrinsics [3, 4]`` OpenCV camera-from-world, ``camera_model`` (int, index into ``CAMERA_MODELS``:
+            0 pinhole, 1 Kannala-Brandt), ``distortion [4]`` k1..k4 (ignored for pinhole; default zeros), and
+            optionally:
+
+            - ``depth [H, W]`` z-depth (0 = unknown), converted to range along the ray of its pixel,
+              ``z / ray_z``, only where ``ray_z > 0.001``: a z-depth cannot describe a ray at or past 90 degrees,
+              so such pixels have no depth. ``depth_intrinsics [3, 3]`` names the camera whose pixel grid the
+              depth map follows when it is not the image's (a renderer half a pixel off, for example);
+            - ``sparse_points [N, 3]`` camera-frame points (used when there is no ``depth``), splatted into the
+              output frame at their rounded pixels, nearest first;
+            - ``mask [H, W]`` bool: pixels to use (False: excluded from ``valid``, e.g. anonymised regions).
+        out_hw: ``(H', W')`` of every output frame.
+        centre_principal_point: use :func:`crop_to_centre_principal_point` rather than :func:`resize_crop`. Both
+            scale and shift ``fx, fy, cx, cy`` as for a pinhole camera, which is exact for Kannala-Brandt too (its
+            pixel is ``f * theta_d(theta) * direction + c``); ``k1..k4`` are unit-free and stay.
+
+    Returns:
+        float32 ``images [S, 3, H', W']``, ``ray_depth [S, H', W']`` (range), ``depth [S, H', W']`` (z; 0 where
+        invalid or at or past 90 degrees), ``cam_points`` / ``world_points [S, H', W', 3]`` (``ray_depth * ray``;
+        0 where invalid), ``valid [S, H', W']`` bool (the pixel has a ray, a depth and is not masked),
+        ``extrinsics [S, 3, 4]``, ``intrinsics [S, 3, 3]``, ``distortion [S, 4]`` (zeros for pinhole frames),
+        ``camera_model [S]`` int64.
+
+    Depth is resampled nearest-neighbour: each output pixel takes the range of the source pixel containing its
+    centre and puts it along its own ray, so points move by less than a source pixel sideways, never in range.
+    """
+    transform = crop_to_centre_principal_point if centre_principal_point else resize_crop
+    out: dict[str, list] = {key: [] for key in ("images", "ray_depth", "valid", "intrinsics", "extrinsics",
+                                                "distortion", "camera_model", "cam_points")}
+    # Frames of one scene usually share a camera and a size: their rays are computed once.
+    ray_cache: dict[tuple, tuple] = {}
+    for view in views:
+        image = view["image"].float()
+        h, w = image.shape[1:]
+        model = int(view["camera_model"])
+        intrinsics = view["intrinsics"].double()
+        distortion = torch.as_tensor(view.get("distortion", torch.zeros(4)), dtype=torch.float64).reshape(4)
+        if model == CAMERA_MODELS.index("pinhole"):
+            distortion = torch.zeros(4, dtype=torch.float64)
+        depth = view.get("depth")
+        mask = view.get("mask")
+        keep = torch.ones(h, w, dtype=torch.bool) if mask is None else mask.bool()
+        if depth is not None:
+            depth = torch.nan_to_num(depth.double(), nan=0.0, posinf=0.0, neginf=0.0)
+            keep = keep & (depth > 0)
+        # Resampling as a gather: the source pixel index goes through the nearest-neighbour resize as a "depth"
+        # map (float64 holds every index exactly), so the depth can be converted with its own source pixel's ray.
+        index = torch.arange(h * w, dtype=torch.float64).reshape(h, w)
+        image, k, index, keep = transform(image, intrinsics, out_hw, depth=index, valid=keep)
+        out_h, out_w = image.shape[1:]
+        depth_k = view.get("depth_intrinsics", intrinsics).double()
+        key = (model, intrinsics.numpy().tobytes(), depth_k.numpy().tobytes(), distortion.numpy().tobytes(), h, w,
+               out_h, out_w, depth is not None)
+        if key not in ray_cache:
+            camera = _camera(model, k, distortion)
+            rays, has_ray = camera.rays(out_h, out_w)
+            source_ray_z = None
+            if depth is not None:
+                source = index.long().reshape(-1)
+                pixels = torch.stack([source % w, source // w], dim=-1).double()
+                source_rays, source_ok = _camera(model, depth_k, distortion).unproject(pixels, return_valid=True)
+                source_ray_z = torch.where(source_ok, source_rays[:, 2], 0.0).reshape(out_h, out_w)
+            ray_cache[key] = (camera, rays, has_ray, source_ray_z)
+        camera, rays, has_ray, source_ray_z = ray_cache[key]
+        if depth is not None:
+            z = depth.reshape(-1)[index.long()]
+            usable = keep & (source_ray_z > _MIN_RAY_Z)
+            distance = torch.where(usable, z / torch.where(usable, source_ray_z, 1.0), 0.0)
+        elif view.get("sparse_points") is not None:
+            # Splatted after the resize: nearest-neighbour shrinking would drop most isolated sparse pixels.
+            distance = torch.where(keep, _splat_range(view["sparse_points"], camera, (out_h, out_w)), 0.0)
+        else:
+            distance = torch.zeros(out_h, out_w, dtype=torch.float64)
+        valid = has_ray & (distance > 0)
+        distance = torch.where(valid, distance, 0.0)
+        out["images"].append(image)
+        out["ray_depth"].append(distance)
+        out["valid"].append(valid)
+        out["cam_points"].append(distance[..., None] * rays)
+        out["intrinsics"].append(k)
+        out["extrinsics"].append(view["extrinsics"].double())
+        out["distortion"].append(distortion)
+        out["camera_model"].append(torch.tensor(model, dtype=torch.int64))
+    scene = {key: torch.stack(value) for key, value in out.items()}
+    z = scene["cam_points"][..., 2]
+    scene["depth"] = torch.where(scene["valid"] & (z > 0), z, 0.0)
+    world_points = camera_to_world(scene["cam_points"], scene["extrinsics"])
+    scene["world_points"] = world_points.masked_fill(~scene["valid"][..., None], 0.0)
+    return {key: value if value.dtype in (torch.bool, torch.int64) else value.float().contiguous()
+            for key, value in scene.items()}
