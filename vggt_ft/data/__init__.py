@@ -5,7 +5,8 @@ from .batching import FrameBudgetBatchSampler, ResumableDataLoader
 from .fisheye_views import DEFAULT_LENSES, FisheyeViews
 from .folder import ImageFolders
 from .module import SceneDataModule
+from .scannetpp import ScanNetPPDslrScenes
 from .synthetic import SceneConfig, SyntheticScenes, render_scene
 
-__all__ = ["DEFAULT_LENSES", "FisheyeViews", "FrameBudgetBatchSampler", "ImageFolders", "ResumableDataLoader", "SceneConfig", "SceneDataModule", "SyntheticScenes",
+__all__ = ["DEFAULT_LENSES", "FisheyeViews", "FrameBudgetBatchSampler", "ImageFolders", "ResumableDataLoader", "ScanNetPPDslrScenes", "SceneConfig", "SceneDataModule", "SyntheticScenes",
            "render_scene"]
