@@ -51,12 +51,18 @@ _SUPERVISION = ("ground_truth", "teacher")
 
 class DistortionHead(nn.Module):
     """Kannala-Brandt ``k1..k4 [B, S, 4]`` from camera tokens ``[B, S, 2C]`` (the last aggregated layer's token 0,
-    which VGGT's camera head reads): the pinhole-imitating coefficients plus an MLP correction whose last layer
-    starts at zero."""
+    which VGGT's camera head reads): the pinhole-imitating coefficients plus ``gain`` times an MLP correction whose
+    last layer starts at zero.
 
-    def __init__(self, dim_in: int, hidden: int | None = None) -> None:
+    ``gain``: Adam moves each output by about ``lr`` per step, while a fisheye lens's coefficients lie 0.02-0.33 from
+    the pinhole ones (k1 of an equidistant lens is 1/3 away): at fine-tuning rates (1e-5 .. 5e-5) that would take
+    thousands of steps for the coefficients alone, so the correction is scaled up.
+    """
+
+    def __init__(self, dim_in: int, hidden: int | None = None, gain: float = 10.0) -> None:
         super().__init__()
         hidden = hidden or max(dim_in // 4, 16)
+        self.gain = float(gain)
         self.norm = nn.LayerNorm(dim_in)
         self.mlp = nn.Sequential(nn.Linear(dim_in, hidden), nn.GELU(), nn.Linear(hidden, 4))
         nn.init.zeros_(self.mlp[-1].weight)
@@ -64,7 +70,7 @@ class DistortionHead(nn.Module):
         self.register_buffer("prior", torch.tensor(PINHOLE_AS_KANNALA_BRANDT), persistent=False)
 
     def forward(self, camera_tokens: Tensor) -> Tensor:
-        return self.prior + self.mlp(self.norm(camera_tokens))
+        return self.prior + self.gain * self.mlp(self.norm(camera_tokens))
 
 
 def lens_from_predictions(pose_enc: Tensor, distortion: Tensor, image_hw: tuple[int, int]) -> Tensor:

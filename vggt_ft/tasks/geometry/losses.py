@@ -238,6 +238,7 @@ def regression_loss(
     gradient_conf: bool = False,
     valid_range: float = 0.98,
     min_elements: int = 1000,
+    conf_weight: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Aleatoric, plain and gradient regression terms of a dense prediction.
 
@@ -248,6 +249,9 @@ def regression_loss(
         gradient_conf: weight the gradient term with the confidence too (the paper's formula; off in the
             reference's default config).
         valid_range: quantile for :func:`filter_by_quantile` (<= 0 or >= 1 disables it).
+        conf_weight: optional ``[B, S, H, W]`` weights (>= 0) of the aleatoric term per pixel, normalised to mean 1
+            over the valid pixels: St4RTrack-style reweighting, so that a pixel class the model would rather give
+            low confidence (moving things) is not ignored. ``None``: the reference's unweighted loss.
 
     Returns:
         ``(loss_conf, loss_reg, loss_grad)`` scalars; the residual is the L2 norm over channels at valid pixels.
@@ -266,6 +270,9 @@ def regression_loss(
 
     residual = _finite(torch.linalg.vector_norm(gt[valid] - pred[valid], dim=-1))
     loss_conf = _finite(aleatoric_loss(residual, conf[valid], alpha, gamma))
+    if conf_weight is not None and residual.numel() > 0:
+        weight = conf_weight[valid].to(loss_conf.dtype)
+        loss_conf = loss_conf * (weight / weight.mean().clamp_min(1e-12))
     if residual.numel() == 0:
         loss_conf = loss_reg = _zero(pred)
     else:

@@ -1,0 +1,10 @@
+"""Non-rigid adaptation: time-varying point maps, a dynamic-mask head that biases global attention, reweighting
+of moving pixels, and video depth / trajectory / region metrics (see :mod:`vggt_ft.tasks.dynamic.task`)."""
+
+from .losses import DYNAMIC_RULES, DynamicLoss, dynamic_pixels
+from .mask_head import DynamicMaskHead
+from .metrics import MaskMetrics, RegionPointMetrics, TrajectoryMetrics, VideoDepthMetrics, camera_centres
+from .task import DynamicTask
+
+__all__ = ["DYNAMIC_RULES", "DynamicLoss", "DynamicMaskHead", "DynamicTask", "MaskMetrics", "RegionPointMetrics",
+           "TrajectoryMetrics", "VideoDepthMetrics", "camera_centres", "dynamic_pixels"]
