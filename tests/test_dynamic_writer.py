@@ -163,7 +163,8 @@ def test_video_frames_panels_and_depth_range_over_the_whole_video():
     valid = np.isfinite(depth) & (depth > 0)
     lo, hi = np.percentile(depth[valid], [2, 98])
     for t in range(S):
-        np.testing.assert_array_equal(frames[t, :h, w:2 * w], colorize(np.where(valid[t], depth[t], lo), valid[t], lo, hi))
+        reference = colorize(np.where(valid[t], depth[t], lo), valid[t], lo, hi)
+        np.testing.assert_array_equal(frames[t, :h, w:2 * w], reference)
     assert (frames[1, 2, w + 3] == 0).all() and (frames[2, 0, w] == 0).all()  # invalid: black
     # One range for the video: the near frame 0 and the far frame 3 come out in different colours.
     assert np.abs(frames[0, :h, w:2 * w].astype(int) - frames[3, :h, w:2 * w]).mean() > 50
