@@ -98,3 +98,4 @@ trainer:
       init_args: {save_last: true, save_top_k: 0, every_n_train_steps: 100}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}
+    - class_path: vggt_ft.tasks.dynamic.DynamicPredictionWriter   # acts in `predict` only: npz, PLY per frame, MP4

@@ -142,12 +142,16 @@ def write_png(path: str | Path, rgb: np.ndarray) -> Path:
 
 
 def write_mp4(path: str | Path, frames: np.ndarray, fps: float = 10.0) -> Path:
-    """``[T, H, W, 3]`` uint8 RGB frames -> MP4 (OpenCV ``VideoWriter``, ``mp4v``)."""
+    """``[T, H, W, 3]`` uint8 RGB frames -> MP4 (OpenCV ``VideoWriter``, ``mp4v``).
+
+    Odd sizes are padded with black at the bottom / right to even ones: the encoder silently crops them otherwise.
+    """
     import cv2
 
     frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
         raise ValueError(f"{path}: frames must be uint8 [T, H, W, 3], got {frames.dtype} {list(frames.shape)}")
+    frames = np.pad(frames, ((0, 0), (0, frames.shape[1] % 2), (0, frames.shape[2] % 2), (0, 0)))
 
     def write(tmp: str) -> None:
         h, w = frames.shape[1:3]

@@ -5,6 +5,7 @@ from .losses import DYNAMIC_RULES, DynamicLoss, dynamic_pixels
 from .mask_head import DynamicMaskHead
 from .metrics import MaskMetrics, RegionPointMetrics, TrajectoryMetrics, VideoDepthMetrics, camera_centres
 from .task import DynamicTask
+from .writer import DynamicPredictionWriter
 
-__all__ = ["DYNAMIC_RULES", "DynamicLoss", "DynamicMaskHead", "DynamicTask", "MaskMetrics", "RegionPointMetrics",
+__all__ = ["DYNAMIC_RULES", "DynamicLoss", "DynamicMaskHead", "DynamicPredictionWriter", "DynamicTask", "MaskMetrics", "RegionPointMetrics",
            "TrajectoryMetrics", "VideoDepthMetrics", "camera_centres", "dynamic_pixels"]
