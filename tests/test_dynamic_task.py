@@ -216,3 +216,32 @@ def test_learning_check_dynamic_region_improves_on_held_out_deforming_scenes():
     before, after, _ = _fit(train, val, 40)
     assert after["val/point_error_dynamic"] < before["val/point_error_dynamic"], (before, after)
     assert after["val/ate"] < before["val/ate"] or math.isclose(after["val/ate"], before["val/ate"]), (before, after)
+
+
+def test_predict_dynamic_on_a_video_writes_npz_ply_and_mp4(tmp_path, monkeypatch):
+    """`vggt-ft predict dynamic` end to end on a video file: the writer's npz, a PLY per frame and an MP4."""
+    import cv2
+    import numpy as np
+
+    from test_recipes import fast_overrides
+    from vggt_ft.cli import main
+    from vggt_ft.io import write_mp4
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["fit", "dynamic", fast_overrides(tmp_path)]) == 0
+    clip = tmp_path / "clip.mp4"
+    write_mp4(clip, (np.random.default_rng(0).random((6, 42, 56, 3)) * 255).astype(np.uint8))
+    out = tmp_path / "predictions"
+    writer = ('[{"class_path": "vggt_ft.tasks.dynamic.DynamicPredictionWriter", '
+              f'"init_args": {{"output_dir": "{out}"}}}}]')
+    assert main(["predict", "dynamic", f"--ckpt_path={tmp_path / 'run' / 'checkpoints' / 'last.ckpt'}",
+                 f"--trainer.callbacks={writer}", "--trainer.logger=false",
+                 "--data.init_args.predict=vggt_ft.data.ImageFolders",
+                 f"--data.init_args.predict.init_args.folders=[{clip}]", "--data.init_args.predict.init_args.size=56",
+                 "--data.init_args.predict.init_args.video_stride=2"]) == 0
+    data = np.load(out / "clip.npz")
+    assert data["depth"].shape[0] == 3 and data["dynamic_mask"].dtype == bool
+    assert len(list((out / "clip").glob("points_*.ply"))) == 3
+    video = cv2.VideoCapture(str(out / "clip.mp4"))
+    assert int(video.get(cv2.CAP_PROP_FRAME_COUNT)) == 3
+    video.release()

@@ -1,34 +1,75 @@
-"""``ImageFolders``: scenes given as folders of images, for ``vggt-ft predict`` on your own photos."""
+"""``ImageFolders``: scenes given as folders of images or as video files, for ``vggt-ft predict`` on your own data."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
+import numpy as np
+import torch
 from torch.utils.data import Dataset
 
-from vggt_ft.backbone.images import load_and_preprocess_images
+from vggt_ft.backbone.images import _MODES, _preprocess, load_and_preprocess_images
+
+VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
+
+
+def read_video_frames(path: Path, stride: int = 1, max_frames: int | None = None) -> list[np.ndarray]:
+    """Every ``stride``-th frame of a video (at most ``max_frames``) as float32 RGB ``[H, W, 3]`` in [0, 1]."""
+    capture = cv2.VideoCapture(str(path))
+    if not capture.isOpened():
+        raise ValueError(f"{path}: OpenCV cannot open this video (unsupported codec or not a video file)")
+    frames, index = [], 0
+    try:
+        while max_frames is None or len(frames) < max_frames:
+            ok, frame = capture.read()
+            if not ok:
+                break
+            if index % stride == 0:
+                frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0)
+            index += 1
+    finally:
+        capture.release()
+    if not frames:
+        raise ValueError(f"{path}: no frame could be decoded (empty or truncated video)")
+    return frames
 
 
 class ImageFolders(Dataset):
-    """One scene per folder: ``{"images": [S, 3, H, W] in [0, 1], "name": folder name}``.
+    """One scene per folder or video: ``{"images": [S, 3, H, W] in [0, 1], "name": folder or file stem}``.
 
     Args:
-        folders: folders of images (sorted by file name; frame 0 is the first).
+        folders: folders of images (sorted by file name; frame 0 is the first) or video files (``VIDEO_EXTENSIONS``,
+            decoded with OpenCV).
         mode, size: preprocessing as :func:`~vggt_ft.backbone.images.load_and_preprocess_images` (``crop``: width
             ``size``; ``pad``: longest side ``size``), multiples of 14.
+        video_stride, max_frames: for videos, every ``video_stride``-th frame, at most ``max_frames`` of them.
     """
 
-    def __init__(self, folders: list[str], mode: str = "crop", size: int = 518) -> None:
+    def __init__(self, folders: list[str], mode: str = "crop", size: int = 518, video_stride: int = 1,
+                 max_frames: int | None = None) -> None:
         self.folders = [Path(f) for f in folders]
         for folder in self.folders:
+            if folder.is_file() and folder.suffix.lower() in VIDEO_EXTENSIONS:
+                continue
             if not folder.is_dir():
-                raise FileNotFoundError(f"image folder not found: {folder}")
+                raise FileNotFoundError(f"image folder or video not found: {folder} (videos: {VIDEO_EXTENSIONS})")
+        if mode not in _MODES:
+            raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+        if video_stride < 1 or (max_frames is not None and max_frames < 1):
+            raise ValueError(f"video_stride and max_frames must be >= 1, got {video_stride} and {max_frames}")
         self.mode, self.size = mode, int(size)
+        self.video_stride, self.max_frames = int(video_stride), max_frames
 
     def __len__(self) -> int:
         return len(self.folders)
 
     def __getitem__(self, index: int) -> dict:
-        folder = self.folders[index]
-        images = load_and_preprocess_images(folder, mode=self.mode, target_size=self.size)
-        return {"images": images, "name": folder.name}
+        path = self.folders[index]
+        if path.is_file():
+            frames = [_preprocess(f, self.mode, self.size)
+                      for f in read_video_frames(path, self.video_stride, self.max_frames)]
+            images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).clamp_(0.0, 1.0).contiguous()
+            return {"images": images, "name": path.stem}
+        images = load_and_preprocess_images(path, mode=self.mode, target_size=self.size)
+        return {"images": images, "name": path.name}
