@@ -22,9 +22,8 @@ from vggt_ft.data.bonn import (
     BONN_DISTORTION, BONN_INTRINSICS, BONN_SEQUENCES, BONN_T_M, BONN_T_M_RIGID, BONN_T_ROS, BonnScenes,
     bonn_camera_pose, nearest_rotation,
 )
-from vggt_ft.data.sintel import (
-    SINTEL_SEQUENCES, SintelScenes, frame_windows, pick_frames, read_sintel_cam, read_sintel_depth,
-)
+from vggt_ft.data.sequences import frame_windows, pick_frames
+from vggt_ft.data.sintel import SINTEL_SEQUENCES, SintelScenes, read_sintel_cam, read_sintel_depth
 from vggt_ft.data.tum_dynamic import (
     TUM_DYNAMIC_SEQUENCES, TUM_FR3_INTRINSICS, TumDynamicScenes, associate, read_tum_list,
 )

@@ -14,7 +14,8 @@ import torch
 from torch.utils.data import Dataset
 
 from vggt_ft.cameras import project_points
-from vggt_ft.data.point_odyssey import DEPTH_SCALE, NpzArrays, PointOdysseyScenes, sample_window
+from vggt_ft.data.point_odyssey import DEPTH_SCALE, NpzArrays, PointOdysseyScenes
+from vggt_ft.data.sequences import sample_window
 from vggt_ft.data.synthetic import SceneConfig, render_scene
 
 H, W, T, N = 28, 42, 4, 200

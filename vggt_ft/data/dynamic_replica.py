@@ -57,13 +57,8 @@ import torch
 from torch.utils.data import Dataset
 
 from ..images import read_image_file, read_rgb
-from .point_odyssey import (
-    check_track_geometry,
-    dynamic_views_to_scene,
-    parse_strides,
-    sample_window,
-    select_tracks,
-)
+from .point_odyssey import check_track_geometry
+from .sequences import dynamic_views_to_scene, parse_strides, sample_window, select_tracks
 from .transforms import reference_target_hw, scene_item
 
 __all__ = ["DynamicReplicaScenes", "load_trajectory", "opencv_from_pytorch3d", "read_dynamic_replica_depth",

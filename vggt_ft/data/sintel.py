@@ -51,12 +51,10 @@ import torch
 from torch.utils.data import Dataset
 
 from ..images import read_image_file, read_rgb
-from .transforms import crop_to_centre_principal_point, reference_target_hw, resize_crop, scene_item, views_to_scene
+from .sequences import eval_item, frame_windows, pick_frames
+from .transforms import crop_to_centre_principal_point, reference_target_hw, resize_crop, views_to_scene
 
-__all__ = [
-    "SINTEL_SEQUENCES", "SINTEL_TAG", "SintelScenes", "frame_windows", "pick_frames", "read_sintel_cam",
-    "read_sintel_depth",
-]
+__all__ = ["SINTEL_SEQUENCES", "SINTEL_TAG", "SintelScenes", "read_sintel_cam", "read_sintel_depth"]
 
 # The 14 sequences of MonST3R's / CUT3R's Sintel video-depth and pose evaluation.
 SINTEL_SEQUENCES = (
@@ -65,57 +63,6 @@ SINTEL_SEQUENCES = (
 )
 SINTEL_TAG = 202021.25  # float32 of the bytes b"PIEH"
 _FRAME = re.compile(r"frame_(\d+)\.png")
-
-
-# --------------------------------------------------------------------------------------------------------------
-# Frame selection of the evaluation datasets (shared with tum_dynamic / bonn)
-# --------------------------------------------------------------------------------------------------------------
-
-
-def frame_windows(num_available: int, start: int = 0, num_frames: int | None = None, stride: int = 1,
-                  chunk: int | None = None, where: str = "sequence") -> list[list[int]]:
-    """Deterministic frame positions of one sequence: ``start, start + stride, ...`` (``num_frames`` of them, or
-    all to the end when ``None``), split into consecutive chunks of ``chunk`` frames (the last may be shorter).
-
-    A window that does not fit the sequence is a ``ValueError`` naming ``where``, never silently shortened.
-    """
-    for name, value, low in (("start", start, 0), ("stride", stride, 1)):
-        if int(value) != value or value < low:
-            raise ValueError(f"{where}: {name} must be an integer >= {low}, got {value!r}")
-    for name, value in (("num_frames", num_frames), ("chunk", chunk)):
-        if value is not None and (int(value) != value or value < 1):
-            raise ValueError(f"{where}: {name} must be an integer >= 1 or None, got {value!r}")
-    if start >= num_available:
-        raise ValueError(f"{where}: start={start}, but the sequence has {num_available} frames")
-    if num_frames is None:
-        positions = list(range(start, num_available, stride))
-    else:
-        positions = [start + i * stride for i in range(num_frames)]
-        if positions[-1] >= num_available:
-            raise ValueError(f"{where}: the window start={start}, num_frames={num_frames}, stride={stride} needs "
-                             f"{positions[-1] + 1} frames, the sequence has {num_available}")
-    if chunk is None:
-        return [positions]
-    return [positions[i:i + chunk] for i in range(0, len(positions), chunk)]
-
-
-def pick_frames(frames: Sequence[int], num_frames: int | None) -> list[int]:
-    """``num_frames`` of an item's ``frames``, evenly spaced from the first to the last (all when ``None`` or
-    equal); asking for more than the item has is a ``ValueError`` (evaluation frames are never repeated)."""
-    frames = list(frames)
-    if num_frames is None or num_frames == len(frames):
-        return frames
-    if num_frames > len(frames):
-        raise ValueError(f"{num_frames} frames asked of an evaluation item with {len(frames)} "
-                         f"(frames {frames[0]}..{frames[-1]})")
-    return [frames[i] for i in np.linspace(0, len(frames) - 1, num_frames).round().astype(int)]
-
-
-def eval_item(item) -> tuple[int, int | None]:
-    """``(index, num_frames or None)`` of an evaluation dataset's item: an index or ``(index, num_frames)``."""
-    if isinstance(item, (tuple, list)):
-        return scene_item(item, 1)
-    return int(item), None
 
 
 # --------------------------------------------------------------------------------------------------------------

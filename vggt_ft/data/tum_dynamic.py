@@ -45,7 +45,7 @@ from torch.utils.data import Dataset
 
 from ..cameras import quat_to_mat
 from ..images import read_image_file, read_rgb
-from .sintel import eval_item, frame_windows, pick_frames
+from .sequences import eval_item, frame_windows, pick_frames
 from .transforms import reference_target_hw, views_to_scene
 
 __all__ = [
