@@ -5,7 +5,8 @@
 # reweighted in the aleatoric losses so they are not given up (St4RTrack) (vggt_ft/tasks/dynamic/).
 #
 # As it is, this runs on a fresh machine in a few minutes on a CPU: synthetic scenes whose objects move and
-# deform (exact time-varying ground truth, no download), the `tiny` backbone from random init, trained fully.
+# deform, mixed with static ones (exact time-varying ground truth, no download), the `tiny` backbone from random
+# init, trained fully.
 # For VGGT-1B with PAGE4D's policy on PointOdyssey add configs/data/pointodyssey.yaml and
 # configs/paper/dynamic-pointodyssey.yaml; evaluation presets: configs/data/{sintel,bonn,tum-dynamic}.yaml.
 #
@@ -63,12 +64,20 @@ model:
 data:
   class_path: vggt_ft.data.SceneDataModule
   init_args:
-    train:
-      class_path: vggt_ft.data.SyntheticScenes
-      init_args:
-        num_scenes: 256
-        seed: 0
-        cfg_template: {height: 112, width: 112, num_objects: 4, motion: deform, num_tracks: 0}
+    train:                         # half deforming, half static scenes: moving things without forgetting the
+      class_path: vggt_ft.data.SceneMixture   # static world (benchmarks/dynamic_learning.py: static region 0.96x
+      init_args:                               # the static-trained baseline's error with the mix, 1.13x without)
+        datasets:
+          - class_path: vggt_ft.data.SyntheticScenes
+            init_args:
+              num_scenes: 128
+              seed: 0
+              cfg_template: {height: 112, width: 112, num_objects: 4, motion: deform, num_tracks: 0}
+          - class_path: vggt_ft.data.SyntheticScenes
+            init_args:
+              num_scenes: 128
+              seed: 50000
+              cfg_template: {height: 112, width: 112, num_objects: 4, motion: static, num_tracks: 0}
     val:
       class_path: vggt_ft.data.SyntheticScenes
       init_args:

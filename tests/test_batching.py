@@ -111,3 +111,19 @@ def test_eval_loaders_limit_scenes_fix_frames_and_shard_without_repeats():
 def test_predict_batches_hold_one_scene_each():
     dm = SceneDataModule(predict=_Echo(), eval_frames=2, batch_size=4)
     assert all(b["index"].shape == (1,) for b in dm.predict_dataloader())
+
+
+def test_scene_mixture_passes_frame_counts_and_epochs_on():
+    from vggt_ft.data import SceneConfig, SceneMixture, SyntheticScenes
+
+    small = SceneConfig(num_frames=2, height=28, width=28, num_objects=1, num_tracks=0)
+    a = SyntheticScenes(2, small, seed=0)
+    b = SyntheticScenes(3, SceneConfig(**{**small.__dict__, "motion": "deform"}), seed=10)
+    mix = SceneMixture([a, b])
+    assert len(mix) == 5 and mix.takes_frame_count
+    assert torch.equal(mix[1]["images"], a[1]["images"])
+    assert torch.equal(mix[(3, 3)]["images"], b[(1, 3)]["images"])
+    with pytest.raises(IndexError, match="out of range"):
+        mix[5]
+    with pytest.raises(ValueError, match="at least one"):
+        SceneMixture([])

@@ -68,13 +68,24 @@ def test_a_key_bias_removes_a_token_from_attention():
     torch.manual_seed(0)
     attention = Attention(16, 2).eval()
     x = torch.randn(1, 5, 16)
-    bias = torch.zeros(1, 1, 1, 5)
-    bias[..., 4] = -1e9
+    bias = torch.zeros(1, 5)
+    bias[:, 4] = -1e4
     with torch.no_grad():
-        biased = attention(x, attn_bias=bias)[:, :4]
+        biased = attention(x, key_bias=bias)[:, :4]
         # Without token 4 among the keys: run on the first 4 tokens (queries and keys alike).
         without = attention(x[:, :4])
     torch.testing.assert_close(biased, without, rtol=1e-5, atol=1e-6)
+    # And a moderate bias is exactly a bias on the logits (the extra-channel form against the explicit one).
+    soft = torch.randn(1, 5, dtype=torch.float64)
+    attention = attention.double()
+    xd = x.double()
+    with torch.no_grad():
+        qkv = attention.qkv(xd).reshape(1, 5, 3, 2, 8).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv.unbind(0)
+        q, k = attention.q_norm(q), attention.k_norm(k)
+        explicit = torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(8) + soft[:, None, None, :], -1) @ v
+        explicit = attention.proj(explicit.transpose(1, 2).reshape(1, 5, 16))
+        torch.testing.assert_close(attention(xd, key_bias=soft), explicit, rtol=1e-10, atol=1e-12)
 
 
 def test_mask_head_blocks_follow_page4d_scaled_to_the_depth():

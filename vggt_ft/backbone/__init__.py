@@ -10,8 +10,8 @@ Tensor conventions (every module of vggt-ft follows them):
   intrinsics ``[..., 3, 3]`` in pixels. Predicted cameras live in frame 0's camera coordinates.
 - pose encoding: ``[..., 9]`` = translation (3), quaternion xyzw (scalar last) (4), FoV (h, w) in radians.
 - depth: ``[B, S, H, W, 1]`` z-depth (the fisheye task reads the same channel as range, the distance along the
-  pixel's ray; camera models and ray conventions are in :mod:`vggt_ft.cameras`); point maps ``[B, S, H, W, 3]`` in world (frame-0) coordinates;
-  confidences ``[B, S, H, W]`` (> 1 for ``1 + exp``).
+  pixel's ray; camera models and ray conventions are in :mod:`vggt_ft.cameras`); point maps ``[B, S, H, W, 3]``
+  in world (frame-0) coordinates; confidences ``[B, S, H, W]`` (> 1 for ``1 + exp``).
 - tokens: aggregated layer ``l`` is ``[B, S, P, 2C]`` (frame-attention state ‖ global-attention state),
   ``P = 1 camera token + R register tokens + (H/14)(W/14) patch tokens``; patch tokens start at
   ``patch_start_idx = 1 + R`` and are row-major over the patch grid.
@@ -27,6 +27,8 @@ What downstream code consumes:
 - ``model.aggregator(images, layers=[...])`` -> ``({layer: tokens}, patch_start_idx)``; camera tokens are
   ``tokens[..., 0, :]``; ``model.required_layers()`` names the layers the enabled heads read.
 - ``model.aggregator.embed_images`` + ``forward_tokens``: replace some frames' patch tokens with your own.
+- ``VGGTBackbone(images, global_bias=fn)``: ``fn(global block, tokens [B, S, P, C]) -> [B, S, P] or None``, an
+  additive bias on the attention every query pays each token in that global block (the dynamic task's mask head).
 - ``DPTHead(..., feature_only=True)``: dense feature maps ``[B, S, C, H/r, W/r]`` from chosen layers.
 """
 

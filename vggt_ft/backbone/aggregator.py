@@ -134,7 +134,7 @@ class Aggregator(nn.Module):
                     bias = None
                     if kind == "global" and global_bias is not None:
                         key_bias = global_bias(i, x.reshape(B, S, P, C))
-                        bias = None if key_bias is None else key_bias.reshape(B, 1, 1, S * P)
+                        bias = None if key_bias is None else key_bias.reshape(B, S * P)
                     x = self._run_block(blocks[i], x, r, bias)
                     states[kind].append(x.reshape(B, S, P, C))
                 tokens = states[kind][-1]

@@ -6,6 +6,8 @@ Module and parameter names follow the reference VGGT so that released checkpoint
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import torch
@@ -93,6 +95,19 @@ def apply_rope(x: Tensor, rope: RopeTables) -> Tensor:
     return torch.cat((y_part, x_part), dim=-1)
 
 
+def _attention_with_key_bias(q: Tensor, k: Tensor, v: Tensor, key_bias: Tensor) -> Tensor:
+    """``softmax(q k^T / sqrt(D) + b) v`` for a per-key bias ``b [B, N]``, as one more query/key channel (query 1,
+    key ``b sqrt(D)``) so that SDPA keeps its fused kernels: an ``attn_mask`` that requires grad would be expanded to
+    ``[B, heads, N, N]`` and its gradient allocated at that size. Padded to 8 channels for the kernels' alignment."""
+    B, H, N, D = q.shape
+    pad = 8
+    bias = (key_bias.to(q.dtype) * math.sqrt(D))[:, None, :, None].expand(B, H, N, 1)
+    q = torch.cat([q, torch.ones_like(q[..., :1]), q.new_zeros(B, H, N, pad - 1)], dim=-1)
+    k = torch.cat([k, bias, k.new_zeros(B, H, N, pad - 1)], dim=-1)
+    v = torch.cat([v, v.new_zeros(B, H, N, pad)], dim=-1)
+    return F.scaled_dot_product_attention(q, k, v, scale=1 / math.sqrt(D))[..., :D]
+
+
 class Attention(nn.Module):
     """Multi-head self-attention with optional QK LayerNorm and 2D RoPE, via ``scaled_dot_product_attention``."""
 
@@ -106,16 +121,18 @@ class Attention(nn.Module):
         self.k_norm = nn.LayerNorm(self.head_dim) if qk_norm else nn.Identity()
         self.proj = nn.Linear(dim, dim, bias=proj_bias)
 
-    def forward(self, x: Tensor, rope: RopeTables | None = None, attn_bias: Tensor | None = None) -> Tensor:
-        """``attn_bias``: an additive attention bias broadcasting to ``[B, heads, N, N]`` (e.g. ``[B, 1, 1, N]``, one
-        value per key), or ``None``."""
+    def forward(self, x: Tensor, rope: RopeTables | None = None, key_bias: Tensor | None = None) -> Tensor:
+        """``key_bias``: ``[B, N]`` added to the attention logits of every query towards each key, or ``None``."""
         B, N, C = x.shape
         qkv = self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
         q, k, v = qkv.unbind(0)
         q, k = self.q_norm(q), self.k_norm(k)
         if rope is not None:
             q, k = apply_rope(q, rope), apply_rope(k, rope)
-        x = F.scaled_dot_product_attention(q, k, v, attn_mask=None if attn_bias is None else attn_bias.to(q.dtype))
+        if key_bias is None:
+            x = F.scaled_dot_product_attention(q, k, v)
+        else:
+            x = _attention_with_key_bias(q, k, v, key_bias)
         return self.proj(x.transpose(1, 2).reshape(B, N, C))
 
 
@@ -132,6 +149,6 @@ class Block(nn.Module):
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
         self.ls2 = LayerScale(dim, init_values) if init_values else nn.Identity()
 
-    def forward(self, x: Tensor, rope: RopeTables | None = None, attn_bias: Tensor | None = None) -> Tensor:
-        x = x + self.ls1(self.attn(self.norm1(x), rope, attn_bias))
+    def forward(self, x: Tensor, rope: RopeTables | None = None, key_bias: Tensor | None = None) -> Tensor:
+        x = x + self.ls1(self.attn(self.norm1(x), rope, key_bias))
         return x + self.ls2(self.mlp(self.norm2(x)))

@@ -8,7 +8,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from .aggregator import Aggregator
+from .aggregator import Aggregator, GlobalBias
 from .config import VGGTConfig
 from .heads.camera import CameraHead
 from .heads.dpt import DPTHead
@@ -73,7 +73,7 @@ class VGGT(nn.Module):
 
     # ------------------------------------------------------------------------------------------------
     def forward(self, images: Tensor, query_points: Tensor | None = None, *,
-                extra_layers: Iterable[int] = (), global_bias=None) -> dict:
+                extra_layers: Iterable[int] = (), global_bias: GlobalBias | None = None) -> dict:
         """Predict cameras, depth, points and (with queries) tracks.
 
         Returns a dict with

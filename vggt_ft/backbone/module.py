@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from .aggregator import GlobalBias
 from .config import VGGTConfig
 from .lora import LoRALinear
 from .model import VGGT
@@ -122,7 +123,7 @@ class VGGTBackbone(nn.Module):
         return 2 * self.config.embed_dim
 
     def forward(self, images: Tensor, query_points: Tensor | None = None, *, extra_layers: Iterable[int] = (),
-                global_bias=None) -> dict:
+                global_bias: GlobalBias | None = None) -> dict:
         """VGGT's prediction dict for the heads built here (see :meth:`VGGT.forward`): cameras, depth, points,
         tracks. ``global_bias``: an additive bias on global attention (see
         :meth:`~vggt_ft.backbone.aggregator.Aggregator.forward_tokens`). Tasks that read VGGT's representations

@@ -44,8 +44,9 @@ from .models import (
 )
 
 __all__ = [
-    "CAMERA_MODELS", "CameraModel", "camera_model_id", "frame_rays", "Equirectangular", "KannalaBrandt", "PINHOLE_AS_KANNALA_BRANDT", "Pinhole", "align_to_points",
-    "camera_to_world", "closed_form_inverse_se3", "depth_to_camera_points", "depth_to_world_points",
-    "extri_intri_to_pose_encoding", "mat_to_quat", "pose_encoding_to_extri_intri", "project_points", "quat_to_mat",
-    "ray_angle", "world_to_camera",
+    "align_to_points", "camera_model_id", "CAMERA_MODELS", "camera_to_world", "CameraModel",
+    "closed_form_inverse_se3", "depth_to_camera_points", "depth_to_world_points", "Equirectangular",
+    "extri_intri_to_pose_encoding", "frame_rays", "KannalaBrandt", "mat_to_quat", "Pinhole",
+    "PINHOLE_AS_KANNALA_BRANDT", "pose_encoding_to_extri_intri", "project_points", "quat_to_mat", "ray_angle",
+    "world_to_camera",
 ]

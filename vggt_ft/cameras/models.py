@@ -254,7 +254,8 @@ class KannalaBrandt(CameraModel):
                 slope = self.distort_slope(theta, k_nograd)
                 step = residual / torch.where(slope > 0, slope, torch.ones_like(slope))
                 newton = theta - step
-                inside = (slope > 0) & (newton > lo) & (newton < hi)
+                # Inclusive: an exact root sets hi = theta, and its (zero) Newton step must still be taken.
+                inside = (slope > 0) & (newton >= lo) & (newton <= hi)
                 theta_next = torch.where(inside, newton, 0.5 * (lo + hi))
                 done = (theta_next - theta).abs() <= tol * (1 + theta.abs())
                 theta = theta_next

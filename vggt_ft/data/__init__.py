@@ -8,6 +8,7 @@ from .bonn import BONN_SEQUENCES, BonnScenes
 from .dynamic_replica import DynamicReplicaScenes
 from .fisheye_views import DEFAULT_LENSES, FisheyeViews
 from .folder import ImageFolders
+from .mixture import SceneMixture
 from .module import SceneDataModule
 from .point_odyssey import PointOdysseyScenes
 from .scannetpp import ScanNetPPDslrScenes
@@ -18,6 +19,6 @@ from .tum_dynamic import TUM_DYNAMIC_SEQUENCES, TumDynamicScenes
 __all__ = [
     "BONN_SEQUENCES", "BonnScenes", "DEFAULT_LENSES", "DynamicReplicaScenes", "FisheyeViews", "FrameBudgetBatchSampler",
     "ImageFolders", "PointOdysseyScenes", "ResumableDataLoader", "SINTEL_SEQUENCES", "ScanNetPPDslrScenes",
-    "SceneConfig", "SceneDataModule", "SintelScenes", "SyntheticScenes", "TUM_DYNAMIC_SEQUENCES", "TumDynamicScenes",
+    "SceneConfig", "SceneDataModule", "SceneMixture", "SintelScenes", "SyntheticScenes", "TUM_DYNAMIC_SEQUENCES", "TumDynamicScenes",
     "render_scene",
 ]

@@ -453,6 +453,9 @@ def render_scene(cfg: SceneConfig) -> dict[str, torch.Tensor]:
         e = idx.clamp_min(0)
         on_object = valid & ~ent.is_room[e]
         dynamic.append((on_object & (cfg.motion != "static")).reshape(H, W))
+        if cfg.motion == "static":
+            motion.append(torch.zeros(H, W, dtype=f64))
+            continue
         local = ent.scale[:, e] * q  # [S, P, 3] the point in its entity's frame, at every frame
         trajectory = ent.c[:, e] + (ent.R[:, e] @ local[..., None]).squeeze(-1)
         moved = (trajectory - trajectory[s]).norm(dim=-1).amax(0)

@@ -7,5 +7,7 @@ from .metrics import MaskMetrics, RegionPointMetrics, TrajectoryMetrics, VideoDe
 from .task import DynamicTask
 from .writer import DynamicPredictionWriter
 
-__all__ = ["DYNAMIC_RULES", "DynamicLoss", "DynamicMaskHead", "DynamicPredictionWriter", "DynamicTask", "MaskMetrics", "RegionPointMetrics",
-           "TrajectoryMetrics", "VideoDepthMetrics", "camera_centres", "dynamic_pixels"]
+__all__ = [
+    "camera_centres", "dynamic_pixels", "DYNAMIC_RULES", "DynamicLoss", "DynamicMaskHead", "DynamicPredictionWriter",
+    "DynamicTask", "MaskMetrics", "RegionPointMetrics", "TrajectoryMetrics", "VideoDepthMetrics",
+]

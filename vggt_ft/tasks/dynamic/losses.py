@@ -117,7 +117,11 @@ class DynamicLoss(nn.Module):
                                     target["world_points"], valid, weight)
                 out.update(parts)
                 total = total + self.weights["point"] * parts["loss_point"]
-            if self.weights["mask"] > 0 and "dynamic_logits" in predictions and "dynamic_mask" in target:
+            if self.weights["mask"] > 0 and "dynamic_logits" in predictions and "dynamic_mask" not in target:
+                # In the graph all the same: DDP needs every rank to use the mask head on every step.
+                out["loss_mask"] = _zero(predictions["dynamic_logits"])
+                total = total + out["loss_mask"]
+            elif self.weights["mask"] > 0 and "dynamic_logits" in predictions:
                 known = valid
                 if "dynamic_mask_valid" in target:
                     known = known & target["dynamic_mask_valid"].bool()[..., None, None]

@@ -4,7 +4,8 @@ Following PAGE4D's dynamics-aware aggregator: a small head reads the patch token
 ``mask_block`` and predicts a per-patch dynamic logit; the global blocks ``bias_blocks`` then add
 ``-strength * sigmoid(logit)`` to the attention paid *to* each patch token (every query, every head), so that
 cross-frame attention, which carries the camera and the static structure, can learn to lean on static patches.
-``strength`` is a learnt scalar that starts at 0: at initialisation the aggregator is VGGT's own.
+``strength`` is a learnt scalar that starts at 0: at initialisation the aggregator computes VGGT's function (up to
+float rounding: the biased attention runs with one more channel).
 The per-pixel mask is the patch logits upsampled bilinearly to the image (patches are 14 px).
 """
 

@@ -2,10 +2,12 @@
 
 - :class:`VideoDepthMetrics`: AbsRel and ``delta < 1.25`` of depth after **one** alignment per sequence (all its
   frames together: a median scale, or least-squares scale and shift), on pixels with ``0 < depth < max_depth``
-  (70 in the protocols).
+  (70 in the protocols), against ground truth in the dataset's units (metres).
 - :class:`TrajectoryMetrics`: camera ATE (RMSE of camera centres after a Sim(3) Umeyama alignment) and RPE
-  (translation and rotation error of consecutive relative poses, translations in the aligned scale).
-- :class:`RegionPointMetrics`: mean point-map error on dynamic and on static pixels, reported apart.
+  (translation and rotation error of consecutive relative poses, translations in the aligned scale), in the
+  ground truth's units.
+- :class:`RegionPointMetrics`: mean point-map error on dynamic and on static pixels, reported apart (in the
+  normalised frame VGGT predicts).
 - :class:`MaskMetrics`: IoU and accuracy of the predicted dynamic mask.
 
 Every state is a sum over sequences (DDP reduces by summation), and each sequence counts once.

@@ -84,8 +84,10 @@ class DynamicTask(TaskModule):
         metrics = self.metrics[stage]
         extrinsics, _ = pose_encoding_to_extri_intri(pred["pose_enc"], batch["images"].shape[-2:])
         metrics["pose"].update(extrinsics, gt["extrinsics"])
-        metrics["trajectory"].update(extrinsics, gt["extrinsics"])
-        metrics["depth"].update(pred["depth"], gt["depth"], gt["valid"])
+        # The video protocols align each sequence themselves (Sim(3), median scale) and cap depth in metres:
+        # trajectory and depth are scored against the raw ground truth, in the dataset's units.
+        metrics["trajectory"].update(extrinsics, batch["extrinsics"])
+        metrics["depth"].update(pred["depth"], batch["depth"], batch["valid"])
         dynamic = dynamic_pixels(gt, self.loss.dynamic_rule)
         if dynamic is None:
             dynamic = torch.zeros_like(gt["valid"], dtype=torch.bool)

@@ -7,5 +7,8 @@ from .normalize import normalize_wide_scene
 from .task import DistortionHead, FisheyeTask, lens_from_predictions
 from .writer import FisheyePredictionWriter
 
-__all__ = ["ANGLE_BANDS", "DistortionHead", "FisheyeLoss", "FisheyePredictionWriter", "FisheyeTask", "RangeMetrics", "RayErrorMetrics",
-           "lens_from_predictions", "normalize_wide_scene", "ray_angle_error", "ray_loss"]
+__all__ = [
+    "ANGLE_BANDS", "DistortionHead", "FisheyeLoss", "FisheyePredictionWriter", "FisheyeTask",
+    "lens_from_predictions", "normalize_wide_scene", "RangeMetrics", "ray_angle_error", "ray_loss",
+    "RayErrorMetrics",
+]

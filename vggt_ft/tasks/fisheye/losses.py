@@ -8,13 +8,12 @@ with depth, not masked).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 
 import torch
 from torch import Tensor, nn
 
-from vggt_ft.cameras import PINHOLE_AS_KANNALA_BRANDT, KannalaBrandt, camera_model_id
+from vggt_ft.cameras import PINHOLE_AS_KANNALA_BRANDT, KannalaBrandt, camera_model_id, ray_angle
 from vggt_ft.tasks.geometry.losses import _zero, camera_loss, regression_loss
 
 __all__ = ["FisheyeLoss", "ray_angle_error", "ray_loss"]
@@ -38,9 +37,10 @@ def ray_loss(pred_params: Tensor, gt_rays: Tensor, mask: Tensor) -> Tensor:
         pred_params: ``[B, S, 8]`` predicted ``(fx, fy, cx, cy, k1..k4)``.
         gt_rays: ``[B, S, H, W, 3]`` unit camera-frame rays; mask: bool ``[B, S, H, W]`` pixels that count.
 
-    A pixel the predicted lens cannot unproject (beyond its ``max_angle``) has no predicted ray; there the loss is
-    the true ray's reprojection distance through the predicted lens, in normalised units (pixels / focal, i.e.
-    radians near the axis, capped at pi), so that such pixels still pull the lens towards covering them.
+    A pixel the predicted lens cannot unproject (its ``theta_d`` folds back before reaching the pixel) has no
+    predicted ray; there the loss is a hinge on the lens's monotonicity, ``relu(-theta_d'(theta))`` averaged over
+    angles ``theta`` from 0 to the true ray's angle: zero once the lens is one-to-one that far, and its gradient
+    pushes the coefficients towards a lens that covers the pixel.
     """
     H, W = gt_rays.shape[-3:-1]
     lens = KannalaBrandt(pred_params)
@@ -51,14 +51,11 @@ def ray_loss(pred_params: Tensor, gt_rays: Tensor, mask: Tensor) -> Tensor:
         terms.append(ray_angle_error(pred_rays[use], gt_rays[use]))
     missing = mask & ~has_ray
     if bool(missing.any()):
-        pixels = lens.project(gt_rays.flatten(2, 3)).unflatten(2, (H, W))
-        ys, xs = torch.meshgrid(torch.arange(H, device=pixels.device, dtype=pixels.dtype),
-                                torch.arange(W, device=pixels.device, dtype=pixels.dtype), indexing="ij")
-        focal = pred_params[..., :2].abs().clamp_min(1e-6)[:, :, None, None, :]
-        distance = ((pixels - torch.stack([xs, ys], -1)) / focal).norm(dim=-1)
-        # Capped at pi, the largest angle error a ray can have: beyond max_angle theta_d folds back and the
-        # distance can be anything.
-        terms.append(distance[missing].clamp(max=math.pi))
+        theta = ray_angle(gt_rays)[missing]  # [M]
+        k = pred_params[..., 4:][:, :, None, None, :].expand(*missing.shape, 4)[missing]  # [M, 4]
+        steps = torch.linspace(0.0, 1.0, 9, device=theta.device, dtype=theta.dtype)[1:]
+        slope = KannalaBrandt.distort_slope(theta[:, None] * steps, k[:, None, :])
+        terms.append(torch.relu(-slope).mean(-1))
     if not terms:
         return _zero(pred_params)
     return torch.cat(terms).mean()
@@ -116,8 +113,19 @@ class FisheyeLoss(nn.Module):
         with torch.autocast(device_type=device_type, enabled=False):
             if self.weights["camera"] > 0 and "pose_enc_list" in predictions:
                 scene_mask = valid[:, 0].sum(dim=(-1, -2)) > self.min_valid_pixels
-                parts = camera_loss(predictions["pose_enc_list"], target["extrinsics"], target["intrinsics"],
-                                    valid.shape[-2:], scene_mask=scene_mask)
+                pose_list = predictions["pose_enc_list"]
+                panorama = model == PANORAMA
+                if bool(panorama.any()):
+                    # A panorama has no focal length to learn: its FoV entries are left out of the loss (set to
+                    # the encoding of its own intrinsics, which then match).
+                    H, W = valid.shape[-2:]
+                    K = target["intrinsics"].float()
+                    own = torch.stack([2 * torch.atan((H / 2) / K[..., 1, 1]), 2 * torch.atan((W / 2) / K[..., 0, 0])],
+                                      dim=-1)
+                    pose_list = [torch.cat([p[..., :7], torch.where(panorama[..., None], own, p[..., 7:])], dim=-1)
+                                 for p in pose_list]
+                parts = camera_loss(pose_list, target["extrinsics"], target["intrinsics"], valid.shape[-2:],
+                                    scene_mask=scene_mask)
                 out.update(parts)
                 total = total + self.weights["camera"] * parts["loss_camera"]
 

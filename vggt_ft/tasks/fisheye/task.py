@@ -54,9 +54,12 @@ class DistortionHead(nn.Module):
     which VGGT's camera head reads): the pinhole-imitating coefficients plus ``gain`` times an MLP correction whose
     last layer starts at zero.
 
-    ``gain``: Adam moves each output by about ``lr`` per step, while a fisheye lens's coefficients lie 0.02-0.33 from
-    the pinhole ones (k1 of an equidistant lens is 1/3 away): at fine-tuning rates (1e-5 .. 5e-5) that would take
-    thousands of steps for the coefficients alone, so the correction is scaled up.
+    ``gain``: how fast the coefficients move. Adam's first steps on the zero-initialised last layer move each output
+    by about ``gain * lr * |h|_1`` (``h`` the hidden activations: all weights step by ``lr`` in the same direction).
+    A fisheye lens's coefficients lie 0.02-0.33 from the pinhole ones (k1 of an equidistant lens is 1/3 away).
+    Measured: the tiny model from scratch (hidden 32, lr 1e-3 .. 2e-3) learns the lens within the recipe's steps
+    with gain 10; VGGT-1B's head (hidden 512) moves k by ~0.03 per step at lr 5e-5 with gain 10, too fast for
+    k4 (it multiplies theta^9), so the paper preset sets gain 1.
     """
 
     def __init__(self, dim_in: int, hidden: int | None = None, gain: float = 10.0) -> None:
@@ -89,6 +92,7 @@ class FisheyeTask(TaskModule):
         backbone: a :class:`VGGTBackbone` with the ``camera``, ``depth`` and ``point`` heads.
         loss: :class:`FisheyeLoss` (its defaults when ``None``).
         distortion_hidden: hidden width of the :class:`DistortionHead` (``None``: a quarter of the token width).
+        distortion_gain: the :class:`DistortionHead`'s ``gain``.
         supervision: ``"ground_truth"`` or ``"teacher"`` (label-free; needs ``teacher``): batches without ground
             truth (no ``ray_depth``) are then labelled by the teacher, those with it (validation) use it.
         teacher: the frozen pinhole VGGT for ``"teacher"`` supervision (usually the released weights). It is not
@@ -98,8 +102,8 @@ class FisheyeTask(TaskModule):
     """
 
     def __init__(self, backbone: VGGTBackbone, loss: FisheyeLoss | None = None, distortion_hidden: int | None = None,
-                 supervision: str = "ground_truth", teacher: VGGTBackbone | None = None,
-                 auc_thresholds: tuple[int, ...] = (30,), **kwargs) -> None:
+                 distortion_gain: float = 10.0, supervision: str = "ground_truth",
+                 teacher: VGGTBackbone | None = None, auc_thresholds: tuple[int, ...] = (30,), **kwargs) -> None:
         super().__init__(backbone, **kwargs)
         missing = [h for h in ("camera", "depth", "point") if h not in backbone.heads]
         if missing:
@@ -110,7 +114,7 @@ class FisheyeTask(TaskModule):
         if supervision == "teacher" and teacher is None:
             raise ValueError("supervision 'teacher' needs a teacher backbone (the frozen pinhole VGGT)")
         self.loss = loss if loss is not None else FisheyeLoss()
-        self.distortion_head = DistortionHead(backbone.token_dim, distortion_hidden)
+        self.distortion_head = DistortionHead(backbone.token_dim, distortion_hidden, distortion_gain)
         self.supervision = supervision
         # Kept outside the module tree: frozen, not optimised, not checkpointed, not wrapped by DDP.
         self._teacher = [teacher.requires_grad_(False).eval()] if teacher is not None else []
@@ -155,8 +159,9 @@ class FisheyeTask(TaskModule):
         # Integer pixel coordinates are pixel centres: align_corners=True maps -1 / 1 to the outer centres.
         grid = torch.stack([pixels[..., 0] / max(Ws - 1, 1), pixels[..., 1] / max(Hs - 1, 1)], -1) * 2 - 1
         maps = torch.cat([out["depth"].float(), out["world_points"].float()], dim=-1)  # [B, S, Hs, Ws, 4]
+        # Border padding: source pixels within half a pixel outside the centres are inside the image.
         sampled = F.grid_sample(maps.flatten(0, 1).permute(0, 3, 1, 2), grid.flatten(0, 1), mode="bilinear",
-                                align_corners=True).permute(0, 2, 3, 1).unflatten(0, (B, S))
+                                padding_mode="border", align_corners=True).permute(0, 2, 3, 1).unflatten(0, (B, S))
         z, world = sampled[..., 0], sampled[..., 1:]
         K = batch["source_intrinsics"].float()[:, :, None, None]
         # The fisheye pixel's ray is the source pixel's ray: range = z |((u - cx) / fx, (v - cy) / fy, 1)|.

@@ -135,8 +135,11 @@ def aleatoric_loss(residual: Tensor, conf: Tensor, alpha: float = 0.2, gamma: fl
 
 
 def filter_by_quantile(values: Tensor, quantile: float, min_elements: int = 1000,
-                       hard_max: float = _HARD_MAX) -> Tensor:
+                       hard_max: float = _HARD_MAX, weights: Tensor | None = None) -> Tensor:
     """Drop the largest values: keep those strictly below the ``quantile`` of ``values`` (flat ``[N]``).
+
+    ``weights [N]``: returned values are multiplied by them *after* the filter has chosen on the unweighted values,
+    so that up-weighting a pixel class cannot push it into the discarded tail.
 
     As the reference: values are first clamped at ``hard_max``; the threshold is the order statistic
     ``k = round(quantile (N - 1)) + 1`` ("nearest"); nothing is filtered with ``N <= min_elements``, and the
@@ -145,15 +148,16 @@ def filter_by_quantile(values: Tensor, quantile: float, min_elements: int = 1000
     if not 0.0 < quantile <= 1.0:
         raise ValueError(f"quantile must be in (0, 1], got {quantile}")
     values = values.reshape(-1)
+    weights = torch.ones_like(values) if weights is None else weights.reshape(-1).to(values.dtype)
     if values.numel() <= min_elements:
-        return values
+        return values * weights
     values = values.clamp(max=hard_max)
     k = int(round(quantile * (values.numel() - 1))) + 1
     threshold = torch.kthvalue(values.detach(), k).values.clamp(max=hard_max)
     keep = values < threshold
     if int(keep.sum()) > min_elements:
-        return values[keep]
-    return values
+        return values[keep] * weights[keep]
+    return values * weights
 
 
 def gradient_loss(pred: Tensor, gt: Tensor, mask: Tensor, conf: Tensor | None = None,
@@ -270,15 +274,18 @@ def regression_loss(
 
     residual = _finite(torch.linalg.vector_norm(gt[valid] - pred[valid], dim=-1))
     loss_conf = _finite(aleatoric_loss(residual, conf[valid], alpha, gamma))
+    weight = None
     if conf_weight is not None and residual.numel() > 0:
         weight = conf_weight[valid].to(loss_conf.dtype)
-        loss_conf = loss_conf * (weight / weight.mean().clamp_min(1e-12))
+        weight = weight / weight.mean().clamp_min(1e-12)
     if residual.numel() == 0:
         loss_conf = loss_reg = _zero(pred)
     else:
         if 0 < valid_range < 1:
-            loss_conf = filter_by_quantile(loss_conf, valid_range, min_elements)
+            loss_conf = filter_by_quantile(loss_conf, valid_range, min_elements, weights=weight)
             residual = filter_by_quantile(residual, valid_range, min_elements)
+        elif weight is not None:
+            loss_conf = loss_conf * weight
         loss_conf, loss_reg = loss_conf.mean(), residual.mean()
 
     if gradient is None:
