@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vggt_ft.tasks.geometry.losses import _zero, camera_loss, regression_loss
+from vggt_ft.tasks.geometry.losses import _zero, camera_loss, dense_loss_terms
 
 __all__ = ["DYNAMIC_RULES", "DynamicLoss", "dynamic_pixels"]
 
@@ -82,15 +82,8 @@ class DynamicLoss(nn.Module):
 
     def _dense(self, name: str, pred: Tensor, conf: Tensor, gt: Tensor, valid: Tensor,
                weight: Tensor | None) -> dict[str, Tensor]:
-        if int(valid.sum()) < self.min_valid_pixels:
-            zero = _zero(pred) + _zero(conf)
-            parts = (zero, zero, zero)
-        else:
-            parts = regression_loss(pred.float(), gt.float(), valid, conf.float(), gradient=self.gradients[name],
-                                    conf_weight=weight, **self.dense_kwargs)
-        out = {f"loss_{k}_{name}": v for k, v in zip(("conf", "reg", "grad"), parts)}
-        out[f"loss_{name}"] = parts[0] + parts[1] + parts[2]
-        return out
+        return dense_loss_terms(name, pred, conf, gt, valid, min_valid_pixels=self.min_valid_pixels,
+                                gradient=self.gradients[name], conf_weight=weight, **self.dense_kwargs)
 
     def forward(self, predictions: Mapping, target: Mapping) -> dict[str, Tensor]:
         out: dict[str, Tensor] = {}

@@ -35,6 +35,7 @@ __all__ = [
     "GeometryLoss",
     "aleatoric_loss",
     "camera_loss",
+    "dense_loss_terms",
     "filter_by_quantile",
     "gradient_loss",
     "normal_loss",
@@ -228,6 +229,23 @@ def normal_loss(pred: Tensor, gt: Tensor, mask: Tensor, conf: Tensor | None = No
 
 
 _GRADIENT_TERMS = {"grad": (gradient_loss, 4), "normal": (normal_loss, 3)}  # the reference's scale counts
+
+
+def dense_loss_terms(name: str, pred: Tensor, conf: Tensor, gt: Tensor, valid: Tensor, *, min_valid_pixels: int,
+                     **kwargs) -> dict[str, Tensor]:
+    """:func:`regression_loss` as named terms ``loss_{conf,reg,grad}_<name>`` and their sum ``loss_<name>``.
+
+    With fewer than ``min_valid_pixels`` valid pixels (reference: 100) the terms are zeros that keep ``pred`` and
+    ``conf`` in the graph, so DDP sees every parameter used. ``kwargs`` go to :func:`regression_loss`.
+    """
+    if int(valid.sum()) < min_valid_pixels:
+        zero = _zero(pred) + _zero(conf)
+        parts = (zero, zero, zero)
+    else:
+        parts = regression_loss(pred.float(), gt.float(), valid, conf.float(), **kwargs)
+    out = {f"loss_{k}_{name}": v for k, v in zip(("conf", "reg", "grad"), parts)}
+    out[f"loss_{name}"] = parts[0] + parts[1] + parts[2]
+    return out
 
 
 def regression_loss(
@@ -427,16 +445,8 @@ class GeometryLoss(nn.Module):
         self.track_kwargs = dict(gamma=track_gamma, conf_radius=track_conf_radius)
 
     def _dense(self, name: str, pred: Tensor, conf: Tensor, gt: Tensor, valid: Tensor) -> dict[str, Tensor]:
-        if int(valid.sum()) < self.min_valid_pixels:
-            # Too few valid pixels for a meaningful loss (reference: 100); keep the graph for DDP.
-            zero = _zero(pred) + _zero(conf)
-            parts = (zero, zero, zero)
-        else:
-            parts = regression_loss(pred.float(), gt.float(), valid, conf.float(),
-                                    gradient=self.gradients[name], **self.dense_kwargs)
-        out = {f"loss_{k}_{name}": v for k, v in zip(("conf", "reg", "grad"), parts)}
-        out[f"loss_{name}"] = parts[0] + parts[1] + parts[2]
-        return out
+        return dense_loss_terms(name, pred, conf, gt, valid, min_valid_pixels=self.min_valid_pixels,
+                                gradient=self.gradients[name], **self.dense_kwargs)
 
     def forward(self, predictions: Mapping, batch: Mapping) -> dict[str, Tensor]:
         out: dict[str, Tensor] = {}
