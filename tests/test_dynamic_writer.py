@@ -81,15 +81,18 @@ def test_npz_arrays_and_files_in_the_run_folder(tmp_path):
     S, h, w = 3, 12, 16
     shapes = {"extrinsics": (S, 3, 4), "intrinsics": (S, 3, 3), "depth": (S, h, w), "depth_conf": (S, h, w),
               "world_points": (S, h, w, 3), "world_points_conf": (S, h, w), "dynamic_prob": (S, h, w),
-              "dynamic_mask": (S, h, w)}
+              "dynamic_mask": (S, h, w), "colors": (S, h, w, 3)}
+    dtypes = {"dynamic_mask": np.bool_, "colors": np.uint8}
     for name, scene in (("kitchen", one), ("_a_b_c", two)):
         data = np.load(out / f"{name}.npz")
-        assert set(data.files) == set(NPZ_KEYS) | {"dynamic_mask"} == set(shapes)
+        assert set(data.files) == set(NPZ_KEYS) | {"dynamic_mask", "colors"} == set(shapes)
         for key, shape in shapes.items():
             assert data[key].shape == shape, key
-            assert data[key].dtype == (np.bool_ if key == "dynamic_mask" else np.float32), key
-            if key != "dynamic_mask":
+            assert data[key].dtype == dtypes.get(key, np.float32), key
+            if key not in dtypes:
                 np.testing.assert_array_equal(data[key], scene[key].numpy())
+        colours = (scene["images"].permute(0, 2, 3, 1).numpy() * 255 + 0.5).astype(np.uint8)
+        np.testing.assert_array_equal(data["colors"], colours)
         prob = scene["dynamic_prob"].numpy()
         np.testing.assert_array_equal(data["dynamic_mask"], np.nan_to_num(prob) > 0.5)
     mask = np.load(out / "_a_b_c.npz")["dynamic_mask"]

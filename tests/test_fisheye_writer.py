@@ -269,12 +269,15 @@ def test_npz_arrays_and_files_in_the_run_folder(tmp_path):
     S, h, w = 3, 12, 16
     shapes = {"extrinsics": (S, 3, 4), "intrinsics": (S, 3, 3), "distortion": (S, 4), "ray_depth": (S, h, w),
               "ray_depth_conf": (S, h, w), "world_points": (S, h, w, 3), "world_points_conf": (S, h, w),
-              "ray_valid": (S, h, w), "rectified_intrinsics": (S, 3, 3)}
-    assert set(data.files) == set(NPZ_KEYS) | {"rectified_intrinsics"} == set(shapes)
+              "ray_valid": (S, h, w), "rectified_intrinsics": (S, 3, 3), "colors": (S, h, w, 3)}
+    assert set(data.files) == set(NPZ_KEYS) | {"rectified_intrinsics", "colors"} == set(shapes)
+    dtypes = {"ray_valid": np.bool_, "colors": np.uint8}
     for key, shape in shapes.items():
         assert data[key].shape == shape, key
-        assert data[key].dtype == (np.bool_ if key == "ray_valid" else np.float32), key
+        assert data[key].dtype == dtypes.get(key, np.float32), key
     np.testing.assert_array_equal(data["ray_depth"], ray_depth.numpy())
+    # The input pixels, for `vggt-ft view`'s point colours.
+    np.testing.assert_array_equal(data["colors"], (images.permute(0, 2, 3, 1).numpy() * 255 + 0.5).astype(np.uint8))
     assert data["rectified_intrinsics"][0, 0, 0] == pytest.approx(w / 2 / math.tan(math.radians(50)))
 
 

@@ -11,15 +11,14 @@ frames are padded (black, bottom / right) to even sizes here.
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import numpy as np
-import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
 
-from vggt_ft.io import atomic_write, predictions_dir, save_npz_atomic, write_mp4
-from vggt_ft.loggers import colorize
+from vggt_ft.io import atomic_write, save_npz_atomic, write_mp4
+from vggt_ft.scene_outputs import (ScenePredictionWriter, as_numpy, check_max_points, check_percentile,
+                                   colorize_scene, confident_mask, drop_channel, images_to_uint8, subsample)
 
 __all__ = ["DynamicPredictionWriter", "video_frames"]
 
@@ -29,36 +28,6 @@ NPZ_KEYS = ("extrinsics", "intrinsics", "depth", "depth_conf", "world_points", "
 # The dynamic panel: the input in grey, tinted towards this colour by OVERLAY_ALPHA x probability.
 OVERLAY_RGB = np.array([255.0, 0.0, 0.0])
 OVERLAY_ALPHA = 0.75
-DEPTH_PERCENTILES = (2.0, 98.0)
-
-
-def _safe_name(name) -> str:
-    # A scene name becomes a file and a folder name: no separators, no "..", no hidden (dot) files.
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", str(name)).strip(".") or "scene"
-
-
-def _numpy(x) -> np.ndarray:
-    """float32 (or bool) numpy array from a tensor of any device and dtype."""
-    if isinstance(x, torch.Tensor):
-        x = x.detach().cpu()
-        return x.numpy() if x.dtype == torch.bool else x.float().numpy()
-    x = np.asarray(x)
-    return x if x.dtype == np.bool_ else x.astype(np.float32)
-
-
-def _to_uint8(images: np.ndarray) -> np.ndarray:
-    """``[S, 3, H, W]`` in [0, 1] -> ``[S, H, W, 3]`` uint8 RGB (non-finite values black)."""
-    images = np.nan_to_num(images, nan=0.0, posinf=1.0, neginf=0.0)
-    return (np.clip(images, 0.0, 1.0).transpose(0, 2, 3, 1) * 255 + 0.5).astype(np.uint8)
-
-
-def depth_range(depth: np.ndarray) -> tuple[float, float]:
-    """The 2nd and 98th percentiles of the finite positive ``depth`` (all frames together); ``(0, 1)`` if none."""
-    valid = np.isfinite(depth) & (depth > 0)
-    if not valid.any():
-        return 0.0, 1.0
-    lo, hi = np.percentile(depth[valid], DEPTH_PERCENTILES)
-    return float(lo), float(hi)
 
 
 def dynamic_overlay(images: np.ndarray, dynamic_prob: np.ndarray) -> np.ndarray:
@@ -75,18 +44,15 @@ def video_frames(images: np.ndarray, depth: np.ndarray, dynamic_prob: np.ndarray
     Args:
         images: ``[S, H, W, 3]`` uint8 RGB.
         depth: ``[S, H, W]``; shown with the turbo colour map (near blue, far red) over one range for the whole
-            video, :func:`depth_range` (2nd-98th percentile of the finite positive depths), clipped outside;
+            video (:func:`~vggt_ft.scene_outputs.colorize_scene`: 2nd-98th percentile of the finite positive
+            depths), clipped outside;
             non-finite or non-positive depth black.
         dynamic_prob: ``[S, H, W]`` in [0, 1]; shown by :func:`dynamic_overlay`.
 
     ``H' = H`` and ``W' = 3 W`` rounded up to even numbers (black padding at the bottom / right).
     """
     S, H, W = depth.shape
-    lo, hi = depth_range(depth)
-    valid = np.isfinite(depth) & (depth > 0)
-    depth = np.where(valid, depth, lo)  # NaN would warn in colorize's uint8 cast; the mask blackens these
-    colored = np.stack([colorize(d, valid=v, lo=lo, hi=hi) for d, v in zip(depth, valid)]) if S else \
-        np.zeros((0, H, W, 3), np.uint8)
+    colored = colorize_scene(depth, np.isfinite(depth) & (depth > 0))
     frames = np.concatenate([images, colored, dynamic_overlay(images, dynamic_prob)], axis=2)
     return np.pad(frames, ((0, 0), (0, H % 2), (0, (3 * W) % 2), (0, 0)))
 
@@ -109,14 +75,15 @@ def save_dynamic_ply_atomic(path: str | Path, points: np.ndarray, colors: np.nda
     return atomic_write(path, lambda tmp: ply.write(tmp))
 
 
-class DynamicPredictionWriter(BasePredictionWriter):
+class DynamicPredictionWriter(ScenePredictionWriter, BasePredictionWriter):
     """Writes each scene that :meth:`DynamicTask.predict_step <vggt_ft.tasks.dynamic.task.DynamicTask.predict_step>`
     predicts, every file atomically, under ``output_dir`` (``None``: ``<run folder>/predictions``):
 
     - ``<name>.npz``: ``extrinsics [S, 3, 4]`` (OpenCV camera-from-world, frame 0's camera coordinates),
       ``intrinsics [S, 3, 3]`` pixels, ``depth [S, H, W]``, ``depth_conf``, ``world_points [S, H, W, 3]`` (frame
       ``t``'s pixels at time ``t``, frame 0's coordinates), ``world_points_conf``, ``dynamic_prob [S, H, W]``,
-      all float32, and ``dynamic_mask [S, H, W]`` bool (``dynamic_prob > mask_threshold``).
+      all float32, ``dynamic_mask [S, H, W]`` bool (``dynamic_prob > mask_threshold``) and ``colors [S, H, W,
+      3]`` uint8 (the input pixels).
     - ``<name>/points_<t:04d>.ply`` (``ply``), one per frame: frame ``t``'s ``world_points`` (the scene at time
       ``t``, frame 0's camera coordinates, OpenCV axes), binary little-endian, coloured with the input pixels, and
       a per-vertex uint8 ``dynamic`` property (1 where ``dynamic_mask``; colours stay the true ones). Kept:
@@ -146,39 +113,26 @@ class DynamicPredictionWriter(BasePredictionWriter):
         super().__init__(write_interval="batch")
         if not fps > 0:
             raise ValueError(f"fps must be > 0, got {fps}")
-        if not 0 <= conf_percentile < 100:
-            raise ValueError(f"conf_percentile must be in [0, 100), got {conf_percentile}")
-        if max_ply_points is not None and max_ply_points < 1:
-            raise ValueError(f"max_ply_points must be >= 1 or None, got {max_ply_points}")
         if not 0 <= mask_threshold <= 1:
             raise ValueError(f"mask_threshold must be in [0, 1], got {mask_threshold}")
         self.output_dir = output_dir
         self.ply, self.video = bool(ply), bool(video)
-        self.fps, self.conf_percentile, self.mask_threshold = float(fps), float(conf_percentile), float(mask_threshold)
-        self.max_ply_points = None if max_ply_points is None else int(max_ply_points)
+        self.fps, self.mask_threshold = float(fps), float(mask_threshold)
+        self.conf_percentile = check_percentile(conf_percentile)
+        self.max_ply_points = check_max_points(max_ply_points)
         self.written: list[Path] = []
-
-    def write_on_batch_end(self, trainer, pl_module, prediction: dict, batch_indices, batch, batch_idx: int,
-                           dataloader_idx: int = 0) -> None:
-        # Every rank writes the scenes of its own batches (the predict loader splits them across ranks).
-        folder = predictions_dir(self.output_dir, trainer)
-        names = prediction["names"]
-        names = [names] if isinstance(names, str) else list(names)
-        for b, name in enumerate(names):
-            scene = {k: v[b] for k, v in prediction.items() if k != "names"}
-            self.write_scene(folder, _safe_name(name), scene)
 
     def write_scene(self, folder: str | Path, name: str, scene: dict) -> list[Path]:
         """Write one scene (``predict_step``'s arrays without the batch dim) as ``folder/name.*``; returns the
         paths."""
         folder = Path(folder)
-        arrays = {k: _numpy(scene[k]) for k in NPZ_KEYS}
+        arrays = {k: as_numpy(scene[k]) for k in NPZ_KEYS}
         for key in ("depth", "depth_conf"):  # a head's trailing channel, if it was not squeezed
-            if arrays[key].ndim == 4 and arrays[key].shape[-1] == 1:
-                arrays[key] = arrays[key][..., 0]
+            arrays[key] = drop_channel(arrays[key])
         prob = arrays["dynamic_prob"]
         arrays["dynamic_mask"] = np.nan_to_num(prob, nan=0.0) > self.mask_threshold
-        images = _to_uint8(_numpy(scene["images"]))
+        images = images_to_uint8(scene["images"])
+        arrays["colors"] = images  # the point colours, for `vggt-ft view`
         written = [save_npz_atomic(folder / f"{name}.npz", arrays)]
         if self.ply:
             for t, (points, colors, dynamic) in enumerate(self._clouds(arrays, images)):
@@ -187,19 +141,13 @@ class DynamicPredictionWriter(BasePredictionWriter):
         if self.video:
             frames = video_frames(images, arrays["depth"], prob)
             written.append(write_mp4(folder / f"{name}.mp4", frames, self.fps))
-        self.written.extend(written)
         return written
 
     def _clouds(self, arrays: dict, images: np.ndarray):
         """Per frame: points ``[N, 3]`` float32, colours ``[N, 3]`` uint8, ``dynamic [N]`` uint8."""
         points, conf = arrays["world_points"], arrays["world_points_conf"]
-        keep = np.isfinite(points).all(-1) & np.isfinite(conf)
-        if self.conf_percentile > 0 and keep.any():
-            keep &= conf > np.percentile(conf[keep], self.conf_percentile)
+        keep = confident_mask(conf, np.isfinite(points).all(-1), self.conf_percentile)
         for t in range(len(points)):
-            index = np.flatnonzero(keep[t])
-            if self.max_ply_points is not None and len(index) > self.max_ply_points:
-                # Uniform, not the most confident: keeps the cloud's density even; sorted to keep row order.
-                index = np.sort(np.random.default_rng(t).choice(index, self.max_ply_points, replace=False))
+            index = subsample(np.flatnonzero(keep[t]), self.max_ply_points, seed=t)
             yield (points[t].reshape(-1, 3)[index], images[t].reshape(-1, 3)[index],
                    arrays["dynamic_mask"][t].reshape(-1)[index].astype(np.uint8))

@@ -13,7 +13,6 @@ the polynomial folds back and would sample the wrong pixels, so those pixels are
 from __future__ import annotations
 
 import math
-import re
 from pathlib import Path
 
 import cv2
@@ -22,7 +21,9 @@ import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
 
 from vggt_ft.cameras import KannalaBrandt
-from vggt_ft.io import predictions_dir, save_npz_atomic, save_ply_atomic, write_png
+from vggt_ft.io import save_npz_atomic, save_ply_atomic, write_png
+from vggt_ft.scene_outputs import (ScenePredictionWriter, as_numpy, check_max_points, check_percentile,
+                                   confident_mask, images_to_uint8, subsample)
 
 __all__ = ["FisheyePredictionWriter", "rectification_maps"]
 
@@ -30,20 +31,6 @@ __all__ = ["FisheyePredictionWriter", "rectification_maps"]
 NPZ_KEYS = ("extrinsics", "intrinsics", "distortion", "ray_depth", "ray_depth_conf", "world_points",
             "world_points_conf", "ray_valid")
 _PLY_SOURCES = ("range", "point_map")
-
-
-def _safe_name(name) -> str:
-    # A scene name becomes a file and a folder name: no separators, no "..", no hidden (dot) files.
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", str(name)).strip(".") or "scene"
-
-
-def _numpy(x) -> np.ndarray:
-    """float32 (or bool) numpy array from a tensor of any device and dtype."""
-    if isinstance(x, torch.Tensor):
-        x = x.detach().cpu()
-        return x.numpy() if x.dtype == torch.bool else x.float().numpy()
-    x = np.asarray(x)
-    return x if x.dtype == np.bool_ else x.astype(np.float32)
 
 
 def rectification_maps(lens: np.ndarray, height: int, width: int,
@@ -82,7 +69,7 @@ def rectification_maps(lens: np.ndarray, height: int, width: int,
     return np.where(valid, map_x, bad), np.where(valid, map_y, bad), valid, K_rect
 
 
-class FisheyePredictionWriter(BasePredictionWriter):
+class FisheyePredictionWriter(ScenePredictionWriter, BasePredictionWriter):
     """Writes each scene that :meth:`FisheyeTask.predict_step <vggt_ft.tasks.fisheye.task.FisheyeTask.predict_step>`
     predicts, every file atomically, under ``output_dir`` (``None``: ``<run folder>/predictions``):
 
@@ -90,8 +77,9 @@ class FisheyePredictionWriter(BasePredictionWriter):
       ``intrinsics [S, 3, 3]`` pixels (the predicted focal, principal point ``(W / 2, H / 2)``), ``distortion
       [S, 4]`` (Kannala-Brandt k1..k4), ``ray_depth [S, H, W]`` (range along the unit ray), ``ray_depth_conf``,
       ``world_points [S, H, W, 3]`` (the point head, frame 0's coordinates), ``world_points_conf``, ``ray_valid
-      [S, H, W]`` bool (the pixel is inside the lens's image circle), all float32 but the mask; with ``rectify``
-      also ``rectified_intrinsics [S, 3, 3]``, the pinhole of the PNGs below.
+      [S, H, W]`` bool (the pixel is inside the lens's image circle), all float32 but the mask, and ``colors
+      [S, H, W, 3]`` uint8 (the input pixels); with ``rectify`` also ``rectified_intrinsics [S, 3, 3]``, the
+      pinhole of the PNGs below.
     - ``<name>.ply`` (``ply``): a binary little-endian coloured point cloud in frame 0's camera coordinates
       (OpenCV axes: x right, y down, z forward). ``ply_source="range"`` (default) places each pixel at ``range *
       ray`` in its own camera and moves it to frame 0 with the predicted extrinsics: it uses the predicted lens,
@@ -124,38 +112,23 @@ class FisheyePredictionWriter(BasePredictionWriter):
         super().__init__(write_interval="batch")
         if not 0 < rectified_fov_deg < 180:
             raise ValueError(f"rectified_fov_deg must be in (0, 180), got {rectified_fov_deg}")
-        if not 0 <= conf_percentile < 100:
-            raise ValueError(f"conf_percentile must be in [0, 100), got {conf_percentile}")
-        if max_ply_points is not None and max_ply_points < 1:
-            raise ValueError(f"max_ply_points must be >= 1 or None, got {max_ply_points}")
         if ply_source not in _PLY_SOURCES:
             raise ValueError(f"ply_source must be one of {_PLY_SOURCES}, got {ply_source!r}")
         self.output_dir = output_dir
         self.ply, self.rectify = bool(ply), bool(rectify)
-        self.rectified_fov_deg, self.conf_percentile = float(rectified_fov_deg), float(conf_percentile)
-        self.max_ply_points = None if max_ply_points is None else int(max_ply_points)
+        self.rectified_fov_deg, self.conf_percentile = float(rectified_fov_deg), check_percentile(conf_percentile)
+        self.max_ply_points = check_max_points(max_ply_points)
         self.ply_source = ply_source
         self.written: list[Path] = []
-
-    def write_on_batch_end(self, trainer, pl_module, prediction: dict, batch_indices, batch, batch_idx: int,
-                           dataloader_idx: int = 0) -> None:
-        # Every rank writes the scenes of its own batches (the predict loader splits them across ranks).
-        folder = predictions_dir(self.output_dir, trainer)
-        names = prediction["names"]
-        names = [names] if isinstance(names, str) else list(names)
-        for b, name in enumerate(names):
-            scene = {k: v[b] for k, v in prediction.items() if k != "names"}
-            self.write_scene(folder, _safe_name(name), scene)
 
     def write_scene(self, folder: str | Path, name: str, scene: dict) -> list[Path]:
         """Write one scene (``predict_step``'s arrays without the batch dim) as ``folder/name.*``; returns the
         paths."""
         folder = Path(folder)
-        arrays = {k: _numpy(scene[k]) for k in NPZ_KEYS}
+        arrays = {k: as_numpy(scene[k]) for k in NPZ_KEYS}
         S, H, W = arrays["ray_depth"].shape
-        # Images [S, 3, H, W] in [0, 1] -> [S, H, W, 3] uint8 RGB.
-        images = np.clip(_numpy(scene["images"]), 0.0, 1.0).transpose(0, 2, 3, 1)
-        images = (images * 255 + 0.5).astype(np.uint8)
+        images = images_to_uint8(scene["images"])
+        arrays["colors"] = images  # the point colours, for `vggt-ft view`
         lenses = np.concatenate([arrays["intrinsics"][:, [0, 1, 0, 1], [0, 1, 2, 2]], arrays["distortion"]], -1)
         written = []
         views = []
@@ -171,11 +144,10 @@ class FisheyePredictionWriter(BasePredictionWriter):
             arrays["rectified_intrinsics"] = np.stack(rectified_K).astype(np.float32)
         written.append(save_npz_atomic(folder / f"{name}.npz", arrays))
         if self.ply:
-            points, colors = self._cloud(arrays, _numpy(scene["rays"]), images)
+            points, colors = self._cloud(arrays, as_numpy(scene["rays"]), images)
             written.append(save_ply_atomic(folder / f"{name}.ply", points, colors))
         for s, view in enumerate(views):
             written.append(write_png(folder / name / f"rectified_{s:04d}.png", view))
-        self.written.extend(written)
         return written
 
     def _cloud(self, arrays: dict, rays: np.ndarray, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -193,11 +165,6 @@ class FisheyePredictionWriter(BasePredictionWriter):
             points = arrays["world_points"].astype(np.float64)
             conf = arrays["world_points_conf"]
             keep = np.ones(conf.shape, bool)
-        keep &= arrays["ray_valid"] & np.isfinite(points).all(-1) & np.isfinite(conf)
-        if self.conf_percentile > 0 and keep.any():
-            keep &= conf > np.percentile(conf[keep], self.conf_percentile)
-        index = np.flatnonzero(keep)
-        if self.max_ply_points is not None and len(index) > self.max_ply_points:
-            # Uniform, not the most confident: keeps the cloud's density even; sorted to keep frame/row order.
-            index = np.sort(np.random.default_rng(0).choice(index, self.max_ply_points, replace=False))
+        keep = confident_mask(conf, keep & arrays["ray_valid"] & np.isfinite(points).all(-1), self.conf_percentile)
+        index = subsample(np.flatnonzero(keep), self.max_ply_points)
         return points.reshape(-1, 3)[index].astype(np.float32), images.reshape(-1, 3)[index]

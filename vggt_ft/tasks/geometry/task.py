@@ -9,6 +9,7 @@ VGGT predicts.
 
 from __future__ import annotations
 
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -18,13 +19,17 @@ from torch import Tensor, nn
 
 from vggt_ft.cameras import pose_encoding_to_extri_intri
 from vggt_ft.backbone.module import VGGTBackbone
-from vggt_ft.io import predictions_dir, save_npz_atomic
 from vggt_ft.loggers import colorize, log_images, to_uint8
+from vggt_ft.scene_outputs import (ScenePredictionWriter, SceneOutputs, as_numpy, depth_points,
+                                   images_to_uint8)
 from vggt_ft.tasks.base import TaskModule
 
 from .losses import GeometryLoss
 from .metrics import CameraPoseAUC, DepthMetrics, PointMapMetrics
 from .normalize import normalize_scene
+
+# Where a scene's point cloud comes from: depth unprojected with the predicted cameras, or the point head.
+PLY_SOURCES = ("depth", "point_map")
 
 
 class GeometryTask(TaskModule):
@@ -108,32 +113,71 @@ class GeometryTask(TaskModule):
             log_images(self, "val/cameras", images[1:], caption="camera centres from above: gt green, predicted red")
 
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
-        """Cameras, depth and points of each scene (and ``name`` when the batch has it)."""
+        """Cameras, depth and points of each scene, its ``images`` and ``names`` (the batch's ``name``, else
+        ``scene<batch>_<i>``)."""
         images = batch["images"]
         pred = self(images)
         out = {k: v for k, v in pred.items() if isinstance(v, Tensor) and k != "images"}
+        out["images"] = images  # the writer's point colours
         if "pose_enc" in pred:
             out["extrinsics"], out["intrinsics"] = pose_encoding_to_extri_intri(pred["pose_enc"], images.shape[-2:])
         out["names"] = list(batch.get("name", [f"scene{batch_idx:05d}_{i}" for i in range(images.shape[0])]))
         return out
 
 
-class GeometryPredictionWriter(BasePredictionWriter):
-    """Writes each predicted scene to ``<output_dir>/<name>.npz`` (atomically): extrinsics (OpenCV
-    camera-from-world, frame 0's coordinates), intrinsics, pose_enc, depth, depth_conf, world_points, ...
+class GeometryPredictionWriter(ScenePredictionWriter, BasePredictionWriter):
+    """Writes each scene :meth:`GeometryTask.predict_step` predicts, every file atomically, under ``output_dir``
+    (``None``: ``<run folder>/predictions``), as ``vggt-ft infer`` does (:class:`vggt_ft.scene_outputs.SceneOutputs`):
+
+    - ``<name>.npz``: ``extrinsics [S, 3, 4]`` (OpenCV camera-from-world, frame 0's camera coordinates),
+      ``intrinsics [S, 3, 3]`` pixels, ``pose_enc [S, 9]``, ``depth [S, H, W, 1]``, ``depth_conf [S, H, W]``,
+      ``world_points [S, H, W, 3]``, ``world_points_conf [S, H, W]`` (float32; the track head's outputs too when
+      it ran) and ``colors [S, H, W, 3]`` uint8, the input pixels.
+    - ``<name>.ply`` (``ply``): a binary coloured point cloud in frame 0's camera coordinates (OpenCV axes).
+      ``ply_source="depth"`` (default, as the reference demo: VGGT's paper finds depth + cameras more accurate
+      than its point head) unprojects each pixel's depth with its predicted camera; ``"point_map"`` takes
+      ``world_points``. Kept: finite points whose confidence (``depth_conf``, resp. ``world_points_conf``) is
+      above the scene's ``conf_percentile`` percentile (all frames together; 0 keeps all), then at most
+      ``max_ply_points``, drawn uniformly (fixed seed).
+    - ``<name>_cameras.ply`` (``cameras``): a small frustum per camera, blue (frame 0) to red (the last).
+    - ``<name>.glb`` (``glb``): the points and frusta in one glTF file (glTF's axes: ``(x, -y, -z)``).
+    - ``<name>/depth_<s:04d>.png``, ``<name>/depth_conf_<s:04d>.png`` (``maps``): depth and confidence, turbo over
+      the scene's 2nd-98th percentile.
+
+    Scene names become file names with characters other than ``A-Za-z0-9._-`` replaced by ``_``. ``written``
+    lists the files written, in order.
     """
 
-    def __init__(self, output_dir: str | None = None) -> None:
-        """``output_dir``: ``None`` puts predictions in ``<run folder>/predictions``."""
+    def __init__(self, output_dir: str | None = None, ply: bool = True, cameras: bool = True, glb: bool = True,
+                 maps: bool = True, conf_percentile: float = 50.0, max_ply_points: int | None = 2_000_000,
+                 ply_source: str = "depth") -> None:
         super().__init__(write_interval="batch")
+        if ply_source not in PLY_SOURCES:
+            raise ValueError(f"ply_source must be one of {PLY_SOURCES}, got {ply_source!r}")
         self.output_dir = output_dir
+        self.outputs = SceneOutputs(ply=ply, cameras=cameras, glb=glb, maps=maps, conf_percentile=conf_percentile,
+                                    max_points=max_ply_points)
+        self.ply_source = ply_source
+        self.written: list[Path] = []
 
-    def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx,
-                           dataloader_idx=0) -> None:
-        names = prediction.pop("names")
-        for i, name in enumerate(names):
-            arrays = {k: v[i].float().cpu().numpy() for k, v in prediction.items()}
-            save_npz_atomic(predictions_dir(self.output_dir, trainer) / f"{name}.npz", arrays)
+    def write_scene(self, folder: str | Path, name: str, scene: dict) -> list[Path]:
+        """Write one scene (``predict_step``'s arrays without the batch dim) as ``folder/name.*``; returns the
+        paths."""
+        for key in ("images", "extrinsics", "intrinsics", "depth", "depth_conf"):
+            if key not in scene:
+                raise ValueError(f"scene {name}: the prediction has no {key!r} (the writer needs the camera and "
+                                 f"depth heads); it has {sorted(scene)}")
+        colors = images_to_uint8(scene["images"])
+        arrays = {k: as_numpy(v) for k, v in scene.items() if k != "images"}
+        arrays["colors"] = colors
+        pinhole = arrays["extrinsics"], arrays["intrinsics"]
+        if self.ply_source == "depth":
+            points, conf = depth_points(arrays["depth"], *pinhole), arrays["depth_conf"]
+        else:
+            if "world_points" not in arrays:
+                raise ValueError(f"scene {name}: ply_source='point_map' needs the point head's world_points")
+            points, conf = arrays["world_points"], arrays["world_points_conf"]
+        return self.outputs.write(folder, name, arrays, points=points, conf=conf, colors=colors, pinhole=pinhole)
 
 
 def camera_top_view(pred_extrinsics: Tensor, gt_extrinsics: Tensor, size: int = 256) -> np.ndarray:
