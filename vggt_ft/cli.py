@@ -4,7 +4,10 @@
   recipe (a built-in name such as ``geometry`` or ``nvs``, or a YAML file); later files and flags override
   earlier ones. Everything LightningCLI offers works (``--print_config``, ``--ckpt_path last``, ...).
 - ``vggt-ft export CKPT --out model.safetensors``: a plain VGGT checkpoint from a fine-tuning checkpoint.
-- ``vggt-ft infer IMAGES --out preds.npz``: run a VGGT on a folder (or list) of images.
+- ``vggt-ft infer IMAGES --out preds.npz``: run a VGGT on a folder (or list) of images; writes the arrays, a
+  coloured point cloud, camera frusta, a GLB and depth / confidence PNGs (``--out FOLDER``: a scene per folder).
+- ``vggt-ft view PREDICTIONS``: the reconstruction in the browser (viser): an ``.npz`` of ``vggt-ft infer`` or a
+  predictions folder of ``vggt-ft predict geometry|fisheye|dynamic``.
 """
 
 from __future__ import annotations
@@ -16,18 +19,20 @@ from pathlib import Path
 
 import torch
 
-from vggt_ft.io import save_npz_atomic
-
 
 def infer(args: argparse.Namespace) -> int:
-    from vggt_ft.backbone import VGGT, load_and_preprocess_images, pose_encoding_to_extri_intri
-    # Everything that can be checked before the model runs: the device, the output, the images.
+    from vggt_ft.backbone import VGGT, load_and_preprocess_images
+    from vggt_ft.scene_outputs import SceneOutputs
+
+    # Everything that can be checked before the model runs: the device, the outputs, the inputs.
     check_device(args.device)
-    check_out_file(args.out, ".npz")
     if args.size < 14 or args.size % 14:
         raise ValueError(f"--size must be a positive multiple of 14 (the patch size), got {args.size}")
-    paths = args.images[0] if len(args.images) == 1 else args.images
-    images = load_and_preprocess_images(paths, mode=args.mode, target_size=args.size)
+    outputs = SceneOutputs(ply=args.ply, cameras=args.cameras, glb=args.glb, maps=args.maps,
+                           conf_percentile=args.conf_percentile, max_points=args.max_points)
+    scenes = infer_scenes(args.images, args.out)
+    # The first scene's images before the model is built: a bad file fails in seconds, not after loading VGGT-1B.
+    first = load_and_preprocess_images(scenes[0][2], mode=args.mode, target_size=args.size)
     if args.weights:
         model = VGGT.from_pretrained(args.weights, config=args.config, enable_track=False)
     else:
@@ -35,8 +40,66 @@ def infer(args: argparse.Namespace) -> int:
               file=sys.stderr)
         model = VGGT(args.config, enable_track=False)
     model = model.to(args.device).eval()
-    with torch.no_grad():
-        out = model(images.to(args.device))
+    for i, (folder, name, inputs) in enumerate(scenes):
+        images = first if i == 0 else load_and_preprocess_images(inputs, mode=args.mode, target_size=args.size)
+        if len(scenes) > 1:
+            print(f"scene {i + 1}/{len(scenes)}: {name}", file=sys.stderr)
+        label = f"VGGT on {name} ({len(images)} images)"
+        with torch.no_grad(), layer_progress(model, label):
+            out = model(images.to(args.device))
+        written = write_inference(folder, name, images, out, outputs, args.points)
+        print_written(written)
+        print(f"open it in the browser: vggt-ft view {folder / (name + '.npz')}")
+    return 0
+
+
+def print_written(written: list[Path]) -> None:
+    """Each file, but the per-frame PNGs as one line per folder."""
+    pngs: dict[Path, int] = {}
+    for path in written:
+        if path.suffix == ".png":
+            pngs[path.parent] = pngs.get(path.parent, 0) + 1
+        else:
+            print(f"wrote {path}")
+    for folder, count in pngs.items():
+        print(f"wrote {count} PNGs (depth, confidence) in {folder}/")
+
+
+def infer_scenes(inputs: list[str], out: str) -> list[tuple[Path, str, object]]:
+    """``(folder, name, images)`` per scene: ``--out X.npz`` makes all inputs one scene ``X`` (a folder of
+    images, or image files); ``--out FOLDER`` makes each input folder a scene named after it."""
+    from vggt_ft.lightning_cli import check_writable_dir
+    from vggt_ft.scene_outputs import safe_name
+
+    path = Path(out)
+    if path.suffix == ".npz":
+        check_out_file(out, ".npz")
+        return [(path.parent, path.stem, inputs[0] if len(inputs) == 1 else inputs)]
+    if path.suffix:
+        raise ValueError(f"--out must be a file ending in .npz (one scene) or a folder (a scene per input folder), "
+                         f"got {out}")
+    not_folders = [p for p in inputs if not Path(p).is_dir()]
+    if not_folders:
+        raise ValueError(f"--out {out} is a folder, so every input must be a folder of images (one scene each); "
+                         f"not a folder: {', '.join(not_folders[:5])}")
+    names = [safe_name(Path(p).resolve().name) for p in inputs]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ValueError(f"input folders with the same name would overwrite each other's outputs: {', '.join(twice)}")
+    check_writable_dir(path, "--out folder")
+    return [(path, name, folder) for name, folder in zip(names, inputs)]
+
+
+def write_inference(folder: Path, name: str, images: torch.Tensor, out: dict, outputs,
+                    points_from: str = "depth") -> list[Path]:
+    """One scene's ``vggt-ft infer`` files (:class:`~vggt_ft.scene_outputs.SceneOutputs`): ``<name>.npz`` with
+    ``images [S, 3, H, W]`` (the model's input, [0, 1]), ``extrinsics [S, 3, 4]`` (OpenCV camera-from-world,
+    frame 0's camera), ``intrinsics [S, 3, 3]``, ``pose_enc [S, 9]``, ``depth [S, H, W, 1]``, ``depth_conf``,
+    ``world_points [S, H, W, 3]``, ``world_points_conf``; the point cloud from depth and cameras (or the point
+    map), frusta, GLB and depth / confidence PNGs beside it."""
+    from vggt_ft.backbone import pose_encoding_to_extri_intri
+    from vggt_ft.scene_outputs import depth_points, images_to_uint8
+
     extrinsics, intrinsics = pose_encoding_to_extri_intri(out["pose_enc"], images.shape[-2:])
     arrays = {
         "images": images.numpy(),
@@ -48,11 +111,39 @@ def infer(args: argparse.Namespace) -> int:
         "world_points": out["world_points"][0].cpu().numpy(),
         "world_points_conf": out["world_points_conf"][0].cpu().numpy(),
     }
-    save_npz_atomic(Path(args.out), arrays)
-    for name, value in arrays.items():
-        print(f"{name:18s} {tuple(value.shape)}")
-    print(f"wrote {args.out}")
-    return 0
+    if points_from == "depth":
+        points = depth_points(arrays["depth"], arrays["extrinsics"], arrays["intrinsics"])
+        conf = arrays["depth_conf"]
+    else:
+        points, conf = arrays["world_points"], arrays["world_points_conf"]
+    return outputs.write(folder, name, arrays, points=points, conf=conf, colors=images_to_uint8(images),
+                         pinhole=(arrays["extrinsics"], arrays["intrinsics"]))
+
+
+class layer_progress:
+    """A progress bar over a VGGT forward pass: one tick per aggregator block and per head (forward hooks), so a
+    long pass (VGGT-1B on many images, on a CPU) shows where it is."""
+
+    def __init__(self, model: torch.nn.Module, label: str) -> None:
+        self.model, self.label = model, label
+
+    def __enter__(self):
+        from tqdm.auto import tqdm
+
+        modules = [*self.model.aggregator.frame_blocks, *self.model.aggregator.global_blocks]
+        modules += [getattr(self.model, head) for head in ("camera_head", "depth_head", "point_head")
+                    if getattr(self.model, head, None) is not None]
+        self.bar = tqdm(total=len(modules), desc=self.label, unit="layer", file=sys.stderr, leave=True)
+        self.hooks = [m.register_forward_hook(self._tick) for m in modules]
+        return self.bar
+
+    def _tick(self, *_) -> None:
+        self.bar.update(1)  # returns None: a hook's return value would replace the module's output
+
+    def __exit__(self, *exc) -> None:
+        for hook in self.hooks:
+            hook.remove()
+        self.bar.close()
 
 
 def check_out_file(out: str, suffix: str) -> None:
@@ -87,15 +178,41 @@ def build_parser() -> argparse.ArgumentParser:
                                      epilog="Training: vggt-ft {fit,validate,test,predict} RECIPE [MORE.yaml ...] "
                                             "[--key=value ...]; built-in recipes: " + ", ".join(builtin_recipes()))
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("infer", help="predict cameras, depth and points for a set of images")
-    p.add_argument("images", nargs="+", help="a folder of images, or image files")
-    p.add_argument("--out", required=True, help="output .npz")
+    p = sub.add_parser("infer", help="predict cameras, depth and points for a set of images",
+                       description="Run VGGT on images; writes <name>.npz and beside it a coloured point cloud "
+                                   "(<name>.ply), camera frusta (<name>_cameras.ply), both in <name>.glb, and "
+                                   "depth / confidence PNGs (<name>/depth_*.png). Open them with `vggt-ft view`.")
+    p.add_argument("images", nargs="+", help="a folder of images, or image files; with --out FOLDER, folders "
+                                             "(one scene each)")
+    p.add_argument("--out", required=True, help="output .npz (one scene), or a folder (one scene per input folder)")
     p.add_argument("--config", default="vggt-1b", help="backbone preset (vggt-1b, small, tiny) or config file")
     p.add_argument("--weights", default=None, help="checkpoint file / folder, or a Hub id such as facebook/VGGT-1B")
     p.add_argument("--mode", default="crop", choices=["crop", "pad"], help="image preprocessing")
     p.add_argument("--size", type=int, default=518, help="target width (crop) or longest side (pad), multiple of 14")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--conf-percentile", type=float, default=50.0,
+                   help="drop points whose confidence is at or below this percentile of the scene's, in [0, 100) "
+                        "(default 50, as VGGT's demo)")
+    p.add_argument("--max-points", type=_positive_int_or_none, default=2_000_000,
+                   help="cap on the point cloud's size, drawn uniformly ('none': no cap)")
+    p.add_argument("--points", default="depth", choices=["depth", "point_map"],
+                   help="the cloud from depth unprojected with the predicted cameras (default) or the point head")
+    for flag, what in (("ply", "the point cloud PLY"), ("cameras", "the camera frusta PLY"), ("glb", "the GLB"),
+                       ("maps", "the depth / confidence PNGs")):
+        p.add_argument(f"--{flag}", action=argparse.BooleanOptionalAction, default=True, help=f"write {what}")
     p.set_defaults(func=infer)
+    p = sub.add_parser("view", help="open predictions in the browser (viser): points, cameras, confidence, frames",
+                       description="Serve a reconstruction to the browser: an .npz of `vggt-ft infer`, or a "
+                                   "predictions folder of `vggt-ft predict geometry|fisheye|dynamic`. Ctrl-C stops.")
+    p.add_argument("predictions", help="an .npz file or a folder of them")
+    p.add_argument("--port", type=int, default=8080, help="the port to listen on (default 8080)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="the address to listen on (default 127.0.0.1, this machine; 0.0.0.0 for the network)")
+    p.add_argument("--conf-percentile", type=float, default=50.0, help="the confidence slider's start, in [0, 100)")
+    p.add_argument("--max-points", type=int, default=1_000_000, help="points sent to the browser per scene")
+    p.add_argument("--points", default="depth", choices=["depth", "point_map"],
+                   help="points from depth and cameras (default) or from the point head")
+    p.set_defaults(func=view)
     p = sub.add_parser("export", help="write a fine-tuning checkpoint as a plain VGGT state dict (.safetensors)")
     p.add_argument("checkpoint", help="a Lightning checkpoint written by vggt-ft fit")
     p.add_argument("--out", required=True, help="output .safetensors (task-only heads go to <out stem>.task.safetensors)")
@@ -103,11 +220,41 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def view(args: argparse.Namespace) -> int:
+    from vggt_ft.viewer import Viewer, find_scenes
+
+    if not 0 < args.port < 65536:
+        raise ValueError(f"--port must be in 1..65535, got {args.port}")
+    paths = find_scenes(args.predictions)
+    viewer = Viewer(paths, host=args.host, port=args.port, conf_percentile=args.conf_percentile,
+                    max_points=args.max_points, points_from=args.points)
+    print(f"vggt-ft view: {len(paths)} scene(s) from {args.predictions} at {viewer.url} (Ctrl-C stops)", flush=True)
+    viewer.serve_forever()
+    return 0
+
+
+def _positive_int_or_none(text: str) -> int | None:
+    if text.lower() == "none":
+        return None
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1 or 'none', got {text}")
+    return value
+
+
 def export(args: argparse.Namespace) -> int:
-    from vggt_ft.export import export_checkpoint
+    from tqdm.auto import tqdm
+
+    from vggt_ft.export import export_task, load_task
 
     check_out_file(args.out, ".safetensors")
-    written = export_checkpoint(args.checkpoint, args.out)
+    # Reading a VGGT-1B checkpoint and writing 5 GB take minutes: a bar over the two steps says which one runs.
+    with tqdm(total=2, desc=f"reading {Path(args.checkpoint).name}", unit="step", file=sys.stderr) as bar:
+        task = load_task(args.checkpoint)
+        bar.update(1)
+        bar.set_description(f"writing {Path(args.out).name}")
+        written = export_task(task, args.out, source=str(args.checkpoint))
+        bar.update(1)
     for kind, path in written.items():
         print(f"{kind:8s} {path}")
     return 0
