@@ -72,4 +72,19 @@ def test_predict_writes_cameras_depth_and_points_per_folder(tmp_path, monkeypatc
     S = data["depth"].shape[0]
     assert S == 8 and data["extrinsics"].shape == (S, 3, 4) and data["intrinsics"].shape == (S, 3, 3)
     assert data["world_points"].shape[:1] == (S,) and data["world_points"].shape[-1] == 3
-    assert not list(out.glob(".*.tmp"))
+    assert not [p for p in out.rglob("*") if ".vggt-ft-tmp." in p.name]
+    # What a person opens: the point cloud (pixels above the scene's median depth confidence, in the input's
+    # colours), the frusta, the GLB, depth and confidence PNGs; and `vggt-ft view` reads the folder.
+    from plyfile import PlyData
+
+    from vggt_ft.viewer import find_scenes, load_scene
+
+    vertex = PlyData.read(str(out / "kitchen.ply"))["vertex"].data
+    keep = data["depth_conf"] > np.percentile(data["depth_conf"], 50)
+    assert len(vertex) == keep.sum() > 0
+    np.testing.assert_array_equal(np.stack([vertex[c] for c in ("red", "green", "blue")], -1), data["colors"][keep])
+    assert len(PlyData.read(str(out / "kitchen_cameras.ply"))["face"]) == 6 * S
+    assert (out / "kitchen.glb").is_file()
+    assert len(list((out / "kitchen").glob("depth_*.png"))) == 2 * S  # depth and depth_conf per frame
+    view = load_scene(find_scenes(out)[0])
+    np.testing.assert_allclose(view.points[keep], np.stack([vertex[a] for a in "xyz"], -1), rtol=1e-4, atol=1e-4)
