@@ -271,6 +271,7 @@ def test_export_round_trips_into_from_pretrained(policy, tmp_path, monkeypatch):
     from vggt_ft.export import load_task
 
     task = load_task(ckpt).eval()
+    assert type(task) is GeometryTask  # the recipe's task, not the bare TaskModule
     assert task.backbone.trainable_policy == policy
     images = default_collate([SyntheticScenes(1, SceneConfig(num_frames=2, **SMALL_SCENES))[0]])["images"]
     exported.eval()
@@ -283,6 +284,21 @@ def test_export_round_trips_into_from_pretrained(policy, tmp_path, monkeypatch):
     fresh.load_state_dict(read_state_dict(weights))
     with torch.no_grad():
         assert not torch.allclose(fresh(images)["depth"], theirs["depth"]), "the export holds no fine-tuning"
+
+
+def test_export_of_an_nvs_checkpoint_writes_its_task_heads(tmp_path, monkeypatch, capsys):
+    """NVS has modules of its own (ray embedding, RGB head): export rebuilds the recipe's task, so they load and go
+    to <stem>.task.safetensors; and its progress bar names both steps."""
+    from safetensors.torch import load_file
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["fit", "nvs", fast_overrides(tmp_path)]) == 0
+    out = tmp_path / "m.safetensors"
+    assert main(["export", str(tmp_path / "run" / "checkpoints" / "last.ckpt"), "--out", str(out)]) == 0
+    heads = load_file(str(tmp_path / "m.task.safetensors"))
+    assert heads and all(name.startswith("nvs.") for name in heads)
+    err = capsys.readouterr().err
+    assert "reading last.ckpt" in err and "writing m.safetensors" in err and "2/2" in err
 
 
 def test_export_of_a_checkpoint_without_a_recipe_says_so(tmp_path, capsys):

@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 
 from vggt_ft.backbone.weights import read_state_dict
-from vggt_ft.checkpointing import CheckpointError, load_checkpoint_file, loading_source
+from vggt_ft.checkpointing import CheckpointError, load_checkpoint_file, loading_source, resolve_class
 from vggt_ft.io import save_safetensors_atomic, write_text_atomic
 
 
@@ -34,9 +34,15 @@ def load_task(checkpoint: str | Path, map_location: str = "cpu"):
         raise ValueError(f"{checkpoint} holds no recipe config (it was not written by `vggt-ft fit`): load it with "
                          "YourTask.load_from_checkpoint(path, backbone=...) and call vggt_ft.export.export_task")
     import_tasks()
+    # The recipe's own task class: TaskModule.load_from_checkpoint would build the bare base class, which has
+    # none of a task's own modules (NVS's ray embedding and RGB head) and refuses their tensors.
+    cls = resolve_class(hparams["_class_path"])
+    if cls is None or not issubclass(cls, TaskModule):
+        raise CheckpointError(f"{checkpoint} was written by the task {hparams['_class_path']!r}, which is not a "
+                              "vggt-ft task of this installation")
     token = loading_source.set(str(checkpoint))
     try:
-        return TaskModule.load_from_checkpoint(checkpoint, map_location=map_location, weights_only=True)
+        return cls.load_from_checkpoint(checkpoint, map_location=map_location, weights_only=True)
     except RuntimeError as err:
         if "state_dict" not in str(err):
             raise
