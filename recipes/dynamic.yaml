@@ -19,6 +19,7 @@
 #   vggt-ft predict dynamic --ckpt_path runs/dynamic/checkpoints/last.ckpt \
 #     --data.init_args.predict=vggt_ft.data.ImageFolders --data.init_args.predict.init_args.folders='[DIR]' \
 #     --data.init_args.predict.init_args.size=112
+#   vggt-ft view runs/dynamic/predictions          # in the browser, frame by frame
 
 seed_everything: 0
 

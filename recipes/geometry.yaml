@@ -8,12 +8,14 @@
 #   vggt-ft fit geometry
 #   vggt-ft fit geometry configs/paper/geometry-finetune.yaml --trainer.devices 8
 #
-# Predicting cameras, depth and points for folders of your photos (one .npz per folder, written by the
-# GeometryPredictionWriter callback below into runs/geometry/predictions):
+# Predicting cameras, depth and points for folders of your photos (per folder an .npz, a coloured point cloud
+# .ply, camera frusta _cameras.ply, both in a .glb, and depth / confidence PNGs, written by the
+# GeometryPredictionWriter callback below into runs/geometry/predictions), then looking at them in the browser:
 #
 #   vggt-ft predict geometry --ckpt_path runs/geometry/checkpoints/last.ckpt \
 #     --data.init_args.predict=vggt_ft.data.ImageFolders --data.init_args.predict.init_args.folders='[DIR]' \
 #     --data.init_args.predict.init_args.size=112
+#   vggt-ft view runs/geometry/predictions
 
 seed_everything: 0
 
@@ -90,4 +92,5 @@ trainer:
       init_args: {save_last: true, save_top_k: 0, every_n_train_steps: 100}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}
-    - class_path: vggt_ft.tasks.geometry.GeometryPredictionWriter   # acts in `predict` only
+    - class_path: vggt_ft.tasks.geometry.GeometryPredictionWriter   # acts in `predict` only: npz, PLY, GLB, PNGs
+      init_args: {conf_percentile: 50.0}   # points at or below the scene's median confidence are left out

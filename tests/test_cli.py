@@ -91,7 +91,7 @@ def test_infer_a_folder_of_scenes_and_the_point_map(tmp_path, capsys):
 @pytest.mark.parametrize("args,needle", [
     (["IMAGE", "--out", "OUT/folder"], "every input must be a folder"),
     (["DIR", "--out", "OUT/x.ply"], "--out must be a file ending in .npz"),
-    (["DIR", "--out", "OUT/x.npz", "--conf-percentile", "100"], "conf_percentile"),
+    (["DIR", "--out", "OUT/x.npz", "--conf-percentile", "100"], "--conf-percentile must be in [0, 100)"),
 ])
 def test_infer_bad_arguments_exit_2_before_the_model(args, needle, tmp_path, capsys):
     kitchen = need_shared("images", "kitchen")

@@ -28,6 +28,8 @@ def infer(args: argparse.Namespace) -> int:
     check_device(args.device)
     if args.size < 14 or args.size % 14:
         raise ValueError(f"--size must be a positive multiple of 14 (the patch size), got {args.size}")
+    if not 0 <= args.conf_percentile < 100:
+        raise ValueError(f"--conf-percentile must be in [0, 100), got {args.conf_percentile}")
     outputs = SceneOutputs(ply=args.ply, cameras=args.cameras, glb=args.glb, maps=args.maps,
                            conf_percentile=args.conf_percentile, max_points=args.max_points)
     scenes = infer_scenes(args.images, args.out)

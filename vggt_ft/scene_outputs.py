@@ -6,7 +6,8 @@ camera, OpenCV axes (x right, y down, z forward), in the model's units (VGGT: un
 in the GLB, whose axes are glTF's (y up, the camera looks along -z): ``(x, -y, -z)``, a rotation (not a mirror)
 so glTF viewers show the scene upright.
 
-Which viewers open what (checked by the tests through plyfile and trimesh; the viewers by hand):
+Which viewers open what (by the formats they read: the tests read every file back with plyfile and trimesh, not
+with these programs):
 
 - ``<name>.ply``: binary little-endian coloured point cloud: MeshLab, CloudCompare, Open3D, Blender, and the
   browser viewer ``vggt-ft view``.
