@@ -71,9 +71,14 @@ class VGGT(nn.Module):
             layers |= set(self.config.dense_head.intermediate_layer_idx)
         return sorted(layers)
 
+    def layers_for(self, with_queries: bool, extra_layers: Iterable[int] = ()) -> list[int]:
+        """Aggregated layers :meth:`forward` computes: the heads' (the tracker's only with queries) and ``extra``."""
+        return sorted(set(self.required_layers(with_track=with_queries)) | set(extra_layers))
+
     # ------------------------------------------------------------------------------------------------
     def forward(self, images: Tensor, query_points: Tensor | None = None, *,
-                extra_layers: Iterable[int] = (), global_bias: GlobalBias | None = None) -> dict:
+                extra_layers: Iterable[int] = (), global_bias: GlobalBias | None = None,
+                aggregated: tuple[dict[int, Tensor], int] | None = None) -> dict:
         """Predict cameras, depth, points and (with queries) tracks.
 
         Returns a dict with
@@ -85,6 +90,8 @@ class VGGT(nn.Module):
         ``aggregated_tokens`` {layer: [B, S, P, 2C]} when
         ``extra_layers`` asks for layers; and in eval mode ``images`` (the input), as the reference does.
         ``global_bias``: a bias on global attention, see :meth:`Aggregator.forward_tokens` (``None``: VGGT's own).
+        ``aggregated``: the aggregator's ``(tokens, patch_start_idx)`` for these images, computed elsewhere (the
+        feature cache): the heads run on them and the aggregator does not; they must hold :meth:`layers_for`'s layers.
         """
         images = check_images(images, self.config.patch_size)
         if query_points is not None:
@@ -93,8 +100,16 @@ class VGGT(nn.Module):
             check_query_points(query_points, images)
         H, W = images.shape[-2:]
         extra = sorted(set(extra_layers))
-        layers = set(self.required_layers(with_track=query_points is not None)) | set(extra)
-        tokens, patch_start_idx = self.aggregator(images, layers=layers, global_bias=global_bias)
+        layers = self.layers_for(query_points is not None, extra)
+        if aggregated is None:
+            tokens, patch_start_idx = self.aggregator(images, layers=layers, global_bias=global_bias)
+        else:
+            if global_bias is not None:
+                raise ValueError("VGGT.forward: global_bias changes the aggregator, which `aggregated` replaces")
+            tokens, patch_start_idx = aggregated
+            missing = sorted(set(layers) - set(tokens))
+            if missing:
+                raise ValueError(f"VGGT.forward: `aggregated` lacks layers {missing} that the heads read")
 
         out: dict = {}
         # Like the reference, the camera and dense heads run in float32 even under autocast.
