@@ -10,13 +10,15 @@ from __future__ import annotations
 import functools
 import hashlib
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 
 import torch
 from torch import Tensor, nn
 
 from .aggregator import GlobalBias
+from .cache import FeatureCache, FeatureCacheConfig, check_cacheable, check_frozen, compute_context, tensors_digest
+from .inputs import check_images
 from .config import VGGTConfig
 from .lora import LoRALinear
 from .model import VGGT
@@ -44,13 +46,17 @@ class VGGTBackbone(nn.Module):
         train_heads: whether the VGGT heads built here train (the task's own heads always do).
         grad_checkpointing: recompute aggregator blocks in backward (memory for compute).
         frames_chunk_size: frames per DPT chunk (``None``: all at once).
+        cache: a :class:`~vggt_ft.backbone.cache.FeatureCacheConfig` (``dir``, ``dtype``, ``max_bytes``) or a
+            folder: keep the frozen aggregator's outputs on disk, computed once per distinct input (see
+            :mod:`vggt_ft.backbone.cache`). Refused unless the aggregator is frozen.
     """
 
     def __init__(self, config: str | dict | VGGTConfig = "vggt-1b", weights: str | None = None,
                  heads: Sequence[str] = ("camera", "depth", "point"), trainable: Policy = "frozen",
                  last_k: int = 0, patterns: list[str] | None = None, lora: LoRAConfig | None = None,
                  train_heads: bool = True, grad_checkpointing: bool = False,
-                 frames_chunk_size: int | None = 8, verbose: bool = True) -> None:
+                 frames_chunk_size: int | None = 8, cache: FeatureCacheConfig | None = None,
+                 verbose: bool = True) -> None:
         super().__init__()
         heads = list(heads)
         unknown = sorted(set(heads) - set(BACKBONE_HEADS))
@@ -86,6 +92,11 @@ class VGGTBackbone(nn.Module):
         self.trainable_policy = trainable
         self.model.set_grad_checkpointing(grad_checkpointing)
         self.train(self.training)  # put the frozen modules in eval mode now; train() keeps them there
+        self.frames_chunk_size = frames_chunk_size
+        self.feature_cache: FeatureCache | None = None
+        if cache is not None:
+            check_cacheable(self, trainable)
+            self.feature_cache = FeatureCache.from_config(cache)
         if verbose:
             print(f"vggt-ft backbone: {self.trainable_count():,} of {self.parameter_count():,} parameters train "
                   f"(policy {trainable!r}, heads {heads}, weights {self.weights or 'random init'})")
@@ -127,8 +138,18 @@ class VGGTBackbone(nn.Module):
         """VGGT's prediction dict for the heads built here (see :meth:`VGGT.forward`): cameras, depth, points,
         tracks. ``global_bias``: an additive bias on global attention (see
         :meth:`~vggt_ft.backbone.aggregator.Aggregator.forward_tokens`). Tasks that read VGGT's representations
-        instead use :meth:`forward_features`."""
-        return self.model(images, query_points, extra_layers=extra_layers, global_bias=global_bias)
+        instead use :meth:`forward_features`. With a feature cache the aggregator's layers come from it."""
+        if self.feature_cache is None:
+            return self.model(images, query_points, extra_layers=extra_layers, global_bias=global_bias)
+        if global_bias is not None:
+            raise ValueError("feature cache: global_bias (e.g. the dynamic task's mask head) changes the aggregator's "
+                             "outputs as its module trains, so they cannot be cached; drop backbone.cache")
+        images = check_images(images, self.patch_size)
+        layers = self.model.layers_for(query_points is not None, extra_layers)
+        tokens = self._cached(images, "tokens", layers,
+                              lambda x: self.model.aggregator(x, layers=layers)[0])
+        return self.model(images, query_points, extra_layers=extra_layers,
+                          aggregated=(tokens, self.model.aggregator.patch_start_idx))
 
     @property
     def has_tracker(self) -> bool:
@@ -160,27 +181,88 @@ class VGGTBackbone(nn.Module):
         """
         if (images is None) == (patch_tokens is None):
             raise ValueError("forward_features takes images or patch_tokens (with grid_hw), not both or neither")
+        if images is not None and (images.ndim != 5 or images.shape[2] != 3):
+            raise ValueError(f"images must be [B, S, 3, H, W] in [0, 1], got {list(images.shape)}")
+        if images is None and grid_hw is None:
+            raise ValueError("forward_features(patch_tokens=...) needs grid_hw, the tokens' patch grid")
+        if dense and self.model.track_head is None:
+            raise ValueError("dense features need the backbone built with heads including 'track_features' or "
+                             f"'track'; got heads {self.heads}")
+        if self.feature_cache is not None:
+            if images is None:
+                raise ValueError("feature cache: forward_features(patch_tokens=...) gets tokens from the task (e.g. "
+                                 "NVS ray tokens, which train), so its outputs cannot be cached; drop backbone.cache")
+            return self._cached_features(images, layers, dense)
+        return self._features(images, patch_tokens, grid_hw, layers, dense)
+
+    def _features(self, images: Tensor | None, patch_tokens: Tensor | None, grid_hw: tuple[int, int] | None,
+                  layers: Iterable[int] | None, dense: bool) -> dict:
+        """:meth:`forward_features` computed (arguments checked there)."""
         p = self.patch_size
         if images is not None:
-            if images.ndim != 5 or images.shape[2] != 3:
-                raise ValueError(f"images must be [B, S, 3, H, W] in [0, 1], got {list(images.shape)}")
             H, W = images.shape[-2:]
             patch_tokens, grid_hw = self.embed_images(images), (H // p, W // p)
-        elif grid_hw is None:
-            raise ValueError("forward_features(patch_tokens=...) needs grid_hw, the tokens' patch grid")
         image_hw = (grid_hw[0] * p, grid_hw[1] * p)
         wanted = None if layers is None else set(layers)
-        if dense:
-            if self.model.track_head is None:
-                raise ValueError("dense features need the backbone built with heads including 'track_features' or "
-                                 f"'track'; got heads {self.heads}")
-            if wanted is not None:
-                wanted |= set(self.config.dense_head.intermediate_layer_idx)
+        if dense and wanted is not None:
+            wanted |= set(self.config.dense_head.intermediate_layer_idx)
         tokens, patch_start_idx = self.model.aggregator.forward_tokens(patch_tokens, tuple(grid_hw),
                                                                        layers=None if wanted is None else sorted(wanted))
         out = {"tokens": tokens, "patch_start_idx": patch_start_idx, "image_hw": image_hw}
         if dense:
             out["dense"] = self.model.track_head.feature_extractor(tokens, image_hw, patch_start_idx)
+        return out
+
+    # feature cache ----------------------------------------------------------------------------------
+    def _cached(self, images: Tensor, kind: str, layers: Iterable[int],
+                compute: Callable[[Tensor], dict]) -> dict:
+        """``{layer: [B, S, P, 2C]}`` (``kind="tokens"``), plus ``"dense"`` for ``kind="dense"`` (the frozen DPT
+        feature extractor's output), for ``images``: from the cache, or ``compute(images[missed])``."""
+        check_frozen(self.model.aggregator)  # again per call: a policy may have been changed after building
+        layers = sorted(set(layers))
+        bad = [i for i in layers if not 0 <= i < self.config.depth]
+        if bad:
+            raise ValueError(f"aggregated layers {bad} do not exist; valid indices are 0..{self.config.depth - 1}")
+        modules = [self.model.aggregator] + ([self.model.track_head.feature_extractor] if kind == "dense" else [])
+        spec = {"kind": kind, "layers": layers, "config": self.config.to_dict(),
+                "weights": [tensors_digest(m) for m in modules], "compute": compute_context(images.device)}
+        if kind == "dense":
+            spec["frames_chunk_size"] = self.frames_chunk_size
+        names = [f"tokens.{i}" for i in layers] + (["dense"] if kind == "dense" else [])
+
+        def run(x: Tensor) -> dict[str, Tensor]:
+            out = compute(x)
+            return {**{f"tokens.{i}": out[i] for i in layers}, **({"dense": out["dense"]} if kind == "dense" else {})}
+
+        got = self.feature_cache.fetch(spec, images, names, run)
+        out = {i: got[f"tokens.{i}"] for i in layers}
+        if kind == "dense":
+            out["dense"] = got["dense"]
+        return out
+
+    def _cached_features(self, images: Tensor, layers: Iterable[int] | None, dense: bool) -> dict:
+        """:meth:`forward_features` through the cache. When the DPT feature extractor is frozen too, its output
+        is what is cached, and ``tokens`` then holds only the ``layers`` asked for (not the DPT's own)."""
+        H, W = images.shape[-2:]
+        p = self.patch_size
+        psi = self.model.aggregator.patch_start_idx
+        image_hw = (H // p * p, W // p * p)
+        requested = list(range(self.config.depth)) if layers is None else sorted(set(layers))
+        extractor = self.model.track_head.feature_extractor if dense else None
+        if dense and not any(q.requires_grad for q in extractor.parameters()):
+            def compute(x: Tensor) -> dict:
+                out = self._features(x, None, None, requested, dense=True)
+                return {**{i: out["tokens"][i] for i in requested}, "dense": out["dense"]}
+
+            got = self._cached(images, "dense", requested, compute)
+            dense_out = got.pop("dense")
+            return {"tokens": got, "patch_start_idx": psi, "image_hw": image_hw, "dense": dense_out}
+        wanted = sorted(set(requested) | (set(self.config.dense_head.intermediate_layer_idx) if dense else set()))
+        tokens = self._cached(images, "tokens", wanted,
+                              lambda x: self._features(x, None, None, wanted, dense=False)["tokens"])
+        out = {"tokens": tokens, "patch_start_idx": psi, "image_hw": image_hw}
+        if dense:
+            out["dense"] = extractor(tokens, image_hw, psi)
         return out
 
     # export -----------------------------------------------------------------------------------------
