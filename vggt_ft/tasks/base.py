@@ -25,6 +25,7 @@ from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 
+from vggt_ft.backbone.cache import check_dataset
 from vggt_ft.backbone.module import VGGTBackbone
 from vggt_ft.checkpointing import (SLIM_KEY, TASK_KEY, AtomicCheckpointIO, check_state_dict_fits, check_task_matches,
                                    fill_slim_state_dict, loading_source, slim_state_dict, task_class_path)
@@ -257,6 +258,36 @@ class TaskModule(L.LightningModule):
 
     def on_fit_start(self) -> None:
         self._clip_params = self._clip_groups()  # checked now so a typo fails before the first step
+
+    # -- feature cache (backbone.cache) ------------------------------------------------------------------
+    def on_train_start(self) -> None:
+        if self.backbone.feature_cache is None:
+            return
+        datamodule = getattr(self.trainer, "datamodule", None)
+        dataset = getattr(datamodule, "train_set", None)
+        if dataset is None:
+            dataset = getattr(self.trainer.train_dataloader, "dataset", None)
+        check_dataset(dataset)  # items that change every epoch would never be read back
+
+    def on_train_batch_end(self, outputs, batch, batch_idx: int) -> None:
+        cache = self.backbone.feature_cache
+        if cache is not None and cache.epoch_hits + cache.epoch_misses:
+            # On the progress bar: the first epoch computes every entry (0), later ones read them back (1).
+            self.log("cached", cache.epoch_hits / (cache.epoch_hits + cache.epoch_misses), prog_bar=True,
+                     logger=False)
+
+    def on_train_epoch_end(self) -> None:
+        cache = self.backbone.feature_cache
+        if cache is None:
+            return
+        none_read = self.current_epoch > 0 and cache.epoch_hits == 0 and cache.epoch_misses > 0
+        if self.trainer.is_global_zero:
+            print(cache.summary())
+        if none_read:
+            rank_zero_warn(f"feature cache: epoch {self.current_epoch} read no sample back from {cache.directory}: "
+                           "the training items differ between epochs (randomness outside set_epoch?) or the cache is "
+                           "full (max_bytes); it only adds work here")
+        cache.new_epoch()
 
     def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None) -> None:
         for prefix, params in getattr(self, "_clip_params", {}).items():
