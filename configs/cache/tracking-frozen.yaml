@@ -1,0 +1,24 @@
+# Tracking on a frozen VGGT, from a feature cache: the aggregator and the track head's DPT feature extractor stay
+# fixed; the 1x1 adapter and CoTracker2 train. VGGT's dense features are computed once per clip, kept on disk
+# (vggt_ft.backbone.cache) and read back in every later epoch, so epochs 2+ cost about what the tracker costs.
+# Layer it on the tracking recipe:
+#
+#   vggt-ft fit tracking configs/cache/tracking-frozen.yaml
+#   vggt-ft fit tracking configs/cache/tracking-frozen.yaml --model.init_args.backbone.init_args.weights facebook/VGGT-1B
+#
+# Frozen features are only worth training on when they are pretrained: set the backbone's weights (the second
+# line). Training data must give the same items every epoch: datasets with per-epoch windows, crops or
+# augmentations (set_epoch, augment: true, e.g. Kubric's KubricMovifDataset) are refused. Delete the cache folder
+# to reclaim its space; entries of other weights, configs or inputs are never read.
+model:
+  init_args:
+    backbone:
+      init_args:
+        trainable: frozen          # the aggregator...
+        train_heads: false         # ...and the DPT feature extractor: their output is what the cache keeps
+        cache:
+          dir: runs/tracking-frozen/feature-cache
+          dtype: float32           # exact; float16 / bfloat16 halve the bytes (error: benchmarks/feature_cache.py)
+          max_bytes: 20000000000   # 20 GB; past it, new clips are computed every time (said once)
+trainer:
+  default_root_dir: runs/tracking-frozen
