@@ -246,8 +246,8 @@ def save_glb_atomic(path: str | Path, points: np.ndarray, colors: np.ndarray,
         vertices, faces, vertex_colors = cameras
         alpha = np.full((len(vertices), 1), 255, np.uint8)
         # process=False: trimesh would merge the frusta's shared-position vertices and reorder them otherwise.
-        mesh = trimesh.Trimesh(vertices @ OPENCV_TO_GLTF, faces, vertex_colors=np.concatenate([vertex_colors, alpha], 1),
-                               process=False)
+        mesh = trimesh.Trimesh(vertices @ OPENCV_TO_GLTF, faces,
+                               vertex_colors=np.concatenate([vertex_colors, alpha], 1), process=False)
         scene.add_geometry(mesh, geom_name="cameras", node_name="cameras")
     return atomic_write(path, lambda tmp: scene.export(tmp, file_type="glb"), suffix=".tmp.glb")
 
