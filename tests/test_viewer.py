@@ -140,6 +140,8 @@ def test_viewer_controls_timeline_and_shutdown(tmp_path):
         assert sum(viewer.shown) == valid
         viewer.scene_choice.value = "walk"
         assert viewer.scene.name == "walk"
+        with pytest.raises(OSError, match=f"port {port} is in use"):  # not silently another port
+            Viewer(find_scenes(tmp_path), port=port)
     finally:
         viewer.stop()
     deadline = time.time() + 10

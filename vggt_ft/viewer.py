@@ -183,6 +183,11 @@ class Viewer:
         self.camera_nodes: list = []  # per frame: its frustum node
         self.shown: list[int] = []
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        if self.server.get_port() != port:  # viser moves to the next free port; the user asked for this one
+            taken = self.server.get_port()
+            self.server.stop()
+            raise OSError(f"port {port} is in use (another vggt-ft view?); choose another with --port (port {taken} "
+                          "is free)")
         self.url = f"http://{'localhost' if host in ('0.0.0.0', '::') else host}:{port}"
         self.server.scene.set_up_direction("-y")  # OpenCV cameras: y points down
         gui = self.server.gui
