@@ -127,3 +127,52 @@ def test_scene_mixture_passes_frame_counts_and_epochs_on():
         mix[5]
     with pytest.raises(ValueError, match="at least one"):
         SceneMixture([])
+
+
+class _EpochEcho(Dataset):
+    """Items that say which epoch the dataset was told of when they were drawn."""
+
+    takes_frame_count = True
+
+    def __init__(self) -> None:
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return 6
+
+    def __getitem__(self, item):
+        index, _ = item if isinstance(item, tuple) else (item, 1)
+        return {"index": torch.tensor(index), "epoch": torch.tensor(self.epoch)}
+
+
+@pytest.mark.parametrize("num_workers", [0, 1])
+@pytest.mark.parametrize("frames", [None, (1, 2)])
+def test_datasets_that_draw_per_epoch_hear_of_each_epoch_in_their_workers_too(num_workers, frames):
+    import lightning as L
+
+    seen = []
+
+    class Probe(L.LightningModule):
+        def __init__(self) -> None:
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(()))
+
+        def training_step(self, batch, _):
+            seen.append((self.current_epoch, set(batch["epoch"].tolist()), batch["index"].tolist()))
+            return self.w * 0.0 + self.w ** 2
+
+        def configure_optimizers(self):
+            return torch.optim.SGD(self.parameters(), lr=0.1)
+
+    dm = SceneDataModule(train=_EpochEcho(), frames=frames, max_images=2, batch_size=2, num_workers=num_workers)
+    trainer = L.Trainer(max_epochs=3, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, accelerator="cpu", devices=1, use_distributed_sampler=False)
+    trainer.fit(Probe(), datamodule=dm)
+    assert {epoch for epoch, _, _ in seen} == {0, 1, 2}
+    assert all(drawn == {epoch} for epoch, drawn, _ in seen), seen
+    # The batch sampler hears of the epoch too: each epoch its own order (Lightning sets only plain samplers').
+    orders = [[i for e, _, idx in seen if e == epoch for i in idx] for epoch in range(3)]
+    assert len({tuple(o) for o in orders}) == 3, orders

@@ -11,7 +11,7 @@ how many steps an epoch has.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import torch
 from torch.utils.data import DataLoader, Sampler
@@ -89,14 +89,30 @@ class ResumableDataLoader(DataLoader):
 
     Lightning stores ``state_dict()`` of stateful loaders; on ``fit --ckpt_path`` the restored count tells the
     batch sampler to skip the batches the interrupted run already trained on, so resuming is exact.
+    ``current_epoch``: returns the training epoch (Lightning's ``trainer.current_epoch``), given to the batch
+    sampler's and ``epoch_dataset``'s ``set_epoch`` when each epoch's iteration starts.
     """
 
-    def __init__(self, *args, **kwargs) -> None:
+    def __init__(self, *args, current_epoch: Callable[[], int | None] | None = None, epoch_dataset=None,
+                 **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self._consumed = 0
         self._resume_from = 0
+        self._current_epoch = current_epoch
+        self._epoch_dataset = epoch_dataset
 
     def __iter__(self):
+        # Lightning sets the epoch of a loader's `sampler` and of `batch_sampler.sampler`, never of a batch sampler
+        # itself: without this every epoch would replay epoch 0's batches. The body runs at the first batch, after
+        # Lightning has moved to the new epoch (a resumed run restores the epoch before its first batch too). A
+        # dataset that draws per epoch (lenses, frames, crops) hears of it here, in the main process, before the
+        # workers copy it (so they must not persist across epochs).
+        epoch = self._current_epoch() if self._current_epoch is not None else None
+        if epoch is not None:
+            if hasattr(self.batch_sampler, "set_epoch"):
+                self.batch_sampler.set_epoch(epoch)
+            if hasattr(self._epoch_dataset, "set_epoch"):
+                self._epoch_dataset.set_epoch(epoch)
         skip, self._resume_from = self._resume_from, 0
         if skip and hasattr(self.batch_sampler, "skip"):
             self.batch_sampler.skip = skip

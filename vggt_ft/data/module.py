@@ -131,6 +131,9 @@ class SceneDataModule(L.LightningDataModule):
             raise ValueError("SceneDataModule shards every split across ranks itself: build the Trainer with "
                              "use_distributed_sampler=False (vggt-ft sets it)")
 
+    def _current_epoch(self) -> int | None:
+        return self.trainer.current_epoch if self.trainer is not None else None
+
     def _rank(self) -> tuple[int, int]:
         trainer = self.trainer
         return (trainer.world_size, trainer.global_rank) if trainer is not None else (1, 0)
@@ -138,7 +141,11 @@ class SceneDataModule(L.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         dataset = self._require(self.train_set, "train")
         world, rank = self._rank()
-        common = dict(num_workers=self.num_workers, persistent_workers=self.num_workers > 0)
+        # Workers copy the dataset when an epoch starts; persistent ones would keep epoch 0's copy of a dataset that
+        # draws per epoch (``set_epoch``).
+        per_epoch = hasattr(dataset, "set_epoch")
+        common = dict(num_workers=self.num_workers, persistent_workers=self.num_workers > 0 and not per_epoch,
+                      current_epoch=self._current_epoch, epoch_dataset=dataset)
         if self.frames is None:
             # One "frame" per item and a budget of batch_size: fixed-size batches of plain indices.
             sampler = FrameBudgetBatchSampler(len(dataset), self.batch_size, (1, 1), seed=self.seed,
