@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import warnings
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -270,7 +269,7 @@ class FeatureCache:
     # -- reporting ----------------------------------------------------------------------------------------
     def summary(self) -> str:
         seen = self.epoch_hits + self.epoch_misses
-        return (f"feature cache {self.directory}: {self.epoch_hits} of {seen} samples read back this epoch, "
+        return (f"feature cache {self.directory}: {self.epoch_hits} of {seen} samples read back this epoch (training and validation), "
                 f"{self.written} entries written ({self.bytes_written / 2**20:.1f} MiB, {self.dtype_name}) by this "
                 "process")
 
