@@ -269,8 +269,8 @@ class FeatureCache:
     # -- reporting ----------------------------------------------------------------------------------------
     def summary(self) -> str:
         seen = self.epoch_hits + self.epoch_misses
-        return (f"feature cache {self.directory}: {self.epoch_hits} of {seen} samples read back this epoch (training and validation), "
-                f"{self.written} entries written ({self.bytes_written / 2**20:.1f} MiB, {self.dtype_name}) by this "
+        return (f"feature cache {self.directory}: {self.epoch_hits} of {seen} samples read back this epoch "
+                f"(training and validation), {self.written} entries written ({self.bytes_written / 2**20:.1f} MiB, {self.dtype_name}) by this "
                 "process")
 
     def new_epoch(self) -> None:
