@@ -270,8 +270,8 @@ class FeatureCache:
     def summary(self) -> str:
         seen = self.epoch_hits + self.epoch_misses
         return (f"feature cache {self.directory}: {self.epoch_hits} of {seen} samples read back this epoch "
-                f"(training and validation), {self.written} entries written ({self.bytes_written / 2**20:.1f} MiB, {self.dtype_name}) by this "
-                "process")
+                f"(training and validation), {self.written} entries written "
+                f"({self.bytes_written / 2**20:.1f} MiB, {self.dtype_name}) by this process")
 
     def new_epoch(self) -> None:
         """Restart the per-epoch counters (``epoch_hits``, ``epoch_misses``)."""
