@@ -3,6 +3,7 @@ policies, parameter groups, export, and DDP on CPU (gloo)."""
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
 import lightning as L
@@ -245,6 +246,35 @@ def test_warmup_then_cosine():
     assert lrs[4] == pytest.approx(0.5)
     assert lrs[9] == pytest.approx(0.5 * (0.1 + 0.9 * 0.5))
     assert lrs[14] == pytest.approx(0.05)
+
+
+_SCHEDULERS = {
+    "one_cycle": lambda opt: torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=1e-2, total_steps=12, pct_start=0.3),
+    "step": lambda opt: torch.optim.lr_scheduler.StepLR(opt, step_size=3, gamma=0.5),
+    "cosine": lambda opt: torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=10),
+    "lambda": lambda opt: torch.optim.lr_scheduler.LambdaLR(opt, lambda step: 1 / (step + 1)),
+    "plateau": lambda opt: torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=0),
+    "warmup_cosine": lambda opt: WarmupCosine(opt, warmup_steps=3, total_steps=12),
+}
+
+
+@pytest.mark.parametrize("name", sorted(_SCHEDULERS))
+def test_backbone_lr_mult_holds_under_every_scheduler(name):
+    task = GeometryTask(VGGTBackbone("tiny", trainable="full", verbose=False), backbone_lr_mult=0.1,
+                        optimizer=partial(torch.optim.AdamW, lr=1e-3), lr_scheduler=_SCHEDULERS[name])
+    config = task.configure_optimizers()
+    opt, sched = config["optimizer"], config["lr_scheduler"]["scheduler"]
+    lrs = {g["name"]: g for g in opt.param_groups}
+    history = []
+    for step in range(12):
+        history.append((lrs["backbone"]["lr"], lrs["heads"]["lr"]))
+        opt.step()
+        sched.step(1.0) if name == "plateau" else sched.step()
+    assert len({heads for _, heads in history}) > 1, "no schedule ran"
+    for backbone, heads in history:
+        assert backbone == pytest.approx(0.1 * heads, rel=1e-9)
+    if name == "one_cycle":
+        assert max(h for _, h in history) == pytest.approx(1e-2, rel=0.05)  # the heads peak at max_lr
 
 
 def test_grad_clip_prefix_that_selects_nothing_fails_before_training(tmp_path):

@@ -50,6 +50,34 @@ def param_groups(module: nn.Module, *, backbone_prefix: str = "backbone.",
     return groups
 
 
+# Per-group learning-rate entries a scheduler derives the lr from: the chainable schedulers step ``lr``, the closed
+# forms read ``initial_lr`` / ``base_lrs``, OneCycleLR interpolates between ``initial_lr``, ``max_lr`` and ``min_lr``
+# (which its scalar ``max_lr`` argument set alike for every group).
+_GROUP_LR_KEYS = ("lr", "initial_lr", "max_lr", "min_lr")
+
+
+def apply_lr_mults(optimizer: Optimizer, scheduler) -> None:
+    """Scale each parameter group's learning rate by its ``lr_mult`` under any torch scheduler, just built.
+
+    :class:`WarmupCosine` applies ``lr_mult`` itself; every other scheduler (OneCycleLR, StepLR, CosineAnnealingLR,
+    LambdaLR, ReduceLROnPlateau, ...) gets each group's lr entries and ``base_lrs`` multiplied once here, so a group
+    at ``lr_mult`` 0.1 runs the same schedule at a tenth of the rate. torch has no per-group multiplier of its own.
+    """
+    if isinstance(scheduler, WarmupCosine):
+        return
+    for i, group in enumerate(optimizer.param_groups):
+        mult = float(group.get("lr_mult", 1.0))
+        if mult == 1.0:
+            continue
+        for key in _GROUP_LR_KEYS:
+            if key in group:
+                group[key] = group[key] * mult
+        if hasattr(scheduler, "base_lrs"):
+            scheduler.base_lrs[i] = scheduler.base_lrs[i] * mult
+    if hasattr(scheduler, "_last_lr"):
+        scheduler._last_lr = [group["lr"] for group in optimizer.param_groups]
+
+
 class WarmupCosine(LambdaLR):
     """Linear warm-up (lr / warmup_steps at step 0, the full lr at step ``warmup_steps``), then cosine decay to
     ``min_lr_ratio`` x lr at ``total_steps``.

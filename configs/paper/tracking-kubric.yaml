@@ -41,11 +41,9 @@ model:
       init_args: {lr: 5.0e-4, weight_decay: 1.0e-5, eps: 1.0e-8}
     lr_scheduler:                  # CoTracker2's one-cycle schedule; called with the optimiser only, hence total_steps
       class_path: torch.optim.lr_scheduler.OneCycleLR
-      # A scalar max_lr sets EVERY parameter group's peak (OneCycleLR overwrites each group's lr and ignores the
-      # groups' lr_mult), so model.init_args.backbone_lr_mult has NO effect under this schedule: backbone and
-      # tracker share one learning rate, as in CoTracker2 (one group). A per-group max_lr list would need the
-      # number and order of the task's groups (2 to 4, by trainable policy), which this file cannot know; for a
-      # backbone multiplier use vggt_ft.optim.WarmupCosine, which applies each group's lr_mult.
+      # max_lr is the tracker's peak; each group's lr_mult scales its own (vggt_ft.optim.apply_lr_mults), so
+      # model.init_args.backbone_lr_mult gives the aggregator its share of this schedule. CoTracker2 trains one
+      # group at one rate: backbone_lr_mult 1.0 is that.
       init_args: {max_lr: 5.0e-4, total_steps: 50100, pct_start: 0.05, cycle_momentum: false,
                   anneal_strategy: linear}   # total_steps = trainer.max_steps + 100, as CoTracker2 sets it
     grad_clip: {"*": 10.0}         # one norm over all trainable parameters, as CoTracker2 clips

@@ -30,7 +30,7 @@ from vggt_ft.backbone.module import VGGTBackbone
 from vggt_ft.checkpointing import (SLIM_KEY, TASK_KEY, AtomicCheckpointIO, check_state_dict_fits, check_task_matches,
                                    fill_slim_state_dict, loading_source, slim_state_dict, task_class_path)
 from vggt_ft.io import remove_stale_temporaries
-from vggt_ft.optim import WarmupCosine, param_groups
+from vggt_ft.optim import WarmupCosine, apply_lr_mults, param_groups
 
 
 def default_optimizer(params: Iterable) -> torch.optim.Optimizer:
@@ -217,6 +217,7 @@ class TaskModule(L.LightningModule):
     def configure_optimizers(self):
         optimizer = self.optimizer_factory(param_groups(self, backbone_lr_mult=self.backbone_lr_mult))
         scheduler = self.scheduler_factory(optimizer)
+        apply_lr_mults(optimizer, scheduler)
         if isinstance(scheduler, WarmupCosine) and scheduler.total_steps is None:
             scheduler.set_total_steps(self._total_steps())
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
