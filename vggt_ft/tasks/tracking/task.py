@@ -26,6 +26,7 @@ from .cotracker import (
 from .features import VGGTTrackingFeatures
 from .losses import cotracker2_losses
 from .metrics import DEFAULT_VISIBILITY_THRESHOLD, TapVidMetrics
+from .protocol import EVAL_PROTOCOLS, support_queries
 from .render import compare_tracks
 
 
@@ -47,6 +48,16 @@ class TrackingTask(TaskModule):
             used on the frames before each query's frame.
         visibility_threshold: predicted visibility probabilities above it count as visible in the TAP-Vid metrics
             (default 0.9, CoTracker2's TAP-Vid evaluator; see :class:`TapVidMetrics`).
+        eval_protocol: how validation and test run the queries through the tracker (orthogonal to
+            ``query_mode``, which says which frames are scored). ``"joint"``: all of a video's queries together,
+            in one tracker call. ``"single_point"``: CoTracker2's published protocol
+            (:meth:`track_single_point`): each query alone on the clip cut at its frame, with ``local_grid``
+            and ``support_grid`` support points. Losses are computed on the joint pass either way.
+        support_grid, local_grid: sizes of the ``single_point`` support grids (CoTracker2: 5 and 8, i.e. 25
+            points over the frame and 64 around the query); 0 leaves one out.
+        local_extent: side of the local grid's square, pixels at the model resolution (CoTracker2: 50).
+        single_point_batch: ``single_point`` queries sharing a query frame run as this many independent batch
+            rows of one tracker call (speed only; 1 is CoTracker's one call per query).
         gamma: iteration weighting of the coordinate loss.
         vis_weight: weight of the visibility loss (CoTracker2: 10).
         vggt_size, max_frames_per_chunk: see :class:`VGGTTrackingFeatures`.
@@ -69,6 +80,8 @@ class TrackingTask(TaskModule):
     def __init__(self, backbone: VGGTBackbone, tracker: CoTrackerConfig | dict | None = None,
                  tracker_weights: str | None = None, train_iters: int = 4, eval_iters: int = 6,
                  query_mode: str = "first", visibility_threshold: float = DEFAULT_VISIBILITY_THRESHOLD,
+                 eval_protocol: str = "joint", support_grid: int = 5, local_grid: int = 8,
+                 local_extent: float = 50.0, single_point_batch: int = 16,
                  gamma: float = 0.8, vis_weight: float = 10.0,
                  vggt_size: tuple[int, int] | None = None, max_frames_per_chunk: int | None = None,
                  zero_init_updates: bool = True, num_example_frames: int = 4, **kwargs) -> None:
@@ -95,6 +108,14 @@ class TrackingTask(TaskModule):
                                              register_backbone=False)
         self.train_iters, self.eval_iters = int(train_iters), int(eval_iters)
         self.query_mode = query_mode
+        if eval_protocol not in EVAL_PROTOCOLS:
+            raise ValueError(f"eval_protocol: expected one of {EVAL_PROTOCOLS}, got {eval_protocol!r}")
+        if min(support_grid, local_grid) < 0 or single_point_batch < 1 or not local_extent > 0:
+            raise ValueError(f"support_grid / local_grid must be >= 0, single_point_batch >= 1 and local_extent "
+                             f"> 0, got {support_grid}, {local_grid}, {single_point_batch}, {local_extent}")
+        self.eval_protocol = eval_protocol
+        self.support_grid, self.local_grid = int(support_grid), int(local_grid)
+        self.local_extent, self.single_point_batch = float(local_extent), int(single_point_batch)
         self.visibility_threshold = float(visibility_threshold)
         self.gamma, self.vis_weight = float(gamma), float(vis_weight)
         self.num_example_frames = int(num_example_frames)
@@ -128,7 +149,7 @@ class TrackingTask(TaskModule):
                              f"query_mode={self.query_mode!r} (model.init_args.query_mode); set both to the same "
                              "mode")
 
-    def _track(self, video: Tensor, queries: Tensor, iters: int, return_all: bool, keep: Tensor | None):
+    def _track(self, video: Tensor, queries: Tensor, iters: int, keep: Tensor | None, return_all: bool = False):
         """The tracker at the model resolution on the tracks ``keep`` ``[B, N]`` marks (None: all).
 
         Feature maps are computed once for the batch; the tracker runs on the kept tracks only (one call when
@@ -194,30 +215,94 @@ class TrackingTask(TaskModule):
         Returns ``(tracks [B, T, N, 2] pixels of video, visibility [B, T, N] probabilities)``, plus the tracker's
         :class:`WindowPredictions` (at the model resolution) when ``return_all``.
         """
-        H, W = video.shape[-2:]
         iters = self.eval_iters if iters is None else iters
-        scale = self._scale((H, W), video.device).to(queries.dtype)
-        size = self.tracker_config.model_resolution
-        if (H, W) != size:
-            B, T = video.shape[:2]
-            video = F.interpolate(video.flatten(0, 1), size=size, mode="bilinear",
-                                  align_corners=True).unflatten(0, (B, T))
-        queries = torch.cat([queries[..., :1], queries[..., 1:] * scale], dim=-1)
+        video, queries, scale = self._to_model_resolution(video, queries)
         keep = None if track_valid is None else track_valid.to(device=video.device, dtype=torch.bool)
-        out = self._track(video, queries, iters, return_all, keep)
+        out = self._track(video, queries, iters, keep, return_all=return_all)
         tracks, vis = out[0], out[1]
         if backward_tracking:
             tracks, vis = self._with_backward(video, queries, tracks, vis, iters, keep)
         tracks = tracks / scale.to(tracks.dtype)
         return (tracks, vis, *out[2:])
 
+    def _to_model_resolution(self, video: Tensor, queries: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``video`` ``[B, T, 3, H, W]`` resized to the model resolution (bilinear, corners aligned, as
+        CoTracker's evaluator), ``queries`` ``[B, N, 3]`` scaled with it, and the ``[2]`` (x, y) scale."""
+        H, W = video.shape[-2:]
+        scale = self._scale((H, W), video.device).to(queries.dtype)
+        size = tuple(self.tracker_config.model_resolution)
+        if (H, W) != size:
+            B, T = video.shape[:2]
+            video = F.interpolate(video.flatten(0, 1), size=size, mode="bilinear",
+                                  align_corners=True).unflatten(0, (B, T))
+        return video, torch.cat([queries[..., :1], queries[..., 1:] * scale], dim=-1), scale
+
+    @torch.no_grad()
+    def track_single_point(self, video: Tensor, queries: Tensor, iters: int | None = None,
+                           track_valid: Tensor | None = None, backward_tracking: bool = False) -> tuple[Tensor, Tensor]:
+        """CoTracker2's TAP-Vid protocol (its ``EvaluationPredictor`` with ``single_point=True``): each query
+        tracked alone, on the clip cut at its frame, with its support points (:mod:`.protocol`).
+
+        ``video`` ``[B, T, 3, H, W]`` in [0, 1], ``queries`` ``[B, N, 3]`` (t frame index, x, y pixels of
+        ``video``); ``track_valid`` ``[B, N]`` bool as in :meth:`forward`. ``backward_tracking``: frames before
+        each query take the re-reversed predictions of the same protocol on the reversed video (CoTracker's
+        strided evaluation). Without it those frames hold the query position, visibility 0 (CoTracker leaves
+        zeros; TAP-Vid's "first" mode does not score them). Queries within ``window_len // 2`` frames of the
+        end (a clip too short for one window) keep their query position, visibility 0, on every frame.
+
+        Returns ``(tracks [B, T, N, 2] pixels (x, y) of video, visibility [B, T, N] probabilities)``.
+        """
+        iters = self.eval_iters if iters is None else iters
+        video, queries, scale = self._to_model_resolution(video, queries)
+        keep = None if track_valid is None else track_valid.to(device=video.device, dtype=torch.bool)
+        tracks, vis = self._single_point(video, queries, iters, keep)
+        if backward_tracking:
+            tracks, vis = self._with_backward(video, queries, tracks, vis, iters, keep, self._single_point)
+        return tracks / scale.to(tracks.dtype), vis
+
+    def _single_point(self, video: Tensor, queries: Tensor, iters: int, keep: Tensor | None) -> tuple[Tensor, Tensor]:
+        """:meth:`track_single_point` at the model resolution (``video`` and ``queries`` already there)."""
+        B, T = video.shape[:2]
+        N = queries.shape[1]
+        hw = tuple(self.tracker_config.model_resolution)
+        tracks = queries[:, None, :, 1:].float().expand(B, T, N, 2).clone()
+        vis = torch.zeros((B, T, N), device=video.device)
+        frames = queries[..., 0].round().long()
+        for b in range(B):
+            rows = torch.arange(N, device=video.device) if keep is None else keep[b].nonzero().flatten()
+            bad = rows[(frames[b, rows] < 0) | (frames[b, rows] >= T)]
+            if bad.numel():
+                raise ValueError(f"queries: query frame {int(frames[b, bad[0]])} of track {int(bad[0])} (video "
+                                 f"{b}) is outside the video's {T} frames")
+            for t in frames[b, rows].unique().tolist():
+                if not self.tracker.window_starts(T - t):
+                    # A clip of at most window_len // 2 frames holds no window: CoTracker returns (0, 0) at
+                    # visibility 0.5 there; the query position (visibility 0) is kept instead.
+                    continue
+                # The features depend on the clip alone (VGGT's reference frame becomes the query's frame), so
+                # queries sharing a frame share them; each query is its own batch row of the tracker.
+                clip = video[b:b + 1, t:]
+                pad = self.tracker.padded_length(T - t) - (T - t)
+                if pad:
+                    clip = torch.cat([clip, clip[:, -1:].expand(-1, pad, -1, -1, -1)], dim=1)
+                fmaps = self.features(clip).float()
+                for chunk in rows[frames[b, rows] == t].split(self.single_point_batch):
+                    q = torch.stack([support_queries(queries[b, n, 1:].float(), hw, self.support_grid,
+                                                     self.local_grid, self.local_extent) for n in chunk.tolist()])
+                    out_tracks, out_vis = self.tracker.forward_fmaps(fmaps.expand(len(chunk), -1, -1, -1, -1), q,
+                                                                     T - t, iters=iters)
+                    tracks[b, t:, chunk] = out_tracks[:, :, 0].transpose(0, 1).to(tracks.dtype)
+                    vis[b, t:, chunk] = out_vis[:, :, 0].transpose(0, 1).to(vis.dtype)
+        return tracks, vis
+
     def _with_backward(self, video: Tensor, queries: Tensor, tracks: Tensor, vis: Tensor, iters: int,
-                       keep: Tensor | None) -> tuple[Tensor, Tensor]:
+                       keep: Tensor | None, track=None) -> tuple[Tensor, Tensor]:
         """CoTracker's ``_compute_backward_tracks``: the reversed clip, queries at ``T - 1 - t``, re-reversed
-        predictions on the frames strictly before each query's frame."""
+        predictions on the frames strictly before each query's frame (``track``: the tracking function at the
+        model resolution, :meth:`_track` by default)."""
         T = video.shape[1]
         inv_queries = torch.cat([(T - 1) - queries[..., :1], queries[..., 1:]], dim=-1)
-        inv_tracks, inv_vis = self._track(video.flip(1), inv_queries, iters, False, keep)
+        inv_tracks, inv_vis = (track or self._track)(video.flip(1), inv_queries, iters, keep)
         before = torch.arange(T, device=video.device)[None, :, None] < queries[:, None, :, 0]  # [B, T, N]
         tracks = torch.where(before[..., None], inv_tracks.flip(1).to(tracks.dtype), tracks)
         vis = torch.where(before, inv_vis.flip(1).to(vis.dtype), vis)
@@ -242,6 +327,11 @@ class TrackingTask(TaskModule):
                                   batch["queries"][..., 0], self.tracker_config.window_len, gamma=self.gamma,
                                   vis_weight=self.vis_weight, vis_from_logits=True)
         losses = {"loss": terms["total"], "flow": terms["flow"], "visibility": terms["visibility"]}
+        if stage in ("val", "test") and self.eval_protocol == "single_point":
+            # The metrics take CoTracker2's published protocol; the losses above stay the joint pass's, which is
+            # what training optimises.
+            tracks, visibility = self.track_single_point(batch["video"], batch["queries"], iters=iters,
+                                                         track_valid=track_valid, backward_tracking=backward)
         return losses, {"tracks": tracks, "visibility": visibility}
 
     def update_metrics(self, batch: dict, outputs: dict, stage: str) -> None:
