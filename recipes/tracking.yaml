@@ -9,6 +9,13 @@
 #   vggt-ft fit tracking configs/paper/tracking-kubric.yaml --trainer.devices 8
 #   vggt-ft test tracking configs/paper/tracking-kubric.yaml --ckpt_path runs/tracking/checkpoints/last.ckpt
 #   vggt-ft predict tracking --ckpt_path runs/tracking/checkpoints/last.ckpt   # tracks (.npz) + MP4s
+#   vggt-ft predict tracking --ckpt_path runs/tracking/checkpoints/last.ckpt \
+#       --data.init_args.predict.class_path=vggt_ft.tasks.tracking.VideoQueries \
+#       --data.init_args.predict.init_args.paths=my_video.mp4 --data.init_args.predict.init_args.queries=queries.txt
+#     # your video (or frames folder); queries.txt: 't x y' rows, pixels of the video (or .csv / .npy [N, 3]);
+#     # without queries a grid_size x grid_size grid on frame 0. Out: <run>/predictions/my_video.{npz,mp4}
+#   vggt-ft test tracking configs/paper/tracking-kubric.yaml configs/paper/tapvid-table8.yaml --ckpt_path ...
+#     # TAP-Vid in CoTracker2's protocol (each query alone with support points), as the paper's Table 8
 
 seed_everything: 0
 
@@ -39,6 +46,8 @@ model:
     query_mode: first              # TAP-Vid evaluation mode: queries at each track's first visible frame; or
                                    # strided (every 5th frame, earlier frames tracked backward, as CoTracker);
                                    # must equal the evaluation data's query_mode (checked per batch)
+    eval_protocol: joint           # joint: a video's queries tracked together; single_point: CoTracker2's
+                                   # published protocol, each query alone with support points (tapvid-table8.yaml)
     visibility_threshold: 0.9      # visible where p > 0.9 in the metrics: CoTracker2's TAP-Vid evaluator's thr
     max_frames_per_chunk: null     # frames per VGGT pass; later chunks repeat frame 0 as their reference
     optimizer:

@@ -26,8 +26,8 @@ from vggt_ft.images import read_image_file
 from vggt_ft.io import predictions_dir, save_npz_atomic, write_mp4
 from vggt_ft.loggers import to_uint8
 
-__all__ = ["TrackWriter", "VideoQueries", "compare_tracks", "draw_tracks", "grid_queries", "read_video",
-           "track_colors", "write_mp4"]
+__all__ = ["TrackWriter", "VideoQueries", "compare_tracks", "draw_tracks", "grid_queries", "read_queries",
+           "read_video", "track_colors", "write_mp4"]
 
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 _GT, _PRED = (40, 220, 40), (235, 40, 40)  # RGB
@@ -161,20 +161,59 @@ def grid_queries(grid_size: int, image_hw: tuple[int, int], frame: int = 0) -> t
     return torch.stack([t, xs, ys], dim=-1).reshape(-1, 3)
 
 
+def read_queries(path: str | os.PathLike) -> np.ndarray:
+    """``[N, 3]`` float64 query rows ``(t, x, y)`` from a file: ``t`` a frame index (0 = the first frame read),
+    ``x, y`` pixels of the original video (pixel centres at integers).
+
+    ``.npy``: an ``[N, 3]`` array. ``.txt`` / ``.csv`` (or any other suffix): one ``t x y`` row per line,
+    separated by spaces, tabs or commas; blank lines and lines starting with ``#`` are skipped, and a first line
+    ``t,x,y`` (a CSV header) is allowed.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"queries file not found: {path} (expected .npy [N, 3] or text rows 't x y')")
+    if path.suffix.lower() == ".npy":
+        rows = np.load(path, allow_pickle=False)
+    else:
+        parsed = []
+        for number, line in enumerate(path.read_text().splitlines(), start=1):
+            fields = line.replace(",", " ").split()
+            if not fields or fields[0].startswith("#") or (not parsed and fields == ["t", "x", "y"]):
+                continue
+            try:
+                values = [float(v) for v in fields]
+            except ValueError:
+                values = []
+            if len(values) != 3:
+                raise ValueError(f"{path}:{number}: expected a row 't x y' (frame index, x and y pixels), got "
+                                 f"{line.strip()!r}")
+            parsed.append(values)
+        rows = np.asarray(parsed, dtype=np.float64).reshape(-1, 3)
+    rows = np.asarray(rows, dtype=np.float64)
+    if rows.ndim != 2 or rows.shape[1] != 3 or len(rows) == 0:
+        raise ValueError(f"{path}: expected queries [N >= 1, 3] as (t, x, y), got shape {rows.shape}")
+    if not np.isfinite(rows).all() or (rows[:, 0] != np.round(rows[:, 0])).any():
+        raise ValueError(f"{path}: query rows must be finite and t a whole frame index")
+    return rows
+
+
 class VideoQueries(Dataset):
-    """Videos to track, each with a grid of query points: ``{"video": [T, 3, H, W] in [0, 1], "queries":
-    [grid_size**2, 3], "name"}`` (the tracking sample's keys, without ground truth).
+    """Videos to track, with a grid of query points or the queries of a file: ``{"video": [T, 3, H, W] in
+    [0, 1], "queries": [N, 3] (t, x, y) pixels of these frames, "video_size": [2] (H, W) of the file's frames,
+    "name"}`` (the tracking sample's keys, without ground truth).
 
     Args:
-        paths: a video file or a folder of frames, or a list of them.
-        grid_size: queries per side, on frame ``query_frame``.
+        paths: a video file (anything OpenCV reads: .mp4, .avi, ...) or a folder of frames, or a list of them.
+        grid_size: queries per side of a grid on frame ``query_frame`` (used without ``queries``).
+        queries: a file of ``t x y`` rows (:func:`read_queries`), pixels of the original video, used for every
+            path; the task's predictions come back in those pixels too (:class:`TrackWriter`).
         resize: ``(H, W)`` to resize the frames to (``None``: as read); the tracker's model resolution is
             applied inside the task, so this only bounds memory.
         max_frames: read at most this many frames.
     """
 
     def __init__(self, paths: str | Sequence[str], grid_size: int = 10, resize: Sequence[int] | None = None,
-                 max_frames: int | None = None, query_frame: int = 0) -> None:
+                 max_frames: int | None = None, query_frame: int = 0, queries: str | None = None) -> None:
         self.paths = [Path(paths)] if isinstance(paths, (str, os.PathLike)) else [Path(p) for p in paths]
         if not self.paths:
             raise ValueError("paths: expected at least one video file or frames folder")
@@ -182,6 +221,8 @@ class VideoQueries(Dataset):
             raise ValueError(f"grid_size must be >= 1, got {grid_size}")
         self.grid_size, self.max_frames, self.query_frame = int(grid_size), max_frames, int(query_frame)
         self.resize = None if resize is None else (int(resize[0]), int(resize[1]))
+        self.queries_path = None if queries is None else Path(queries)
+        self.query_rows = None if queries is None else read_queries(queries)
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -189,6 +230,7 @@ class VideoQueries(Dataset):
     def __getitem__(self, index: int) -> dict[str, Any]:
         path = self.paths[index]
         frames = read_video(path, self.max_frames)
+        size = frames.shape[1:3]  # (H, W) of the file's frames: the queries file's and the outputs' pixels
         if not 0 <= self.query_frame < len(frames):
             raise ValueError(f"query_frame {self.query_frame} is outside {path}'s {len(frames)} frames")
         if self.resize is not None and frames.shape[1:3] != self.resize:
@@ -197,8 +239,18 @@ class VideoQueries(Dataset):
             frames = np.stack([cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
                                for f in frames])
         video = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
-        return {"video": video, "queries": grid_queries(self.grid_size, frames.shape[1:3], self.query_frame),
-                "name": path.stem}
+        if self.query_rows is None:
+            queries = grid_queries(self.grid_size, frames.shape[1:3], self.query_frame)
+        else:
+            bad = np.flatnonzero((self.query_rows[:, 0] < 0) | (self.query_rows[:, 0] >= len(frames)))
+            if bad.size:
+                raise ValueError(f"{self.queries_path}: query {bad[0]} is on frame {int(self.query_rows[bad[0], 0])}, "
+                                 f"outside {path}'s {len(frames)} frames")
+            scale = np.array([frames.shape[2] / size[1], frames.shape[1] / size[0]])
+            # Pixel centres at integers: a resize by s maps x to (x + 0.5) s - 0.5.
+            xy = (self.query_rows[:, 1:] + 0.5) * scale - 0.5
+            queries = torch.from_numpy(np.concatenate([self.query_rows[:, :1], xy], axis=1)).float()
+        return {"video": video, "queries": queries, "video_size": torch.tensor(size), "name": path.stem}
 
 
 # ----------------------------------------------------------------------------------------------------- outputs
@@ -209,8 +261,10 @@ def _safe_name(name: str) -> str:
 
 
 class TrackWriter(BasePredictionWriter):
-    """Writes each predicted video as ``<out_dir>/<name>.npz`` (``tracks [T, N, 2]`` pixels, ``visibility [T, N]``
-    probabilities, ``queries [N, 3]``, plus ``gt_tracks`` / ``gt_visibility`` when the batch has ground truth)
+    """Writes each predicted video as ``<out_dir>/<name>.npz`` (``tracks [T, N, 2]`` pixels (x, y),
+    ``visibility [T, N]`` probabilities, ``queries [N, 3]`` (t, x, y), plus ``gt_tracks`` / ``gt_visibility`` when
+    the batch has ground truth; with a ``video_size`` ``[2]`` (H, W) in the batch, as :class:`VideoQueries`
+    gives, tracks and queries are in pixels of that original video and ``video_size`` is saved)
     and ``<out_dir>/<name>.mp4`` (the tracks drawn on the frames).
 
     Args:
@@ -237,6 +291,17 @@ class TrackWriter(BasePredictionWriter):
             stem = predictions_dir(self.out_dir, trainer) / _safe_name(name)
             arrays = {"tracks": prediction["tracks"][b], "visibility": prediction["visibility"][b],
                       "queries": batch["queries"][b]}
+            frame_tracks = arrays["tracks"]  # pixels of the frames the tracker saw: the overlay's
+            if "video_size" in batch:
+                # Back to the pixels of the user's video (VideoQueries may have resized its frames).
+                H0, W0 = (int(v) for v in batch["video_size"][b])
+                h, w = batch["video"].shape[-2:]
+                scale = torch.tensor([W0 / w, H0 / h], device=arrays["tracks"].device)
+                to_video = lambda xy: (xy.float() + 0.5) * scale.to(xy.device) - 0.5  # noqa: E731
+                queries = arrays["queries"]
+                arrays.update(tracks=to_video(arrays["tracks"]),
+                              queries=torch.cat([queries[:, :1].float(), to_video(queries[:, 1:])], dim=1),
+                              video_size=batch["video_size"][b])
             if "tracks" in batch:
                 arrays.update(gt_tracks=batch["tracks"][b], gt_visibility=batch["visibility"][b])
             arrays = {k: v.detach().float().cpu().numpy() if v.dtype != torch.bool else v.cpu().numpy()
@@ -246,6 +311,6 @@ class TrackWriter(BasePredictionWriter):
             if self.write_video:
                 H = batch["video"].shape[-2]
                 scale = self.scale if self.scale is not None else max(1.0, float(np.ceil(256 / H)))
-                frames = draw_tracks(batch["video"][b], arrays["tracks"], arrays["visibility"], trail=self.trail,
-                                     scale=scale)
+                frames = draw_tracks(batch["video"][b], frame_tracks.detach().float().cpu().numpy(),
+                                     arrays["visibility"], trail=self.trail, scale=scale)
                 self.written.append(write_mp4(stem.with_suffix(".mp4"), frames, self.fps))
