@@ -30,7 +30,7 @@ model:
       class_path: vggt_ft.optim.WarmupCosine
       init_args: {warmup_steps: 500, min_lr_ratio: 2.0e-4}
     backbone_lr_mult: 2.0
-    distortion_gain: 1.0               # VGGT-1B's head moves k ~0.03 per step at gain 10 (see DistortionHead)
+    distortion_gain: 1.0               # VGGT-1B's head (hidden 512) would move theta_d(90)/theta ~0.1 a step at 10
     grad_clip:                         # replaces the recipe's: every trained module at norm 1.0
       backbone.model.aggregator: 1.0   # the LoRA adapters
       backbone.model.camera_head: 1.0

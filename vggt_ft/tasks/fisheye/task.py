@@ -51,15 +51,19 @@ _SUPERVISION = ("ground_truth", "teacher")
 
 class DistortionHead(nn.Module):
     """Kannala-Brandt ``k1..k4 [B, S, 4]`` from camera tokens ``[B, S, 2C]`` (the last aggregated layer's token 0,
-    which VGGT's camera head reads): the pinhole-imitating coefficients plus ``gain`` times an MLP correction whose
-    last layer starts at zero.
+    which VGGT's camera head reads): the pinhole-imitating coefficients plus an MLP correction whose last layer
+    starts at zero, each coefficient's share scaled by ``gain / theta_ref ** (2 j)`` (``theta_ref`` = 90 degrees).
 
-    ``gain``: how fast the coefficients move. Adam's first steps on the zero-initialised last layer move each output
-    by about ``gain * lr * |h|_1`` (``h`` the hidden activations: all weights step by ``lr`` in the same direction).
-    A fisheye lens's coefficients lie 0.02-0.33 from the pinhole ones (k1 of an equidistant lens is 1/3 away).
-    Measured: the tiny model from scratch (hidden 32, lr 1e-3 .. 2e-3) learns the lens within the recipe's steps
-    with gain 10; VGGT-1B's head (hidden 512) moves k by ~0.03 per step at lr 5e-5 with gain 10, too fast for
-    k4 (it multiplies theta^9), so the paper preset sets gain 1.
+    Why the per-coefficient scale: ``k_j`` multiplies ``theta ** (2 j + 1)``, so the same step in k4 moves a ray at
+    110 degrees ~50x more than one in k1 would. Scaled this way a unit of the MLP's output moves
+    ``theta_d(90 deg) / theta`` by ``gain`` whichever coefficient it reaches, and k4 no longer turns optimiser noise
+    into degrees of ray error at the image border.
+
+    ``gain``: how fast the lens moves. Adam's first steps on the zero-initialised last layer move each output by
+    about ``lr * |h|_1`` (``h`` the hidden activations: all weights step by ``lr`` in the same direction). A
+    fisheye lens's ``theta_d(90 deg) / theta`` lies 0.01-0.4 from the pinhole-imitating one's. The tiny model from
+    scratch (hidden 32, lr 2e-3) learns with gain 10; VGGT-1B's head (hidden 512, lr 5e-5) would move it ~0.1 a
+    step at gain 10 (0.003 per output), so the paper preset sets 1.
     """
 
     def __init__(self, dim_in: int, hidden: int | None = None, gain: float = 10.0) -> None:
@@ -71,9 +75,11 @@ class DistortionHead(nn.Module):
         nn.init.zeros_(self.mlp[-1].weight)
         nn.init.zeros_(self.mlp[-1].bias)
         self.register_buffer("prior", torch.tensor(PINHOLE_AS_KANNALA_BRANDT), persistent=False)
+        powers = torch.arange(1, 5, dtype=torch.float32) * 2
+        self.register_buffer("scale", self.gain * (math.pi / 2) ** -powers, persistent=False)
 
     def forward(self, camera_tokens: Tensor) -> Tensor:
-        return self.prior + self.gain * self.mlp(self.norm(camera_tokens))
+        return self.prior + self.scale * self.mlp(self.norm(camera_tokens))
 
 
 def lens_from_predictions(pose_enc: Tensor, distortion: Tensor, image_hw: tuple[int, int]) -> Tensor:
