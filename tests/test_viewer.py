@@ -169,7 +169,7 @@ def _screenshot(browser: str, url: str, path: Path) -> np.ndarray:
     # --no-sandbox: CI runs as root; swiftshader: software WebGL, no GPU needed.
     result = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-dev-shm-usage",
                              "--enable-unsafe-swiftshader", "--use-angle=swiftshader", f"--user-data-dir={profile}",
-                             "--window-size=800,600", "--virtual-time-budget=10000", f"--screenshot={path}", url],
+                             "--window-size=1280,720", "--virtual-time-budget=10000", f"--screenshot={path}", url],
                             capture_output=True, text=True, timeout=120)
     assert path.is_file(), f"no screenshot (exit {result.returncode}):\n{result.stderr[-2000:]}"
     return np.asarray(Image.open(path).convert("RGB"))
@@ -211,12 +211,13 @@ def test_the_page_shows_the_points_and_the_slider_reaches_the_browser(tmp_path):
         shot = _screenshot(browser, f"http://127.0.0.1:{port}/", tmp_path / "default.png")
         assert shot.std() > 5, "a blank page"
         red, green = _colour_fraction(shot, 0), _colour_fraction(shot, 1)
-        # Measured: red 0.15, green 0.0004 (edge pixels) at 800x600, the plane seen from behind frame 0's camera.
+        # Measured: red 0.11, green 0 at 1280x720, the plane seen from behind frame 0's camera (wide enough that the
+        # control panel, top right, covers none of it: its height changes while the page settles).
         assert red > 0.05 and green < 0.005, (red, green)
         viewer.conf_slider.value = 0  # as a user drags it: every point, the unconfident green half too
         shot = _screenshot(browser, f"http://127.0.0.1:{port}/", tmp_path / "all.png")
         red, green = _colour_fraction(shot, 0), _colour_fraction(shot, 1)
-        assert red > 0.05 and green > 0.05, (red, green)  # measured: 0.15 and 0.10
+        assert red > 0.05 and green > 0.05, (red, green)  # measured: 0.10 and 0.10
     finally:
         viewer.stop()
 
