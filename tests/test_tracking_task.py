@@ -473,7 +473,9 @@ def test_learning_beats_points_do_not_move(tmp_path):
     Scored on the 8 scenes it trains on: this shows the whole pipeline (features, tracker, losses, optimiser)
     learns, not that it generalises. On held-out scenes (another seed) the tiny model trained for a CPU test
     does not yet beat the baseline (measured: delta_avg 0.211 vs 0.203 with rigid motion and 64 training scenes,
-    0.286 vs 0.291 with camera motion only).
+    0.286 vs 0.291 with camera motion only). Issue 13 is open: ``benchmarks/tracking_learning.py`` measures the
+    held-out check (rigid and deforming scenes, seeds never trained on); no CPU-minutes setting tried so far
+    beats the baseline there by 0.05 (see the recipe's header), so this test keeps the fixed-set check.
     """
     L.seed_everything(0)
     scenes = _Cached(SyntheticTracks(8, num_frames=8, height=56, width=56, num_tracks=16, motion="rigid", seed=0))

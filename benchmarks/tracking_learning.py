@@ -1,0 +1,172 @@
+"""Learning check of the tracking task on held-out synthetic scenes, against "points do not move".
+
+    OMP_NUM_THREADS=1 python benchmarks/tracking_learning.py [--steps 300] [--train-scenes 256] [--size 56]
+
+Trains a TrackingTask (tiny VGGT backbone from random init, a small CoTracker2) on ``--train-scenes`` synthetic
+scenes (seeds 0..), then scores TAP-Vid AJ / delta_avg / OA on ``--eval-scenes`` held-out scenes (seeds 100000..,
+never trained on) with rigid and with deforming motion, beside the "points do not move" baseline (each query's
+position copied to every frame) on the same scenes. Also prints the training loss at the start and at the end,
+and, with ``--train-eval``, the metrics on the first training scenes (over- vs under-fitting).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from functools import partial
+
+import lightning as L
+import torch
+import yaml
+from torch.utils.data import Dataset
+
+from vggt_ft.backbone import VGGTBackbone
+from vggt_ft.backbone.config import PRESETS_DIR
+from vggt_ft.data import SceneDataModule
+from vggt_ft.optim import WarmupCosine
+from vggt_ft.tasks.tracking import SyntheticTracks, TapVidMetrics, TrackingTask
+
+QUIET = dict(logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+             accelerator="cpu", devices=1)
+HELD_OUT_SEED = 100000
+
+
+class Cached(Dataset):
+    """A fixed, pre-rendered list of samples (rendering is the costly part of an item)."""
+
+    def __init__(self, dataset) -> None:
+        self.items = [dataset[i] for i in range(len(dataset))]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, index: int) -> dict:
+        return self.items[index]
+
+
+def static_baseline(dataset: Cached) -> dict:
+    """TAP-Vid metrics of "points do not move": each query's position copied to every frame."""
+    metric = TapVidMetrics("first")
+    for s in dataset.items:
+        keep = s["valid"].any(0)
+        q, T = s["queries"][keep][None], s["tracks"].shape[0]
+        metric.update(q, s["tracks"][:, keep][None], (s["visibility"] & s["valid"])[:, keep][None],
+                      q[:, None, :, 1:].expand(1, T, -1, -1), torch.ones(1, T, int(keep.sum())),
+                      image_size=tuple(s["video"].shape[-2:]))
+    return {k: float(v) for k, v in metric.compute().items()}
+
+
+class LossLog(L.Callback):
+    def __init__(self) -> None:
+        self.losses: list[float] = []
+
+    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
+        loss = outputs["loss"] if isinstance(outputs, dict) else outputs
+        if loss is not None:
+            self.losses.append(float(loss))
+
+
+def build(args) -> TrackingTask:
+    torch.manual_seed(args.seed)
+    config = "tiny"
+    if args.patch_embed != "dinov2":  # the tiny preset with a plain patch conv in place of its 2-block DINOv2
+        config = yaml.safe_load((PRESETS_DIR / "tiny.yaml").read_text())
+        config["patch_embed"] = {**config["patch_embed"], "kind": args.patch_embed}
+    backbone = VGGTBackbone(config, heads=["track_features"], trainable=args.trainable, verbose=False)
+    tracker = dict(window_len=args.window_len, stride=4, model_resolution=(args.size, args.size),
+                   num_virtual_tracks=args.virtual_tracks, hidden_size=args.hidden, num_heads=4,
+                   space_depth=args.depth, time_depth=args.depth, latent_dim=args.latent_dim)
+    vggt_size = (args.vggt_size, args.vggt_size) if args.vggt_size else None
+    return TrackingTask(backbone, tracker=tracker, vggt_size=vggt_size, train_iters=args.train_iters,
+                        eval_iters=args.eval_iters,
+                        vis_weight=args.vis_weight,
+                        optimizer=partial(torch.optim.AdamW, lr=args.lr, weight_decay=1e-5),
+                        lr_scheduler=partial(WarmupCosine, warmup_steps=args.warmup, min_lr_ratio=0.05),
+                        grad_clip={"*": 10.0}, log_images_every_n_epochs=0)
+
+
+def scenes(args, n: int, seed: int, motion: str) -> Cached:
+    kwargs = dict(num_frames=args.frames, height=args.size, width=args.size, num_tracks=args.tracks)
+    return Cached(SyntheticTracks(n, motion=motion, seed=seed, **kwargs))
+
+
+def score(task: TrackingTask, data: Cached) -> dict:
+    dm = SceneDataModule(train=data, test=data, frames=None, batch_size=2)
+    (result,) = L.Trainer(**QUIET).test(task, datamodule=dm, verbose=False)
+    return {k: result[f"test/{k}"] for k in ("AJ", "delta_avg", "OA")}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--train-scenes", type=int, default=256)
+    p.add_argument("--train-motion", default="rigid", help="rigid, deform, or mix (half each)")
+    p.add_argument("--eval-scenes", type=int, default=16)
+    p.add_argument("--size", type=int, default=56, help="frame side (multiple of 14) and model resolution")
+    p.add_argument("--frames", type=int, default=8)
+    p.add_argument("--tracks", type=int, default=32)
+    p.add_argument("--batch-size", type=int, default=2)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--warmup", type=int, default=20)
+    p.add_argument("--vggt-size", type=int, default=0, help="side VGGT runs at (0: the frame side)")
+    p.add_argument("--patch-embed", default="dinov2", help="the tiny backbone's patch embedding: dinov2 or conv")
+    p.add_argument("--trainable", default="full", help="the backbone's policy: full, frozen, ...")
+    p.add_argument("--window-len", type=int, default=8)
+    p.add_argument("--hidden", type=int, default=64)
+    p.add_argument("--depth", type=int, default=1, help="space and time blocks")
+    p.add_argument("--latent-dim", type=int, default=32)
+    p.add_argument("--virtual-tracks", type=int, default=8)
+    p.add_argument("--train-iters", type=int, default=4)
+    p.add_argument("--eval-iters", type=int, default=6)
+    p.add_argument("--vis-weight", type=float, default=1.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--train-eval", action="store_true", help="also score the first --eval-scenes training scenes")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    L.seed_everything(args.seed, verbose=False)
+
+    start = time.perf_counter()
+    if args.train_motion == "mix":
+        half = args.train_scenes // 2
+        a, b = scenes(args, half, 0, "rigid"), scenes(args, args.train_scenes - half, 50000, "deform")
+        train = Cached.__new__(Cached)
+        train.items = a.items + b.items
+    else:
+        train = scenes(args, args.train_scenes, 0, args.train_motion)
+    held_out = {m: scenes(args, args.eval_scenes, HELD_OUT_SEED, m) for m in ("rigid", "deform")}
+    print(f"rendered {len(train)} training and {2 * args.eval_scenes} held-out scenes in "
+          f"{time.perf_counter() - start:.0f} s")
+
+    task = build(args)
+    results = {f"{m} held-out": {"static": static_baseline(d), "step 0": score(task, d)} for m, d in held_out.items()}
+    log = LossLog()
+    dm = SceneDataModule(train=train, frames=None, batch_size=args.batch_size)
+    start = time.perf_counter()
+    L.Trainer(max_steps=args.steps, limit_val_batches=0, num_sanity_val_steps=0, callbacks=[log],
+              **QUIET).fit(task, datamodule=dm)
+    train_s = time.perf_counter() - start
+    for m, d in held_out.items():
+        results[f"{m} held-out"]["trained"] = score(task, d)
+    if args.train_eval:
+        seen = Cached.__new__(Cached)
+        seen.items = train.items[: args.eval_scenes]
+        results["training scenes"] = {"static": static_baseline(seen), "trained": score(task, seen)}
+
+    k = max(1, len(log.losses) // 10)
+    first, last = sum(log.losses[:k]) / k, sum(log.losses[-k:]) / k
+    print(f"{args.steps} steps in {train_s:.0f} s ({train_s / max(1, args.steps):.2f} s/step); training loss "
+          f"mean of the first / last {k} steps: {first:.3f} -> {last:.3f}")
+    curve = [sum(log.losses[i:i + k]) / len(log.losses[i:i + k]) for i in range(0, len(log.losses), k)]
+    print("training loss by tenths: " + " ".join(f"{v:.3f}" for v in curve))
+    print(" ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k != "train_eval"))
+    print(f"{'scenes':18}{'metric':11}{'static':>9}{'step 0':>9}{'trained':>9}{'trained-static':>16}"
+          f"{'trained/static':>16}")
+    for name, r in results.items():
+        for key in ("AJ", "delta_avg", "OA"):
+            s, t = r["static"][key], r["trained"][key]
+            s0 = f"{r['step 0'][key]:9.3f}" if "step 0" in r else f"{'':9}"
+            print(f"{name:18}{key:11}{s:9.3f}{s0}{t:9.3f}{t - s:+16.3f}{t / s if s else float('nan'):15.2f}x")
+
+
+if __name__ == "__main__":
+    main()
