@@ -24,8 +24,9 @@
 # What was measured: the training loss hardly falls in 300-800 steps (56 or 112 px, lr 1e-3..3e-3, backbone full
 # or frozen, VGGT run at 2x the frame size, a plain patch conv in place of tiny's DINOv2 patch embedding).
 # The cause is the features: the track head's DPT sees only VGGT's 14-pixel patch tokens (no image skip), and
-# from random init they do not tell nearby points apart (nearest-neighbour matching of untrained features, 56 px: delta_avg 0.04-0.07 vs 0.16 for "do not move" and 0.26 for raw
-# 5x5 RGB patches), so the tracker has nothing to correlate; and visibility, starting near p = 0.5, stays under the
+# from random init they do not tell nearby points apart (nearest-neighbour matching of untrained features at
+# 56 px: delta_avg 0.04-0.07, vs 0.16 for "do not move" and 0.26 for raw 5x5 RGB patches), so the tracker has
+# nothing to correlate; and visibility, starting near p = 0.5, stays under the
 # 0.9 threshold, so AJ is ~0 where "do not move" (all visible) gets ~0.09. With VGGT-1B weights the features are
 # distinctive (the paper preset); from random init they need far more than minutes of CPU training.
 
