@@ -22,7 +22,10 @@
 #   OMP_NUM_THREADS=1 python benchmarks/tracking_learning.py --size 112 --tracks 64 --hidden 96 --latent-dim 128 \
 #       --virtual-tracks 16 --lr 1e-3 --vis-weight 10      # this recipe's model and data; --help for the others
 # What was measured: the training loss hardly falls in 300-800 steps (56 or 112 px, lr 1e-3..3e-3, backbone full
-# or frozen, VGGT run at 2x the frame size, a plain patch conv in place of tiny's DINOv2 patch embedding).
+# or frozen, VGGT run at 2x the frame size, a plain patch conv in place of tiny's DINOv2 patch embedding), nor in
+# 1500 steps on 256 scenes. On 8 scenes the model memorises them (600 steps: loss 0.099 -> 0.012, delta_avg 0.49,
+# AJ 0.40 on those scenes) and does worse than "do not move" on held-out ones (0.12 vs 0.19): no bug, no
+# generalising features.
 # The cause is the features: the track head's DPT sees only VGGT's 14-pixel patch tokens (no image skip), and
 # from random init they do not tell nearby points apart (nearest-neighbour matching of untrained features at
 # 56 px: delta_avg 0.04-0.07, vs 0.16 for "do not move" and 0.26 for raw 5x5 RGB patches), so the tracker has
