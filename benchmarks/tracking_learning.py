@@ -18,42 +18,17 @@ from functools import partial
 import lightning as L
 import torch
 import yaml
-from torch.utils.data import Dataset
 
 from vggt_ft.backbone import VGGTBackbone
 from vggt_ft.backbone.config import PRESETS_DIR
 from vggt_ft.data import SceneDataModule
 from vggt_ft.optim import WarmupCosine
-from vggt_ft.tasks.tracking import SyntheticTracks, TapVidMetrics, TrackingTask
+from vggt_ft.tasks.tracking import SyntheticTracks, TrackingTask
+from vggt_ft.tasks.tracking.metrics import static_baseline
 
 QUIET = dict(logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
              accelerator="cpu", devices=1)
 HELD_OUT_SEED = 100000
-
-
-class Cached(Dataset):
-    """A fixed, pre-rendered list of samples (rendering is the costly part of an item)."""
-
-    def __init__(self, dataset) -> None:
-        self.items = [dataset[i] for i in range(len(dataset))]
-
-    def __len__(self) -> int:
-        return len(self.items)
-
-    def __getitem__(self, index: int) -> dict:
-        return self.items[index]
-
-
-def static_baseline(dataset: Cached) -> dict:
-    """TAP-Vid metrics of "points do not move": each query's position copied to every frame."""
-    metric = TapVidMetrics("first")
-    for s in dataset.items:
-        keep = s["valid"].any(0)
-        q, T = s["queries"][keep][None], s["tracks"].shape[0]
-        metric.update(q, s["tracks"][:, keep][None], (s["visibility"] & s["valid"])[:, keep][None],
-                      q[:, None, :, 1:].expand(1, T, -1, -1), torch.ones(1, T, int(keep.sum())),
-                      image_size=tuple(s["video"].shape[-2:]))
-    return {k: float(v) for k, v in metric.compute().items()}
 
 
 class LossLog(L.Callback):
@@ -85,12 +60,14 @@ def build(args) -> TrackingTask:
                         grad_clip={"*": 10.0}, log_images_every_n_epochs=0)
 
 
-def scenes(args, n: int, seed: int, motion: str) -> Cached:
+def scenes(args, n: int, seed: int, motion: str) -> list[dict]:
+    """``n`` scenes rendered once (rendering is the costly part of an item); a list serves as the dataset."""
     kwargs = dict(num_frames=args.frames, height=args.size, width=args.size, num_tracks=args.tracks)
-    return Cached(SyntheticTracks(n, motion=motion, seed=seed, **kwargs))
+    dataset = SyntheticTracks(n, motion=motion, seed=seed, **kwargs)
+    return [dataset[i] for i in range(n)]
 
 
-def score(task: TrackingTask, data: Cached) -> dict:
+def score(task: TrackingTask, data: list[dict]) -> dict:
     dm = SceneDataModule(train=data, test=data, frames=None, batch_size=2)
     (result,) = L.Trainer(**QUIET).test(task, datamodule=dm, verbose=False)
     return {k: result[f"test/{k}"] for k in ("AJ", "delta_avg", "OA")}
@@ -129,8 +106,7 @@ def main() -> None:
     if args.train_motion == "mix":
         half = args.train_scenes // 2
         a, b = scenes(args, half, 0, "rigid"), scenes(args, args.train_scenes - half, 50000, "deform")
-        train = Cached.__new__(Cached)
-        train.items = a.items + b.items
+        train = a + b
     else:
         train = scenes(args, args.train_scenes, 0, args.train_motion)
     held_out = {m: scenes(args, args.eval_scenes, HELD_OUT_SEED, m) for m in ("rigid", "deform")}
@@ -148,8 +124,7 @@ def main() -> None:
     for m, d in held_out.items():
         results[f"{m} held-out"]["trained"] = score(task, d)
     if args.train_eval:
-        seen = Cached.__new__(Cached)
-        seen.items = train.items[: args.eval_scenes]
+        seen = train[: args.eval_scenes]
         results["training scenes"] = {"static": static_baseline(seen), "trained": score(task, seen)}
 
     k = max(1, len(log.losses) // 10)

@@ -14,7 +14,7 @@ import pytest
 import torch
 import yaml
 from torch import Tensor
-from torch.utils.data import Dataset, default_collate
+from torch.utils.data import default_collate
 
 from conftest import REPO
 from vggt_ft.backbone import VGGTBackbone
@@ -23,10 +23,11 @@ from vggt_ft.cli import main
 from vggt_ft.data import SceneDataModule
 from vggt_ft.optim import WarmupCosine
 from vggt_ft.tasks.tracking import (
-    CoTracker2Tracker, CoTrackerConfig, CoTrackerFnetAdapter, SyntheticTracks, TapVidMetrics, TrackingTask,
+    CoTracker2Tracker, CoTrackerConfig, CoTrackerFnetAdapter, SyntheticTracks, TrackingTask,
     VGGTTrackingFeatures, write_mp4,
 )
 from vggt_ft.tasks.tracking.features import chunk_frame_indices
+from vggt_ft.tasks.tracking.metrics import static_baseline
 
 SMALL_TRACKER = dict(window_len=4, model_resolution=(56, 56), num_virtual_tracks=8, hidden_size=64, num_heads=4,
                      space_depth=1, time_depth=1, latent_dim=32)
@@ -442,30 +443,6 @@ def test_predict_writes_npz_and_mp4(tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------------------------------ learning check
 
-class _Cached(Dataset):
-    """A fixed, pre-rendered list of samples."""
-
-    def __init__(self, dataset) -> None:
-        self.items = [dataset[i] for i in range(len(dataset))]
-
-    def __len__(self) -> int:
-        return len(self.items)
-
-    def __getitem__(self, index: int) -> dict:
-        return self.items[index]
-
-
-def _static_baseline(dataset: _Cached, image_hw) -> dict:
-    """TAP-Vid metrics of "points do not move": each query's position copied to every frame."""
-    metric = TapVidMetrics("first")
-    for s in dataset.items:
-        keep = s["valid"].any(0)
-        q, T = s["queries"][keep][None], s["tracks"].shape[0]
-        metric.update(q, s["tracks"][:, keep][None], (s["visibility"] & s["valid"])[:, keep][None],
-                      q[:, None, :, 1:].expand(1, T, -1, -1), torch.ones(1, T, int(keep.sum())), image_size=image_hw)
-    return {k: float(v) for k, v in metric.compute().items()}
-
-
 @pytest.mark.slow
 def test_learning_beats_points_do_not_move(tmp_path):
     """The issue's check: on a fixed synthetic set, delta_avg^vis after training beats "points do not move".
@@ -478,8 +455,9 @@ def test_learning_beats_points_do_not_move(tmp_path):
     beats the baseline there by 0.05 (see the recipe's header), so this test keeps the fixed-set check.
     """
     L.seed_everything(0)
-    scenes = _Cached(SyntheticTracks(8, num_frames=8, height=56, width=56, num_tracks=16, motion="rigid", seed=0))
-    baseline = _static_baseline(scenes, (56, 56))
+    rendered = SyntheticTracks(8, num_frames=8, height=56, width=56, num_tracks=16, motion="rigid", seed=0)
+    scenes = [rendered[i] for i in range(len(rendered))]  # rendered once: a list serves as the dataset
+    baseline = static_baseline(scenes)
     task = TrackingTask(tiny_backbone(), tracker=dict(SMALL_TRACKER, window_len=8), vis_weight=1.0,
                         optimizer=partial(torch.optim.AdamW, lr=2e-3, weight_decay=1e-5),
                         lr_scheduler=partial(WarmupCosine, warmup_steps=10, min_lr_ratio=0.05),

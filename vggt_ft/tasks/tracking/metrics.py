@@ -22,13 +22,14 @@ Protocol facts:
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 import torch
 from torchmetrics import Metric
 
-__all__ = ["DEFAULT_VISIBILITY_THRESHOLD", "THRESHOLDS", "TAPVID_SIZE", "TapVidMetrics", "compute_tapvid_metrics", "summarize"]
+__all__ = ["DEFAULT_VISIBILITY_THRESHOLD", "THRESHOLDS", "TAPVID_SIZE", "TapVidMetrics", "compute_tapvid_metrics",
+           "static_baseline", "summarize"]
 
 THRESHOLDS = (1, 2, 4, 8, 16)  # pixels, in the 256x256 grid
 TAPVID_SIZE = (256, 256)  # (H, W) of the evaluation protocol
@@ -207,6 +208,20 @@ class TapVidMetrics(Metric):
         for short, key in _ALIASES.items():
             out[short] = out[key]
         return out
+
+
+def static_baseline(samples: Iterable[Mapping[str, torch.Tensor]]) -> dict[str, float]:
+    """TAP-Vid metrics (``"first"`` mode) of "points do not move": each query's position copied to every frame,
+    visible throughout. ``samples``: track samples (``video [T, 3, H, W]``, ``queries [N, 3]``, ``tracks [T, N, 2]``,
+    ``visibility`` / ``valid [T, N]``); tracks never valid are left out, as evaluation does."""
+    metric = TapVidMetrics("first")
+    for s in samples:
+        keep = s["valid"].any(0)
+        q, T = s["queries"][keep][None], s["tracks"].shape[0]
+        metric.update(q, s["tracks"][:, keep][None], (s["visibility"] & s["valid"])[:, keep][None],
+                      q[:, None, :, 1:].expand(1, T, -1, -1), torch.ones(1, T, int(keep.sum())),
+                      image_size=tuple(s["video"].shape[-2:]))
+    return {k: float(v) for k, v in metric.compute().items()}
 
 
 def summarize(results: Mapping[str, np.ndarray]) -> dict[str, float]:
