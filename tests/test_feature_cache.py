@@ -4,7 +4,10 @@ it (one process and 2-process DDP)."""
 
 from __future__ import annotations
 
+import os
 import re
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -302,3 +305,210 @@ def test_the_frozen_tracking_preset_under_two_process_ddp(tmp_path):
     assert not [n for n in names if n.startswith(".")], f"temporaries left: {names}"
     # The 4 training clips once each, whichever rank computed them, and each rank's validation clip.
     assert len(entries(tmp_path / "cache")) == 6
+
+
+# -- vggt-ft cache info | clean | warm -------------------------------------------------------------------------
+def _namespaces(tmp_path, images, dtypes=("float32", "float16", "bfloat16")) -> dict[str, Path]:
+    """A cache folder with one namespace per storage dtype (the same weights), ``{dtype: folder}``; the first
+    dtype's is the oldest, the last's the newest (file times set 1000 s apart)."""
+    plain = VGGTBackbone("tiny", heads=["depth"], trainable="frozen", verbose=False)
+    folders = {}
+    for i, dtype in enumerate(dtypes):
+        cached = VGGTBackbone("tiny", heads=["depth"], trainable="frozen", verbose=False,
+                              cache={"dir": str(tmp_path / "cache"), "dtype": dtype})
+        cached.load_state_dict(plain.state_dict())
+        cached(images[: i + 1])  # 1, 2, 3 entries: the counts tell the namespaces apart
+        (folder,) = [p.parent for p in (tmp_path / "cache").glob("*/info.json")
+                     if f'"storage_dtype": "{dtype}"' in p.read_text()]
+        for path in folder.iterdir():
+            os.utime(path, (1e9 + 1000 * i, 1e9 + 1000 * i))
+        folders[dtype] = folder
+    return folders
+
+
+def _files(folder: Path) -> dict[str, int]:
+    return {str(p.relative_to(folder)): p.stat().st_size for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _temporary(folder: Path, pid: int, host: str | None = None) -> Path:
+    """A temporary as vggt_ft.io.atomic_write names it, of an entry of ``folder``, by ``pid`` on ``host``."""
+    from vggt_ft.io import _HOST
+
+    path = folder / f".{'0' * 64}.safetensors.{host or _HOST}.{pid}.vggt-ft-tmp.x1y2.tmp"
+    path.write_bytes(b"\0" * 1000)  # half an entry
+    os.utime(path, (1e9 + 5000, 1e9 + 5000))
+    return path
+
+
+def _dead_pid() -> int:
+    child = subprocess.Popen([sys.executable, "-c", ""])
+    child.wait()
+    return child.pid
+
+
+@pytest.fixture
+def five():
+    return torch.rand(3, 2, 3, 28, 28)
+
+
+def test_cache_info_lists_each_namespace_with_its_key_entries_and_bytes(tmp_path, five, capsys):
+    from vggt_ft.cli import main
+
+    folders = _namespaces(tmp_path, five)
+    stale = _temporary(folders["bfloat16"], _dead_pid())
+    assert main(["cache", "info", str(tmp_path / "cache")]) == 0
+    out = capsys.readouterr().out
+    total = sum(_files(tmp_path / "cache").values())
+    lines = out.splitlines()
+    assert "3 namespace(s), 6 entries, " in lines[0] and f"({total:,} bytes)" in lines[0], lines[0]
+    at = []
+    for count, dtype in ((3, "bfloat16"), (2, "float16"), (1, "float32")):
+        (i,) = [i for i, line in enumerate(lines) if line.startswith(folders[dtype].name)]
+        nbytes = sum(_files(folders[dtype]).values())
+        assert f"  {count} entr" in lines[i] and f"({nbytes:,} bytes)" in lines[i], lines[i]
+        assert f"aggregated layers [0, 1, 2, 3], {dtype};" in lines[i + 1]  # the info.json, readable
+        assert "computed on cpu" in lines[i + 1] and "config: depth 4, embed_dim 64" in lines[i + 1]
+        at.append(i)
+    assert at == sorted(at), "not most recently written first"
+    assert "1 temporary file(s) of killed writes" in out
+    assert stale.is_file(), "info removed something"
+
+
+def test_cache_clean_dry_run_then_keep_newest_removes_whole_old_namespaces_and_killed_writes(tmp_path, five,
+                                                                                            capsys):
+    from vggt_ft.cli import main
+
+    folders = _namespaces(tmp_path, five)
+    cache = tmp_path / "cache"
+    stale = _temporary(folders["bfloat16"], _dead_pid())  # in the namespace that stays
+    elsewhere = _temporary(folders["bfloat16"], 12345, host="another-host")  # a shared filesystem's other writer
+    (cache / "README.txt").write_text("mine")  # not the cache's
+    (folders["float32"] / "notes.txt").write_text("mine too")  # inside a namespace that goes
+    old = {d: sum(_files(folders[d]).values()) - (len("mine too") if d == "float32" else 0)
+           for d in ("float32", "float16")}
+    expected = old["float32"] + old["float16"] + stale.stat().st_size
+    before = _files(cache)
+
+    assert main(["cache", "clean", str(cache), "--keep-newest", "1", "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert _files(cache) == before, "a dry run removed something"
+    assert f"would free {expected / 2**10:.1f} KiB ({expected:,} bytes)" in out, out
+    assert f"would remove namespace {folders['float16'].name}: 2 entries" in out
+
+    assert main(["cache", "clean", str(cache), "--keep-newest", "1"]) == 0
+    out = capsys.readouterr().out
+    assert f"freed {expected / 2**10:.1f} KiB ({expected:,} bytes)" in out, out
+    for dtype in ("float32", "float16"):
+        assert f"removed namespace {folders[dtype].name}" in out
+    assert "removed 1 temporary file(s) of killed writes" in out
+    kept = {"README.txt", f"{folders['float32'].name}/notes.txt"}
+    assert _files(cache) == {k: v for k, v in before.items() if k in kept or (
+        k.startswith(folders["bfloat16"].name) and k != str(stale.relative_to(cache)))}
+    assert not stale.exists() and elsewhere.exists()
+    assert len(list(folders["bfloat16"].glob("*.safetensors"))) == 3  # the newest, whole
+    assert not folders["float16"].exists()  # emptied, then removed
+    assert sorted(p.name for p in folders["float32"].iterdir()) == ["notes.txt"]  # only what was not the cache's
+    assert f"left alone (not a cache file): {folders['float32'] / 'notes.txt'}" in out
+
+
+def test_cache_clean_by_namespace_prefix_and_all(tmp_path, five, capsys):
+    from vggt_ft.cli import main
+
+    folders = _namespaces(tmp_path, five)
+    cache = tmp_path / "cache"
+    # An unknown prefix is an error that removes nothing (never a wider deletion).
+    before = _files(cache)
+    unknown = next(c for c in "0123456789abcdef" if not any(f.name.startswith(c) for f in folders.values()))
+    assert main(["cache", "clean", str(cache), "--namespace", folders["float16"].name[:6], unknown]) == 2
+    assert f"--namespace {unknown} matches 0 namespaces" in capsys.readouterr().err
+    assert _files(cache) == before
+    assert main(["cache", "clean", str(cache), "--namespace", folders["float16"].name[:6]]) == 0
+    assert sorted(p.name for p in cache.iterdir()) == sorted(folders[d].name for d in ("float32", "bfloat16"))
+    assert len(list(folders["float32"].glob("*.safetensors"))) == 1
+    assert main(["cache", "clean", str(cache), "--all"]) == 0
+    assert list(cache.iterdir()) == []
+    assert main(["cache", "info", str(cache)]) == 0  # an empty cache folder is still one
+    assert "0 namespace(s), 0 entries, 0 B" in capsys.readouterr().out
+
+
+def test_cache_clean_keeps_a_namespace_a_live_writer_is_filling(tmp_path, five, capsys):
+    from vggt_ft.cli import main
+
+    folders = _namespaces(tmp_path, five, dtypes=("float32", "bfloat16"))
+    live = _temporary(folders["float32"], os.getppid())  # a running process of this host
+    assert main(["cache", "clean", str(tmp_path / "cache"), "--all"]) == 0
+    out = capsys.readouterr().out
+    assert f"kept namespace {folders['float32'].name}: in use" in out
+    assert live.is_file() and len(list(folders["float32"].glob("*.safetensors"))) == 1
+    assert not folders["bfloat16"].exists()
+
+
+def test_cache_commands_refuse_a_folder_that_is_not_a_cache(tmp_path, five, capsys):
+    from vggt_ft.cli import main
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "last.ckpt").write_bytes(b"weights")
+    (run / "0123456789abcdef").mkdir()  # named like a namespace, but holds none of the cache's files
+    (run / "0123456789abcdef" / "data.bin").write_bytes(b"x")
+    _namespaces(run / "feature", five, dtypes=("float32",))  # run/feature/cache: the real cache folder
+    before = _files(run)
+    for command in (["clean", str(run), "--all"], ["info", str(run)]):
+        assert main(["cache", *command]) == 2
+        err = capsys.readouterr().err
+        assert f"{run} is not a feature cache folder" in err and "<16 hex digits>/info.json" in err, err
+    assert _files(run) == before, "files outside a cache's layout were removed"
+    assert main(["cache", "clean", str(run / "missing"), "--all"]) == 2
+    assert "no such folder" in capsys.readouterr().err
+    assert main(["cache", "clean", str(run / "checkpoints" / "last.ckpt")]) == 2
+    assert "is a file" in capsys.readouterr().err
+    # Beside a real namespace, a look-alike folder is reported, never removed.
+    (run / "feature" / "cache" / "fedcba9876543210").mkdir()
+    (run / "feature" / "cache" / "fedcba9876543210" / "data.bin").write_bytes(b"x")
+    assert main(["cache", "clean", str(run / "feature" / "cache"), "--all"]) == 0
+    assert [p.name for p in (run / "feature" / "cache").iterdir()] == ["fedcba9876543210"]
+    assert (run / "feature" / "cache" / "fedcba9876543210" / "data.bin").is_file()
+
+
+def test_cache_warm_fills_the_cache_so_the_first_epoch_reads_everything_back(tmp_path, capsys):
+    from conftest import REPO
+    from vggt_ft.cli import main
+
+    preset = REPO / "configs" / "cache" / "tracking-frozen.yaml"
+    overrides = _cache_overrides(tmp_path, steps=2)  # one epoch of 2 steps
+    assert main(["cache", "warm", "tracking", str(preset), overrides]) == 0
+    captured = capsys.readouterr()
+    assert "train: 2 batches, 4 samples computed (4 entries written" in captured.out, captured.out
+    assert "val: 1 batches, 2 samples computed (2 entries written" in captured.out
+    assert "warming the feature cache (train)" in captured.err  # the progress bar
+    assert len(entries(tmp_path / "cache")) == 6  # the 4 training clips and the validated 2
+    assert not (tmp_path / "run" / "checkpoints").exists(), "warm must not train"
+
+    assert main(["fit", "tracking", str(preset), overrides]) == 0
+    summaries = _summaries(capsys.readouterr().out)
+    assert len(summaries) == 1 and summaries[0][0] == summaries[0][1] > 0, summaries  # all read back
+    assert len(entries(tmp_path / "cache")) == 6  # nothing new written
+
+
+def test_cache_warm_for_a_ddp_run_covers_every_rank_in_one_process(tmp_path, capsys):
+    from conftest import REPO
+    from vggt_ft.cli import main
+
+    preset = REPO / "configs" / "cache" / "tracking-frozen.yaml"
+    # As test_the_frozen_tracking_preset_under_two_process_ddp trains: 1 validation batch of 1 clip per rank.
+    assert main(["cache", "warm", "tracking", str(preset), _cache_overrides(tmp_path, steps=4),
+                 "--trainer.strategy=ddp", "--trainer.devices=2", "--trainer.accelerator=cpu",
+                 "--data.init_args.batch_size=1"]) == 0
+    out = capsys.readouterr().out
+    assert "train: 4 batches, 4 samples computed" in out and "val: 2 batches, 2 samples computed" in out, out
+    assert len(entries(tmp_path / "cache")) == 6  # what the two ranks of that run write
+
+
+def test_cache_warm_refuses_a_recipe_without_a_cache(tmp_path, capsys):
+    from test_recipes import fast_overrides
+    from vggt_ft.cli import main
+
+    assert main(["cache", "warm", "tracking", fast_overrides(tmp_path)]) == 2
+    assert "has no feature cache" in capsys.readouterr().err
+    assert main(["cache", "warm"]) == 2
+    assert "give a recipe" in capsys.readouterr().err

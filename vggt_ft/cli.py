@@ -8,6 +8,9 @@
   coloured point cloud, camera frusta, a GLB and depth / confidence PNGs (``--out FOLDER``: a scene per folder).
 - ``vggt-ft view PREDICTIONS``: the reconstruction in the browser (viser): an ``.npz`` of ``vggt-ft infer`` or a
   predictions folder of ``vggt-ft predict geometry|fisheye|dynamic``.
+- ``vggt-ft cache info|clean DIR``: a feature cache folder's namespaces (what each was keyed on, entries, bytes);
+  remove old namespaces and killed writes' temporaries. ``vggt-ft cache warm RECIPE [MORE.yaml ...] [--key=value
+  ...]``: fill a recipe's feature cache before ``vggt-ft fit`` (:mod:`vggt_ft.backbone.cache`).
 """
 
 from __future__ import annotations
@@ -219,7 +222,136 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("checkpoint", help="a Lightning checkpoint written by vggt-ft fit")
     p.add_argument("--out", required=True, help="output .safetensors (task-only heads go to <out stem>.task.safetensors)")
     p.set_defaults(func=export)
+    add_cache_parser(sub)
     return parser
+
+
+def add_cache_parser(sub) -> None:
+    p = sub.add_parser("cache", help="inspect, clean or warm a feature cache folder (backbone.cache.dir)",
+                       description="The disk cache of a frozen backbone's outputs (backbone.init_args.cache): one "
+                                   "namespace folder per weights / config / dtype / device, one file per sample.")
+    actions = p.add_subparsers(dest="cache_command", required=True)
+    q = actions.add_parser("info", help="each namespace: what it was keyed on, entries, bytes; the total")
+    q.add_argument("dir", help="the cache folder (backbone.init_args.cache.dir)")
+    q.set_defaults(func=cache_info, command="cache info")
+    q = actions.add_parser("clean", help="remove whole namespaces and the temporaries of killed writes",
+                           description="Remove whole namespaces (all files of one weights / config / dtype / device) "
+                                       "and, everywhere, the temporary files of writes that were killed. Without "
+                                       "--keep-newest, --namespace or --all only the temporaries go. Only files of "
+                                       "the cache's own layout are deleted.")
+    q.add_argument("dir", help="the cache folder (backbone.init_args.cache.dir)")
+    which = q.add_mutually_exclusive_group()
+    which.add_argument("--keep-newest", type=int, metavar="N",
+                       help="keep the N most recently written namespaces, remove the others")
+    which.add_argument("--namespace", nargs="+", default=[], metavar="PREFIX",
+                       help="remove these namespaces (a prefix of each folder name, as `cache info` lists them)")
+    which.add_argument("--all", action="store_true", help="remove every namespace")
+    q.add_argument("--dry-run", action="store_true", help="print what would be removed, remove nothing")
+    q.set_defaults(func=cache_clean, command="cache clean")
+    q = actions.add_parser("warm", help="fill a recipe's feature cache before training",
+                           description="Build the recipe as `vggt-ft fit` does (same files and flags), then run the "
+                                       "task's forward pass without gradients over one epoch of its training data and "
+                                       "its validation batches, on the trainer's device and precision, so the first "
+                                       "epoch of `vggt-ft fit` with the same arguments reads every sample from disk. "
+                                       "One process; the task's heads run too (forward only), since the task decides "
+                                       "what the backbone sees. A dataset declaring feature_cache_variants = N gets "
+                                       "epoch 0's variant; training caches the others as it meets them.")
+    q.add_argument("recipe", nargs=argparse.REMAINDER, metavar="RECIPE [MORE.yaml ...] [--key=value ...]",
+                   help="the arguments `vggt-ft fit` would get")
+    q.set_defaults(func=cache_warm, command="cache warm")
+
+
+def cache_info(args: argparse.Namespace) -> int:
+    from vggt_ft.backbone.cache import cache_info as lines
+
+    print("\n".join(lines(args.dir)))
+    return 0
+
+
+def cache_clean(args: argparse.Namespace) -> int:
+    from vggt_ft.backbone.cache import clean_cache
+
+    report = clean_cache(args.dir, keep_newest=args.keep_newest, prefixes=args.namespace, remove_all=args.all,
+                         dry_run=args.dry_run)
+    print("\n".join(report.lines()))
+    return 0
+
+
+def cache_warm(args: argparse.Namespace) -> int:
+    import warnings
+
+    from lightning.pytorch import LightningDataModule
+    from lightning.pytorch.utilities.model_helpers import is_overridden
+
+    from vggt_ft.backbone.cache import check_dataset, warm
+    from vggt_ft.lightning_cli import VGGTLightningCLI, import_tasks, recipe_paths, user_error
+    from vggt_ft.tasks.base import TaskModule
+
+    if not args.recipe or args.recipe[0].startswith("-"):
+        raise ValueError("give a recipe: vggt-ft cache warm RECIPE [MORE.yaml ...] [--key=value ...], the arguments "
+                         "of the vggt-ft fit it prepares")
+    argv = expand_recipes(["warm", *args.recipe])[1:]
+    import_tasks()
+    warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended to run from within Python")
+    try:
+        # run=False: the recipe built as `vggt-ft fit` builds it (seeded alike, so random-init weights are the same
+        # ones and give the same namespace), without running anything.
+        cli = VGGTLightningCLI(TaskModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
+                               args=argv, run=False, seed_everything_default=0, recipes=recipe_paths(argv))
+    except Exception as err:  # noqa: BLE001 - re-raised unless it is one of ours
+        cause = user_error(err)
+        if cause is None or os.environ.get("VGGT_FT_TRACEBACK"):
+            raise
+        print(f"vggt-ft cache warm: error: {cause}\n(set VGGT_FT_TRACEBACK=1 for the traceback)", file=sys.stderr)
+        return 2
+    task, data, trainer = cli.model, cli.datamodule, cli.trainer
+    cache = getattr(getattr(task, "backbone", None), "feature_cache", None)
+    if cache is None:
+        raise ValueError(f"the recipe ({', '.join(recipe_paths(argv))}) has no feature cache: set "
+                         "model.init_args.backbone.init_args.cache (e.g. layer configs/cache/tracking-frozen.yaml)")
+    # What training's first epoch sees: the trainer's device and precision (autocast is part of every namespace),
+    # the data module's loaders unsharded (one process covers every rank's samples: entries are per sample).
+    device = trainer.strategy.root_device
+    precision = trainer.precision_plugin
+    task = precision.convert_module(task).to(device)
+    data.prepare_data()
+    data.setup("fit")
+    train = data.train_dataloader()
+    train_set = getattr(data, "train_set", None)
+    check_dataset(train.dataset if train_set is None else train_set)  # as fit refuses items that change per epoch
+    world = trainer.world_size  # the limits count each rank's batches
+    passes = [("train", train, _batch_limit(trainer.limit_train_batches, train, world))]
+    if is_overridden("val_dataloader", data) and getattr(data, "val_set", True) is not None:
+        val = data.val_dataloader()
+        passes.append(("val", val, _batch_limit(trainer.limit_val_batches, val, world)))
+
+    def step(batch, stage: str) -> None:
+        task.train(stage == "train")
+        batch = task._apply_batch_transfer_handler(task._on_before_batch_transfer(batch, 0), device, 0)
+        with torch.no_grad(), precision.forward_context():
+            task.compute_loss(batch, stage)
+
+    for line in warm(cache, passes, step):
+        print(line)
+    print(f"{cache.directory}: {cache.folder_bytes():,} bytes of entries; `vggt-ft fit` with the same arguments "
+          "reads them back from its first epoch")
+    return 0
+
+
+def _batch_limit(limit: int | float, loader, world: int = 1) -> int | None:
+    """The batches of the unsharded ``loader`` that ``world`` ranks run together under ``trainer.limit_*_batches``
+    (an int: that many per rank; a float: that fraction of the epoch); ``None``: all (a loader without a length).
+
+    SceneDataModule gives rank r every world-th scene, so the first ``limit`` batches of each rank are the first
+    ``limit * world`` of the whole.
+    """
+    try:
+        total = len(loader)
+    except TypeError:
+        return None if limit else 0
+    if isinstance(limit, float):
+        return total if limit == 1.0 else int(total * limit)
+    return min(int(limit) * world, total)
 
 
 def view(args: argparse.Namespace) -> int:

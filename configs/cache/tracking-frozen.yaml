@@ -6,10 +6,14 @@
 #   vggt-ft fit tracking configs/cache/tracking-frozen.yaml
 #   vggt-ft fit tracking configs/cache/tracking-frozen.yaml --model.init_args.backbone.init_args.weights facebook/VGGT-1B
 #
+# `vggt-ft cache warm` with the same arguments fills the cache first (the first epoch then reads from disk too);
+# `vggt-ft cache info runs/tracking-frozen/feature-cache` lists it, `vggt-ft cache clean ... --keep-newest 1`
+# removes the namespaces of older weights / configs / dtypes.
+#
 # Frozen features are only worth training on when they are pretrained: set the backbone's weights (the second
 # line). Training data must give the same items every epoch: datasets with per-epoch windows, crops or
-# augmentations (set_epoch, augment: true, e.g. Kubric's KubricMovifDataset) are refused. Delete the cache folder
-# to reclaim its space; entries of other weights, configs or inputs are never read.
+# augmentations (set_epoch, augment: true, e.g. Kubric's KubricMovifDataset) are refused. Entries of other
+# weights, configs or inputs are never read: `vggt-ft cache clean` reclaims their space.
 model:
   init_args:
     backbone:
