@@ -257,6 +257,35 @@ def test_dpt_frame_chunking_is_exact(chunk):
         torch.testing.assert_close(out[key], ref[key], rtol=1e-5, atol=1e-6)
 
 
+def test_no_grad_forward_equals_the_autograd_path_bit_for_bit():
+    """Without autograd, blocks scale / add / GELU / rotate in place and the DPT chunks by pixels: the same ops in the
+    same order, so the same bits (the feature cache's float32 exactness rests on this)."""
+    model = tiny_model()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    with torch.no_grad():
+        for m in model.modules():
+            if hasattr(m, "gamma"):  # LayerScale starts near 0.01 everywhere: make every channel count
+                m.gamma.normal_()
+    x = frames(B=2, S=3)
+    autograd = model(x)
+    with torch.no_grad():
+        plain = model(x)
+    for key in ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf"):
+        assert torch.equal(plain[key], autograd[key]), key
+
+
+def test_dpt_weights_stay_channels_last_after_loading():
+    """oneDNN's CPU convolutions are faster on channels-last weights; a checkpoint assigned over them keeps that."""
+    sd = tiny_model().state_dict()
+    with torch.device("meta"):
+        model = VGGT("tiny")
+    model.load_state_dict(sd, assign=True)
+    for head in (model.depth_head, model.point_head, model.track_head.feature_extractor):
+        convs = [m for m in head.modules() if isinstance(m, torch.nn.Conv2d) and m.weight.shape[-1] > 1]
+        assert convs and all(m.weight.is_contiguous(memory_format=torch.channels_last) for m in convs)
+
+
 def test_batch_elements_are_independent():
     model, x = tiny_model(), frames(B=2, S=3)
     with torch.no_grad():

@@ -27,7 +27,11 @@ class Mlp(nn.Module):
         self.fc2 = nn.Linear(hidden_features, out_features or in_features, bias=bias)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.fc2(self.act(self.fc1(x)))
+        hidden = self.fc1(x)
+        if not torch.is_grad_enabled() and isinstance(self.act, nn.GELU):
+            # The widest temporary of a block: reuse it (same kernel, same bits) rather than allocate another.
+            return self.fc2(torch.ops.aten.gelu_(hidden, approximate=self.act.approximate))
+        return self.fc2(self.act(hidden))
 
 
 class LayerScale(nn.Module):
@@ -90,9 +94,28 @@ def apply_rope(x: Tensor, rope: RopeTables) -> Tensor:
     """Rotate ``x`` ``[B, heads, N, head_dim]`` by its tokens' 2D positions."""
     y_part, x_part = x.chunk(2, dim=-1)
     cos_y, sin_y, cos_x, sin_x = (t.to(x.dtype) for t in (rope.cos_y, rope.sin_y, rope.cos_x, rope.sin_x))
+    if not torch.is_grad_enabled():
+        return _apply_rope_no_grad(x, ((y_part, cos_y, sin_y), (x_part, cos_x, sin_x)))
     y_part = y_part * cos_y + _rotate_half(y_part) * sin_y
     x_part = x_part * cos_x + _rotate_half(x_part) * sin_x
     return torch.cat((y_part, x_part), dim=-1)
+
+
+def _apply_rope_no_grad(x: Tensor, parts: tuple[tuple[Tensor, Tensor, Tensor], ...]) -> Tensor:
+    """:func:`apply_rope`'s arithmetic, operation for operation (so the same bits), written into one output
+    instead of through ~10 temporaries of ``x``'s size: q and k of every block pass through here."""
+    out = torch.empty(x.shape, dtype=x.dtype, device=x.device)
+    rotated = torch.empty(x.shape[:-1] + (x.shape[-1] // 2,), dtype=x.dtype, device=x.device)
+    half = x.shape[-1] // 2
+    for i, (part, cos, sin) in enumerate(parts):
+        quarter = part.shape[-1] // 2
+        torch.neg(part[..., quarter:], out=rotated[..., :quarter])
+        rotated[..., quarter:].copy_(part[..., :quarter])
+        rotated.mul_(sin)
+        dest = out[..., i * half:(i + 1) * half]
+        torch.mul(part, cos, out=dest)
+        dest.add_(rotated)
+    return out
 
 
 def _attention_with_key_bias(q: Tensor, k: Tensor, v: Tensor, key_bias: Tensor) -> Tensor:
@@ -150,5 +173,19 @@ class Block(nn.Module):
         self.ls2 = LayerScale(dim, init_values) if init_values else nn.Identity()
 
     def forward(self, x: Tensor, rope: RopeTables | None = None, key_bias: Tensor | None = None) -> Tensor:
+        if not torch.is_grad_enabled():
+            # Without autograd the branch outputs are temporaries: scale and add into them (x + y * g computed as
+            # (y * g) + x, the same bits) instead of allocating two more full-size tensors per branch.
+            x = _scale_(self.ls1, self.attn(self.norm1(x), rope, key_bias)).add_(x)
+            return _scale_(self.ls2, self.mlp(self.norm2(x))).add_(x)
         x = x + self.ls1(self.attn(self.norm1(x), rope, key_bias))
         return x + self.ls2(self.mlp(self.norm2(x)))
+
+
+def _scale_(scale: nn.Module, y: Tensor) -> Tensor:
+    """``scale(y)`` in place for a :class:`LayerScale`, ``y`` itself for an identity."""
+    if isinstance(scale, LayerScale):
+        return y.mul_(scale.gamma)
+    if isinstance(scale, nn.Identity):
+        return y
+    return scale(y)

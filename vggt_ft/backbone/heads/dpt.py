@@ -13,6 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+# Pixels per DPT chunk without autograd: one 336 x 518 frame (VGGT's inference size), 20 frames at 112 x 112.
+_NO_GRAD_CHUNK_PIXELS = 2 ** 18
 # Above this many output elements F.interpolate can overflow int32 indexing on CUDA.
 _INTERPOLATE_MAX_ELEMENTS = 1_610_612_736
 
@@ -36,16 +38,17 @@ def uv_sincos_embed(h: int, w: int, channels: int, aspect_ratio: float, device: 
     span_x, span_y = aspect_ratio / diag, 1.0 / diag
     xs = torch.linspace(-span_x * (w - 1) / w, span_x * (w - 1) / w, w, device=device)
     ys = torch.linspace(-span_y * (h - 1) / h, span_y * (h - 1) / h, h, device=device)
-    grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
     quarter = channels // 4
     omega = 1.0 / 100.0 ** (torch.arange(quarter, dtype=torch.float64, device=device) / quarter)
 
-    def embed(pos: Tensor) -> Tensor:
+    def embed(pos: Tensor) -> Tensor:  # [n] -> [channels / 2, n]
         angles = pos.reshape(-1, 1).double() * omega[None]
-        return torch.cat([angles.sin(), angles.cos()], dim=1).float()
+        return torch.cat([angles.sin(), angles.cos()], dim=1).float().T
 
-    emb = torch.cat([embed(grid_x), embed(grid_y)], dim=1)  # [h*w, channels]
-    return emb.T.reshape(channels, h, w)
+    # Separable: the x half depends on the column only, the y half on the row only (sin / cos of w + h
+    # positions rather than of all h * w pixels; the same values).
+    half = channels // 2
+    return torch.cat([embed(xs)[:, None, :].expand(half, h, w), embed(ys)[:, :, None].expand(half, h, w)], dim=0)
 
 
 class ResidualConvUnit(nn.Module):
@@ -78,8 +81,10 @@ class FeatureFusionBlock(nn.Module):
         if self.resConfUnit1 is not None and skip is not None:
             x = x + self.resConfUnit1(skip)
         x = self.resConfUnit2(x)
-        x = interpolate(x, size or (x.shape[-2] * 2, x.shape[-1] * 2))
-        return self.out_conv(x)
+        # The reference upsamples, then applies the 1x1 out_conv. Both are linear per pixel and the bilinear
+        # weights of each output pixel sum to 1, so projecting first gives the same values (to rounding) at a
+        # quarter of the cost: 5.6 of a VGGT-1B DPT head's 193 GFLOP per 336x518 frame.
+        return interpolate(self.out_conv(x), size or (x.shape[-2] * 2, x.shape[-1] * 2))
 
 
 class DPTHead(nn.Module):
@@ -129,6 +134,10 @@ class DPTHead(nn.Module):
             self.scratch.output_conv2 = nn.Sequential(
                 nn.Conv2d(features // 2, 32, 3, padding=1), nn.ReLU(), nn.Conv2d(32, output_dim, 1)
             )
+        # Convolution weights live channels-last, also after a checkpoint is assigned over them: with NCHW weights
+        # oneDNN's CPU convolutions run a VGGT-1B head ~1.15x slower (measured per 336x518 frame, one thread).
+        self.to(memory_format=torch.channels_last)
+        self.register_load_state_dict_post_hook(_weights_channels_last)
 
     def forward(self, layers: Mapping[int, Tensor], image_hw: tuple[int, int], patch_start_idx: int,
                 frames_chunk_size: int | None = None) -> Tensor | tuple[Tensor, Tensor]:
@@ -137,17 +146,22 @@ class DPTHead(nn.Module):
         if missing:
             raise KeyError(f"DPT head needs aggregated layers {missing}, which were not kept")
         S = layers[self.intermediate_layer_idx[0]].shape[1]
-        chunk = frames_chunk_size or self.frames_chunk_size
-        if not chunk or chunk >= S:
-            return self._forward_frames(layers, image_hw, patch_start_idx, 0, S)
-        parts = [self._forward_frames(layers, image_hw, patch_start_idx, s, min(s + chunk, S))
+        chunk = frames_chunk_size or self.frames_chunk_size or S
+        if not torch.is_grad_enabled():
+            # Without autograd nothing is kept for a backward pass, so fewer frames per chunk lower the peak (the
+            # full-resolution maps: 0.2 GB per 336x518 frame) at no cost in speed.
+            chunk = min(chunk, max(1, _NO_GRAD_CHUNK_PIXELS // (image_hw[0] * image_hw[1])))
+        embeds: dict = {}  # position embeddings, computed once for all chunks
+        if chunk >= S:
+            return self._forward_frames(layers, image_hw, patch_start_idx, 0, S, embeds)
+        parts = [self._forward_frames(layers, image_hw, patch_start_idx, s, min(s + chunk, S), embeds)
                  for s in range(0, S, chunk)]
         if self.feature_only:
             return torch.cat(parts, dim=1)
         return torch.cat([p[0] for p in parts], dim=1), torch.cat([p[1] for p in parts], dim=1)
 
     def _forward_frames(self, layers: Mapping[int, Tensor], image_hw: tuple[int, int], patch_start_idx: int,
-                        start: int, end: int) -> Tensor | tuple[Tensor, Tensor]:
+                        start: int, end: int, embeds: dict) -> Tensor | tuple[Tensor, Tensor]:
         H, W = image_hw
         ph, pw = H // self.patch_size, W // self.patch_size
         feats = []
@@ -155,15 +169,15 @@ class DPTHead(nn.Module):
             x = layers[layer_idx][:, start:end, patch_start_idx:]
             B, S = x.shape[:2]
             x = self.norm(x.reshape(B * S, -1, x.shape[-1]))
-            x = x.permute(0, 2, 1).reshape(B * S, x.shape[-1], ph, pw)
-            x = self.projects[level](x)
+            # A view: [N, P, C] tokens are channels-last memory for the [N, C, ph, pw] map (as the weights are).
+            x = self.projects[level](x.permute(0, 2, 1).reshape(B * S, x.shape[-1], ph, pw))
             if self.use_pos_embed:
-                x = self._add_pos_embed(x, W / H)
+                x = self._add_pos_embed(x, W / H, embeds)
             feats.append(self.resize_layers[level](x))
         out = self._fuse(feats)
         out = interpolate(out, (int(ph * self.patch_size / self.down_ratio), int(pw * self.patch_size / self.down_ratio)))
         if self.use_pos_embed:
-            out = self._add_pos_embed(out, W / H)
+            out = self._add_pos_embed(out, W / H, embeds)
         if self.feature_only:
             return out.reshape(B, S, *out.shape[1:])
         out = self.scratch.output_conv2(out).permute(0, 2, 3, 1)  # [B*S, h, w, output_dim]
@@ -181,9 +195,18 @@ class DPTHead(nn.Module):
         return s.output_conv1(out)
 
     @staticmethod
-    def _add_pos_embed(x: Tensor, aspect_ratio: float, ratio: float = 0.1) -> Tensor:
-        emb = uv_sincos_embed(x.shape[-2], x.shape[-1], x.shape[1], aspect_ratio, x.device)
-        return x + (emb * ratio).to(x.dtype)[None]
+    def _add_pos_embed(x: Tensor, aspect_ratio: float, embeds: dict, ratio: float = 0.1) -> Tensor:
+        key = (x.shape[1:], aspect_ratio, x.dtype, x.device)
+        if key not in embeds:
+            emb = uv_sincos_embed(x.shape[-2], x.shape[-1], x.shape[1], aspect_ratio, x.device)
+            embeds[key] = (emb * ratio).to(x.dtype)[None]
+        if not torch.is_grad_enabled():
+            return x.add_(embeds[key])  # x is this head's own temporary; same bits as x + emb
+        return x + embeds[key]
+
+
+def _weights_channels_last(module: nn.Module, _incompatible_keys) -> None:
+    module.to(memory_format=torch.channels_last)
 
 
 def inverse_log(y: Tensor) -> Tensor:
