@@ -108,9 +108,25 @@ def test_from_pretrained_local_sources(saved_tiny, name):
 def test_weights_are_cast_on_load(saved_tiny, name, stored, dtype):
     model, d = saved_tiny
     loaded = VGGT.from_pretrained(d / name, config="tiny", dtype=dtype)
-    assert all(p.dtype == dtype for p in loaded.parameters())
-    ref = model.camera_head.embed_pose.weight
-    assert torch.equal(loaded.camera_head.embed_pose.weight, ref.to(stored).to(dtype))
+    assert all(p.dtype == dtype for p in loaded.aggregator.parameters())
+    # The heads stay float32 (where the reference computes them), whatever the file and the aggregator hold.
+    assert all(p.dtype == torch.float32 for n, p in loaded.named_parameters() if not n.startswith("aggregator."))
+    for name_ in ("aggregator.camera_token", "camera_head.embed_pose.weight"):
+        ref, got = model.get_parameter(name_), loaded.get_parameter(name_)
+        assert torch.equal(got, ref.to(stored).to(got.dtype))
+
+
+def test_bfloat16_aggregator_weights_run_inference_close_to_float32(saved_tiny):
+    """``from_pretrained(dtype=torch.bfloat16)``: half the aggregator's bytes, no autocast needed, heads in float32."""
+    model, d = saved_tiny
+    half = VGGT.from_pretrained(d / "model.safetensors", config="tiny", dtype=torch.bfloat16).eval()
+    x, queries = frames(), torch.tensor([[[10.0, 12.0], [30.0, 20.0]]])
+    with torch.no_grad():
+        ref, out = model.eval()(x, queries), half(x, queries)
+    for key in ("pose_enc", "depth", "world_points", "track"):
+        assert out[key].dtype == torch.float32
+        err = ((out[key] - ref[key]).abs() / (1 + ref[key].abs())).max()
+        assert 0 < err < 0.05, (key, err)  # bfloat16 keeps 8 bits of mantissa: ~0.4 % per rounding
 
 
 def test_disabled_heads_drop_their_checkpoint_tensors(saved_tiny):

@@ -77,7 +77,11 @@ class Aggregator(nn.Module):
     def embed_images(self, images: Tensor) -> Tensor:
         """``[B, S, 3, H, W]`` in [0, 1] -> patch tokens ``[B, S, (H/p)(W/p), C]``."""
         B, S, _, H, W = images.shape
-        tokens = self.patch_embed(self.normalize(images).reshape(B * S, 3, H, W))
+        x = self.normalize(images).reshape(B * S, 3, H, W)
+        weight_dtype = next(self.patch_embed.parameters()).dtype
+        if weight_dtype != x.dtype and not torch.is_autocast_enabled(x.device.type):
+            x = x.to(weight_dtype)  # bfloat16 weights for inference (VGGT.from_pretrained(dtype=...))
+        tokens = self.patch_embed(x)
         return tokens.reshape(B, S, tokens.shape[1], tokens.shape[2])
 
     def forward(self, images: Tensor, layers: Iterable[int] | None = None,

@@ -124,7 +124,9 @@ class VGGT(nn.Module):
             if self.point_head is not None:
                 out["world_points"], out["world_points_conf"] = self.point_head(fp32, (H, W), patch_start_idx)
         if self.track_head is not None and query_points is not None:
-            track_list, out["vis"], out["conf"] = self.track_head(tokens, (H, W), patch_start_idx, query_points)
+            # Under autocast the tracker runs in it (as the reference); else in its weights' dtype.
+            track_in = tokens if torch.is_autocast_enabled(images.device.type) else fp32
+            track_list, out["vis"], out["conf"] = self.track_head(track_in, (H, W), patch_start_idx, query_points)
             out["track"] = track_list[-1]
             out["track_list"] = track_list
         if extra:
@@ -140,17 +142,20 @@ class VGGT(nn.Module):
                         **kwargs) -> "VGGT":
         """Build ``config`` (default VGGT-1B) and load weights from a local file / folder or a Hub repo id.
 
-        The model is built on the meta device and the checkpoint tensors are assigned, cast to ``dtype``,
-        so a 5 GB checkpoint is never held twice nor randomly initialised first. Heads switched off with
+        The model is built on the meta device and the checkpoint tensors are assigned, so a 5 GB checkpoint is
+        never held twice nor randomly initialised first. ``dtype`` is the aggregator's (0.9 B of VGGT-1B's 1.26 B
+        parameters): ``torch.bfloat16`` halves its 3.6 GB for inference, which then runs in bfloat16 without
+        autocast; the heads stay float32, where the reference computes them. Heads switched off with
         ``enable_*=False`` have their checkpoint tensors dropped; any other mismatch is an error.
         """
         path = resolve_weights(source)
         state_dict = read_state_dict(path)
         with torch.device("meta"):
             model = cls(config, **kwargs)
+            model.aggregator.to(dtype)  # each checkpoint tensor is cast to its parameter's dtype as it is assigned
         disabled = tuple(f"{h}_head." for h in HEADS if getattr(model, f"{h}_head") is None)
         if disabled:
             state_dict = {k: v for k, v in state_dict.items() if not k.startswith(disabled)}
         state_dict = {k: v.to(device) for k, v in state_dict.items()}
-        load_into(model, state_dict, source=str(path), assign=True, dtype=dtype)
+        load_into(model, state_dict, source=str(path), assign=True)
         return model
