@@ -302,6 +302,25 @@ def test_dpt_weights_stay_channels_last_after_loading():
         assert convs and all(m.weight.is_contiguous(memory_format=torch.channels_last) for m in convs)
 
 
+@pytest.mark.slow
+def test_compile_blocks_compiles_and_keeps_the_values():
+    """``compile_blocks()`` compiles every transformer block (Inductor, ~30 s here) and changes values only by rounding."""
+    import torch._dynamo
+
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    try:
+        model, x = tiny_model(enable_track=False), frames()
+        with torch.no_grad():
+            ref = model(x)
+            out = model.compile_blocks()(x)
+        assert torch._dynamo.utils.counters["stats"]["unique_graphs"] >= 3  # DINOv2 / frame+global / camera trunk
+        for key in ("pose_enc", "depth", "depth_conf", "world_points", "world_points_conf"):
+            torch.testing.assert_close(out[key], ref[key], rtol=1e-4, atol=1e-5)
+    finally:
+        torch._dynamo.reset()
+
+
 def test_batch_elements_are_independent():
     model, x = tiny_model(), frames(B=2, S=3)
     with torch.no_grad():

@@ -13,6 +13,7 @@ from .config import VGGTConfig
 from .heads.camera import CameraHead
 from .heads.dpt import DPTHead
 from .heads.track import TrackHead
+from .layers import Block
 from .inputs import check_images, check_query_points
 from .weights import load_into, read_state_dict, resolve_weights
 
@@ -55,6 +56,19 @@ class VGGT(nn.Module):
             names.add("track_head.tracker.query_ref_token")
             names.add("track_head.tracker.updateformer.virual_tracks")
         return names
+
+    def compile_blocks(self, **compile_kwargs) -> "VGGT":
+        """``torch.compile`` every transformer block in place (DINOv2, frame, global, camera trunk), returning self.
+
+        Regional compilation: blocks of one kind share one compiled graph per token layout (parameters are graph
+        inputs), so the first forward at a new shape compiles for seconds, not minutes. It fuses the norms,
+        residuals, RoPE and GELU around the matmuls; ``benchmarks/backbone_vs_reference.py --compile`` measures it.
+        Needs a C++ compiler on the CPU (Inductor). Off by default.
+        """
+        for module in self.modules():
+            if isinstance(module, Block):
+                module.compile(**compile_kwargs)
+        return self
 
     def set_frames_chunk_size(self, size: int | None) -> None:
         """Frames per DPT chunk (``None``: all at once); bounds head memory in the number of frames."""
