@@ -171,5 +171,10 @@ class VGGT(nn.Module):
         if disabled:
             state_dict = {k: v for k, v in state_dict.items() if not k.startswith(disabled)}
         state_dict = {k: v.to(device) for k, v in state_dict.items()}
+        if dtype != torch.float32 and any(v.is_floating_point() and v.dtype != dtype for k, v in state_dict.items()
+                                          if k.startswith("aggregator.")):
+            # safetensors tensors are views of the memory-mapped file, and one kept view keeps all of it mapped
+            # (and, once read, resident): when the aggregator is cast, copy the rest too so the file is released.
+            state_dict = {k: v if k.startswith("aggregator.") else v.clone() for k, v in state_dict.items()}
         load_into(model, state_dict, source=str(path), assign=True)
         return model
