@@ -7,6 +7,10 @@ scenes (seeds 0..), then scores TAP-Vid AJ / delta_avg / OA on ``--eval-scenes``
 never trained on) with rigid and with deforming motion, beside the "points do not move" baseline (each query's
 position copied to every frame) on the same scenes. Also prints the training loss at the start and at the end,
 and, with ``--train-eval``, the metrics on the first training scenes (over- vs under-fitting).
+
+``--fnet pixels`` swaps VGGT for a lossless pixel stand-in (diagnosis: is it the features or the tracker's
+training that does not learn?); ``--backbone`` / ``--patch-size`` / ``--patch-embed`` vary the VGGT config and
+``--objects`` / ``--background`` the synthetic scenes.
 """
 
 from __future__ import annotations
@@ -17,10 +21,9 @@ from functools import partial
 
 import lightning as L
 import torch
-import yaml
 
 from vggt_ft.backbone import VGGTBackbone
-from vggt_ft.backbone.config import PRESETS_DIR
+from vggt_ft.backbone.config import VGGTConfig
 from vggt_ft.data import SceneDataModule
 from vggt_ft.optim import WarmupCosine
 from vggt_ft.tasks.tracking import SyntheticTracks, TrackingTask
@@ -43,26 +46,53 @@ class LossLog(L.Callback):
 
 def build(args) -> TrackingTask:
     torch.manual_seed(args.seed)
-    config = "tiny"
-    if args.patch_embed != "dinov2":  # the tiny preset with a plain patch conv in place of its 2-block DINOv2
-        config = yaml.safe_load((PRESETS_DIR / "tiny.yaml").read_text())
+    config = VGGTConfig.resolve(args.backbone).to_dict()
+    if args.patch_embed:  # e.g. a plain patch conv in place of a 2-block DINOv2
         config["patch_embed"] = {**config["patch_embed"], "kind": args.patch_embed}
+    if args.patch_size:  # img_size (the DINOv2 position grid's) must stay a multiple of the patch
+        config.update(patch_size=args.patch_size,
+                      img_size=args.patch_size * round(config["img_size"] / args.patch_size))
     backbone = VGGTBackbone(config, heads=["track_features"], trainable=args.trainable, verbose=False)
     tracker = dict(window_len=args.window_len, stride=4, model_resolution=(args.size, args.size),
                    num_virtual_tracks=args.virtual_tracks, hidden_size=args.hidden, num_heads=4,
                    space_depth=args.depth, time_depth=args.depth, latent_dim=args.latent_dim)
     vggt_size = (args.vggt_size, args.vggt_size) if args.vggt_size else None
-    return TrackingTask(backbone, tracker=tracker, vggt_size=vggt_size, train_iters=args.train_iters,
+    task = TrackingTask(backbone, tracker=tracker, vggt_size=vggt_size, train_iters=args.train_iters,
                         eval_iters=args.eval_iters,
                         vis_weight=args.vis_weight,
                         optimizer=partial(torch.optim.AdamW, lr=args.lr, weight_decay=1e-5),
                         lr_scheduler=partial(WarmupCosine, warmup_steps=args.warmup, min_lr_ratio=0.05),
                         grad_clip={"*": 10.0}, log_images_every_n_epochs=0)
+    if args.fnet == "pixels":
+        # Diagnosis only: the tracker on features that carry every pixel, so a run that still does not learn
+        # puts the bottleneck in the tracker's training, not in VGGT's features. VGGT stays built but unused.
+        task.pixel_fnet = PixelFeatures(args.latent_dim, stride=4, normalize=args.pixel_norm)
+        task.features = task.pixel_fnet
+    return task
+
+
+class PixelFeatures(torch.nn.Module):
+    """A lossless stand-in for VGGT's features: each 4x4 pixel cell (space-to-depth) through two 1x1 convs;
+    ``normalize``: each channel standardised over the frame, so correlations are O(1) as CoTracker2's are."""
+
+    def __init__(self, latent_dim: int, stride: int = 4, normalize: bool = False) -> None:
+        super().__init__()
+        self.stride, self.normalize = stride, normalize
+        self.net = torch.nn.Sequential(torch.nn.Conv2d(3 * stride * stride, 64, 1), torch.nn.GELU(),
+                                       torch.nn.Conv2d(64, latent_dim, 1))
+
+    def forward(self, video: torch.Tensor) -> torch.Tensor:
+        B, T = video.shape[:2]
+        y = self.net(torch.nn.functional.pixel_unshuffle(video.flatten(0, 1) - 0.5, self.stride))
+        if self.normalize:
+            y = (y - y.mean(dim=(-2, -1), keepdim=True)) / (y.std(dim=(-2, -1), keepdim=True) + 1e-5)
+        return y.unflatten(0, (B, T))
 
 
 def scenes(args, n: int, seed: int, motion: str) -> list[dict]:
     """``n`` scenes rendered once (rendering is the costly part of an item); a list serves as the dataset."""
-    kwargs = dict(num_frames=args.frames, height=args.size, width=args.size, num_tracks=args.tracks)
+    kwargs = dict(num_frames=args.frames, height=args.size, width=args.size, num_tracks=args.tracks,
+                  num_objects=args.objects, background=args.background)
     dataset = SyntheticTracks(n, motion=motion, seed=seed, **kwargs)
     return [dataset[i] for i in range(n)]
 
@@ -86,7 +116,13 @@ def main() -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--warmup", type=int, default=20)
     p.add_argument("--vggt-size", type=int, default=0, help="side VGGT runs at (0: the frame side)")
-    p.add_argument("--patch-embed", default="dinov2", help="the tiny backbone's patch embedding: dinov2 or conv")
+    p.add_argument("--backbone", default="tiny", help="a backbone preset or config file")
+    p.add_argument("--patch-size", type=int, default=0, help="override the backbone's patch size (0: keep it)")
+    p.add_argument("--patch-embed", default="", help="override the backbone's patch embedding: dinov2 or conv")
+    p.add_argument("--objects", type=int, default=4, help="objects per synthetic scene")
+    p.add_argument("--background", default="room", help="synthetic scenes' background: room or white")
+    p.add_argument("--fnet", default="vggt", help="vggt, or pixels: a lossless pixel stand-in (diagnosis only)")
+    p.add_argument("--pixel-norm", action="store_true", help="--fnet pixels: standardise its channels per frame")
     p.add_argument("--trainable", default="full", help="the backbone's policy: full, frozen, ...")
     p.add_argument("--window-len", type=int, default=8)
     p.add_argument("--hidden", type=int, default=64)
@@ -133,7 +169,9 @@ def main() -> None:
           f"mean of the first / last {k} steps: {first:.3f} -> {last:.3f}")
     curve = [sum(log.losses[i:i + k]) / len(log.losses[i:i + k]) for i in range(0, len(log.losses), k)]
     print("training loss by tenths: " + " ".join(f"{v:.3f}" for v in curve))
-    print(" ".join(f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items() if k != "train_eval"))
+    flags = [f"--{k.replace('_', '-')}" + ("" if v is True else f" {v}") for k, v in vars(args).items()
+             if k != "train_eval" and v is not False and v != ""]  # a command line that reruns this
+    print(" ".join(flags))
     print(f"{'scenes':18}{'metric':11}{'static':>9}{'step 0':>9}{'trained':>9}{'trained-static':>16}"
           f"{'trained/static':>16}")
     for name, r in results.items():
