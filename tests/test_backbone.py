@@ -291,15 +291,14 @@ def test_no_grad_forward_equals_the_autograd_path_bit_for_bit():
         assert torch.equal(plain[key], autograd[key]), key
 
 
-def test_dpt_weights_stay_channels_last_after_loading():
-    """oneDNN's CPU convolutions are faster on channels-last weights; a checkpoint assigned over them keeps that."""
-    sd = tiny_model().state_dict()
-    with torch.device("meta"):
-        model = VGGT("tiny")
-    model.load_state_dict(sd, assign=True)
-    for head in (model.depth_head, model.point_head, model.track_head.feature_extractor):
-        convs = [m for m in head.modules() if isinstance(m, torch.nn.Conv2d) and m.weight.shape[-1] > 1]
-        assert convs and all(m.weight.is_contiguous(memory_format=torch.channels_last) for m in convs)
+def test_state_dict_saves_with_safetensors_as_it_is(tmp_path):
+    """Every tensor of the state dict is contiguous (the DPT's convolutions get channels-last weights per call, not
+    stored so), so ``safetensors.torch.save_file(model.state_dict(), ...)`` works as users write it."""
+    model = tiny_model()
+    with torch.no_grad():
+        model(frames())  # a forward changes nothing stored
+    save_file(model.state_dict(), str(tmp_path / "model.safetensors"))
+    assert VGGT.from_pretrained(tmp_path / "model.safetensors", config="tiny").state_dict().keys() == model.state_dict().keys()
 
 
 @pytest.mark.slow

@@ -34,6 +34,19 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def parse_temporary(name: str) -> tuple[str, str, int] | None:
+    """``(target name, host, pid)`` of an :func:`atomic_write` temporary file named ``name``, else ``None``."""
+    match = _TMP_NAME.match(name)
+    return None if match is None else (match["target"], match["host"], int(match["pid"]))
+
+
+def temporary_is_stale(host: str, pid: int) -> bool:
+    """Whether an :func:`atomic_write` temporary of writer ``(host, pid)`` was left by a killed write: this host's,
+    with its pid gone or this process's own (a restarted container often gets the same pid, and a caller has no
+    write in flight when it asks). Another host's (a shared filesystem) is never judged stale."""
+    return host == _HOST and (pid == os.getpid() or not _pid_alive(pid))
+
+
 def remove_stale_temporaries(folder: str | Path) -> list[Path]:
     """Remove the temporary files :func:`atomic_write` left in ``folder`` when its process was killed (``kill -9``
     mid-write): those of this host whose pid is gone, or is this process's own (a restarted container often gets
@@ -44,11 +57,8 @@ def remove_stale_temporaries(folder: str | Path) -> list[Path]:
     if not folder.is_dir():
         return removed
     for entry in folder.iterdir():
-        match = _TMP_NAME.match(entry.name)
-        if not match or match["host"] != _HOST or not entry.is_file():
-            continue
-        pid = int(match["pid"])
-        if pid == os.getpid() or not _pid_alive(pid):
+        temporary = parse_temporary(entry.name)
+        if temporary is not None and entry.is_file() and temporary_is_stale(*temporary[1:]):
             entry.unlink(missing_ok=True)
             removed.append(entry)
     return removed

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import re
 import sys
 import warnings
@@ -50,9 +49,9 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from vggt_ft.io import remove_stale_temporaries, save_safetensors_atomic, write_text_atomic
+from vggt_ft.io import (parse_temporary, remove_stale_temporaries, save_safetensors_atomic, temporary_is_stale,
+                         write_text_atomic)
 # How atomic_write names its temporaries (target, host, pid), to tell a killed writer's file from a live one's.
-from vggt_ft.io import _HOST, _TMP_NAME, _pid_alive
 
 FORMAT_VERSION = 1
 STORAGE_DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
@@ -388,10 +387,10 @@ class CachedNamespace:
 
 def _temporary(name: str) -> tuple[str, int] | None:
     """``(host, pid)`` of an :func:`vggt_ft.io.atomic_write` temporary of a cache file, else ``None``."""
-    match = _TMP_NAME.match(name)
-    if match is None or not (match["target"] == _INFO or _ENTRY_NAME.match(match["target"])):
+    parsed = parse_temporary(name)
+    if parsed is None or not (parsed[0] == _INFO or _ENTRY_NAME.match(parsed[0])):
         return None
-    return match["host"], int(match["pid"])
+    return parsed[1], parsed[2]
 
 
 def _scan_namespace(folder: Path) -> CachedNamespace:
@@ -410,11 +409,7 @@ def _scan_namespace(folder: Path) -> CachedNamespace:
         elif _ENTRY_NAME.match(path.name):
             ns.entries.append(path)
         elif temporary is not None:
-            host, pid = temporary
-            # As vggt_ft.io.remove_stale_temporaries judges: this host's files whose pid is gone (or is this
-            # process's own: it has no write in flight while it scans) are stale.
-            stale = host == _HOST and (pid == os.getpid() or not _pid_alive(pid))
-            (ns.stale if stale else ns.live).append(path)
+            (ns.stale if temporary_is_stale(*temporary) else ns.live).append(path)
         else:
             ns.foreign.append(path)
             continue

@@ -51,6 +51,29 @@ def uv_sincos_embed(h: int, w: int, channels: int, aspect_ratio: float, device: 
     return torch.cat([embed(xs)[:, None, :].expand(half, h, w), embed(ys)[:, :, None].expand(half, h, w)], dim=0)
 
 
+def _channels_last(weight: Tensor, x: Tensor) -> Tensor:
+    # The feature maps are channels-last (a view of the [N, P, C] tokens, kept so by every op after it). With
+    # NCHW weights oneDNN's CPU convolutions take a slower path: a VGGT-1B head runs ~1.15x faster per 336x518
+    # frame when the weights are passed channels-last too. Copied per call (~35 MB per head, differentiable)
+    # rather than stored so, because a state dict of channels-last tensors cannot be saved by safetensors.
+    return weight.contiguous(memory_format=torch.channels_last) if x.device.type == "cpu" else weight
+
+
+class Conv2d(nn.Conv2d):
+    """``nn.Conv2d`` (same parameters and names) that hands oneDNN channels-last weights on the CPU."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self._conv_forward(x, _channels_last(self.weight, x), self.bias)
+
+
+class ConvTranspose2d(nn.ConvTranspose2d):
+    """``nn.ConvTranspose2d`` (same parameters and names) that hands oneDNN channels-last weights on the CPU."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.conv_transpose2d(x, _channels_last(self.weight, x), self.bias, self.stride, self.padding,
+                                  self.output_padding, self.groups, self.dilation)
+
+
 class ResidualConvUnit(nn.Module):
     """``relu(x) + conv2(relu(conv1(relu(x))))``.
 
@@ -60,8 +83,8 @@ class ResidualConvUnit(nn.Module):
 
     def __init__(self, features: int) -> None:
         super().__init__()
-        self.conv1 = nn.Conv2d(features, features, 3, padding=1)
-        self.conv2 = nn.Conv2d(features, features, 3, padding=1)
+        self.conv1 = Conv2d(features, features, 3, padding=1)
+        self.conv2 = Conv2d(features, features, 3, padding=1)
 
     def forward(self, x: Tensor) -> Tensor:
         x = F.relu(x)
@@ -73,7 +96,7 @@ class FeatureFusionBlock(nn.Module):
 
     def __init__(self, features: int, has_residual: bool = True) -> None:
         super().__init__()
-        self.out_conv = nn.Conv2d(features, features, 1)
+        self.out_conv = Conv2d(features, features, 1)
         self.resConfUnit1 = ResidualConvUnit(features) if has_residual else None
         self.resConfUnit2 = ResidualConvUnit(features)
 
@@ -113,31 +136,27 @@ class DPTHead(nn.Module):
         self.frames_chunk_size = frames_chunk_size
 
         self.norm = nn.LayerNorm(dim_in)
-        self.projects = nn.ModuleList(nn.Conv2d(dim_in, oc, 1) for oc in out_channels)
+        self.projects = nn.ModuleList(Conv2d(dim_in, oc, 1) for oc in out_channels)
         self.resize_layers = nn.ModuleList([
-            nn.ConvTranspose2d(out_channels[0], out_channels[0], kernel_size=4, stride=4),
-            nn.ConvTranspose2d(out_channels[1], out_channels[1], kernel_size=2, stride=2),
+            ConvTranspose2d(out_channels[0], out_channels[0], kernel_size=4, stride=4),
+            ConvTranspose2d(out_channels[1], out_channels[1], kernel_size=2, stride=2),
             nn.Identity(),
-            nn.Conv2d(out_channels[3], out_channels[3], kernel_size=3, stride=2, padding=1),
+            Conv2d(out_channels[3], out_channels[3], kernel_size=3, stride=2, padding=1),
         ])
         self.scratch = nn.Module()
         for i, oc in enumerate(out_channels, start=1):
-            setattr(self.scratch, f"layer{i}_rn", nn.Conv2d(oc, features, 3, padding=1, bias=False))
+            setattr(self.scratch, f"layer{i}_rn", Conv2d(oc, features, 3, padding=1, bias=False))
         self.scratch.refinenet1 = FeatureFusionBlock(features)
         self.scratch.refinenet2 = FeatureFusionBlock(features)
         self.scratch.refinenet3 = FeatureFusionBlock(features)
         self.scratch.refinenet4 = FeatureFusionBlock(features, has_residual=False)
         if feature_only:
-            self.scratch.output_conv1 = nn.Conv2d(features, features, 3, padding=1)
+            self.scratch.output_conv1 = Conv2d(features, features, 3, padding=1)
         else:
-            self.scratch.output_conv1 = nn.Conv2d(features, features // 2, 3, padding=1)
+            self.scratch.output_conv1 = Conv2d(features, features // 2, 3, padding=1)
             self.scratch.output_conv2 = nn.Sequential(
-                nn.Conv2d(features // 2, 32, 3, padding=1), nn.ReLU(), nn.Conv2d(32, output_dim, 1)
+                Conv2d(features // 2, 32, 3, padding=1), nn.ReLU(), Conv2d(32, output_dim, 1)
             )
-        # Convolution weights live channels-last, also after a checkpoint is assigned over them: with NCHW weights
-        # oneDNN's CPU convolutions run a VGGT-1B head ~1.15x slower (measured per 336x518 frame, one thread).
-        self.to(memory_format=torch.channels_last)
-        self.register_load_state_dict_post_hook(_weights_channels_last)
 
     def forward(self, layers: Mapping[int, Tensor], image_hw: tuple[int, int], patch_start_idx: int,
                 frames_chunk_size: int | None = None) -> Tensor | tuple[Tensor, Tensor]:
@@ -203,10 +222,6 @@ class DPTHead(nn.Module):
         if not torch.is_grad_enabled():
             return x.add_(embeds[key])  # x is this head's own temporary; same bits as x + emb
         return x + embeds[key]
-
-
-def _weights_channels_last(module: nn.Module, _incompatible_keys) -> None:
-    module.to(memory_format=torch.channels_last)
 
 
 def inverse_log(y: Tensor) -> Tensor:
