@@ -21,17 +21,27 @@
 # held-out scenes; its AJ / delta_avg stay at or below "points do not move". Measure it with
 #   OMP_NUM_THREADS=1 python benchmarks/tracking_learning.py --size 112 --tracks 64 --hidden 96 --latent-dim 128 \
 #       --virtual-tracks 16 --lr 1e-3 --vis-weight 10      # this recipe's model and data; --help for the others
-# What was measured: the training loss hardly falls in 300-800 steps (56 or 112 px, lr 1e-3..3e-3, backbone full
-# or frozen, VGGT run at 2x the frame size, a plain patch conv in place of tiny's DINOv2 patch embedding), nor in
-# 1500 steps on 256 scenes. On 8 scenes the model memorises them (600 steps: loss 0.099 -> 0.012, delta_avg 0.49,
-# AJ 0.40 on those scenes) and does worse than "do not move" on held-out ones (0.12 vs 0.19): no bug, no
-# generalising features.
-# The cause is the features: the track head's DPT sees only VGGT's 14-pixel patch tokens (no image skip), and
-# from random init they do not tell nearby points apart (nearest-neighbour matching of untrained features at
-# 56 px: delta_avg 0.04-0.07, vs 0.16 for "do not move" and 0.26 for raw 5x5 RGB patches), so the tracker has
-# nothing to correlate; and visibility, starting near p = 0.5, stays under the
-# 0.9 threshold, so AJ is ~0 where "do not move" (all visible) gets ~0.09. With VGGT-1B weights the features are
-# distinctive (the paper preset); from random init they need far more than minutes of CPU training.
+# What was measured, on held-out seeds (16 rigid / 16 deforming scenes, trained on both kinds; 56 px unless said):
+# - the training loss hardly falls in 300-800 steps (56 or 112 px, lr 1e-3..3e-3, backbone full or frozen, VGGT
+#   at 2x the frame size, a plain patch conv for tiny's DINOv2 patch embedding), nor in 1500 steps on 256 scenes;
+#   8 scenes are memorised (600 steps: delta_avg 0.49 on them) and held-out ones do worse than "do not move".
+# - finer tokens do not help: 4-pixel conv patches (aggregator frozen, DPT training), 400 steps on 256 scenes
+#   (433 s): delta_avg 0.178 / 0.171 (rigid / deform) vs 0.175 / 0.169 for "do not move", AJ 0.001 vs 0.09.
+#   Untrained, tiny's features match worse than "do not move" (local nearest neighbour, delta_avg: 14-px patches
+#   0.09-0.10, 4-px 0.08-0.09, 2-px 0.14; "do not move" 0.19, raw 5x5 RGB patches 0.25-0.27).
+# - the tracker's training is a bottleneck of its own: with `--fnet pixels` (every 4x4 pixel cell through two 1x1
+#   convs in VGGT's place: lossless features) it does not learn either (1000 steps, lr 3e-3: 0.198 / 0.183 vs
+#   0.204 / 0.188; 600 steps at 112 px: 0.208 / 0.191 vs 0.206 / 0.191).
+# - it starts to learn once the features have CoTracker2's scale: the same pixel features standardised per channel
+#   over the frame (`--pixel-norm`), 112 px, 64 tracks, lr 2e-3, 1000 steps (~5 CPU minutes): loss 0.082 -> 0.067
+#   and still falling, delta_avg 0.221 / 0.218 vs 0.206 / 0.191 (+0.015 / +0.027), AJ 0.058 / 0.054 vs 0.109 / 0.094
+#   (at 56 px, 400 steps, still nothing: 0.206 / 0.188 vs 0.204 / 0.188).
+# Why: CoTracker2's correlation tokens are dot products of features, and tiny's untrained DPT features hardly vary
+# over a frame (per-channel spatial std 0.012 against a mean |x| of 0.076: a correlation map varies by ~0.003) next
+# to the tokens' position and time embeddings of size 1, so the tracker gets no correlation signal, and the 1x1
+# adapter that could amplify it grows by ~lr per AdamW step. Next, outside this recipe: standardise the adapter's
+# output in VGGTTrackingFeatures (features.py) as `--pixel-norm` does, then train longer; visibility (AJ, a 0.9
+# threshold) follows the tracking. With VGGT-1B weights the features are distinctive (the paper preset).
 
 seed_everything: 0
 
