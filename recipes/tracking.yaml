@@ -36,6 +36,8 @@
 #   over the frame (`--pixel-norm`), 112 px, 64 tracks, lr 2e-3, 1000 steps (~5 CPU minutes): loss 0.082 -> 0.067
 #   and still falling, delta_avg 0.221 / 0.218 vs 0.206 / 0.191 (+0.015 / +0.027), AJ 0.058 / 0.054 vs 0.109 / 0.094
 #   (at 56 px, 400 steps, still nothing: 0.206 / 0.188 vs 0.204 / 0.188).
+#   2000 steps (~10 CPU minutes): loss 0.081 -> 0.049, still falling; delta_avg 0.236 / 0.224 (+0.030 / +0.033),
+#   AJ 0.095 / 0.088 vs 0.109 / 0.094, OA 0.53 / 0.55 vs 0.74 / 0.67: short of +0.05 even with ideal features.
 # Why: CoTracker2's correlation tokens are dot products of features, and tiny's untrained DPT features hardly vary
 # over a frame (per-channel spatial std 0.012 against a mean |x| of 0.076: a correlation map varies by ~0.003) next
 # to the tokens' position and time embeddings of size 1, so the tracker gets no correlation signal, and the 1x1
