@@ -170,14 +170,5 @@ class VGGT(nn.Module):
         disabled = tuple(f"{h}_head." for h in HEADS if getattr(model, f"{h}_head") is None)
         if disabled:
             state_dict = {k: v for k, v in state_dict.items() if not k.startswith(disabled)}
-        # safetensors tensors are views of the memory-mapped file. Kept as parameters they stay page-cache pages,
-        # which the kernel may drop and read back while the model runs (measured: a VGGT-1B forward 1.2-1.3x
-        # slower than on copies), and one kept view keeps the whole file mapped. So each tensor is copied into the
-        # process once, one at a time (cast copies already are), and the file is released.
-        target = {k: (dtype if k.startswith("aggregator.") else torch.float32) if v.is_floating_point() else v.dtype
-                  for k, v in state_dict.items()}
-        for k in list(state_dict):
-            v = state_dict[k]
-            state_dict[k] = v.to(device, target[k], copy=v.device == torch.device(device) and v.dtype == target[k])
-        load_into(model, state_dict, source=str(path), assign=True)
+        load_into(model, state_dict, source=str(path), assign=True, device=device)
         return model
