@@ -278,31 +278,19 @@ def cache_clean(args: argparse.Namespace) -> int:
 
 
 def cache_warm(args: argparse.Namespace) -> int:
-    import warnings
-
-    from lightning.pytorch import LightningDataModule
     from lightning.pytorch.utilities.model_helpers import is_overridden
 
     from vggt_ft.backbone.cache import check_dataset, warm
-    from vggt_ft.lightning_cli import VGGTLightningCLI, import_tasks, recipe_paths, user_error
-    from vggt_ft.tasks.base import TaskModule
+    from vggt_ft.lightning_cli import build_lightning, recipe_paths
 
     if not args.recipe or args.recipe[0].startswith("-"):
         raise ValueError("give a recipe: vggt-ft cache warm RECIPE [MORE.yaml ...] [--key=value ...], the arguments "
                          "of the vggt-ft fit it prepares")
     argv = expand_recipes(["warm", *args.recipe])[1:]
-    import_tasks()
-    warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended to run from within Python")
-    try:
-        # run=False: the recipe built as `vggt-ft fit` builds it (seeded alike, so random-init weights are the same
-        # ones and give the same namespace), without running anything.
-        cli = VGGTLightningCLI(TaskModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
-                               args=argv, run=False, seed_everything_default=0, recipes=recipe_paths(argv))
-    except Exception as err:  # noqa: BLE001 - re-raised unless it is one of ours
-        cause = user_error(err)
-        if cause is None or os.environ.get("VGGT_FT_TRACEBACK"):
-            raise
-        print(f"vggt-ft cache warm: error: {cause}\n(set VGGT_FT_TRACEBACK=1 for the traceback)", file=sys.stderr)
+    # run=False: the recipe built as `vggt-ft fit` builds it (seeded alike, so random-init weights are the same
+    # ones and give the same namespace), without running anything.
+    cli = build_lightning(argv, command="cache warm", run=False)
+    if cli is None:
         return 2
     task, data, trainer = cli.model, cli.datamodule, cli.trainer
     cache = getattr(getattr(task, "backbone", None), "feature_cache", None)

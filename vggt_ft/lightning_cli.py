@@ -285,20 +285,26 @@ def recipe_paths(argv: list[str]) -> list[str]:
     return [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == "--config"]
 
 
-def run_lightning(argv: list[str]) -> int:
-    """Run LightningCLI on ``argv`` (``[subcommand, --config, recipe.yaml, ...]``); 2 on a user error."""
+def build_lightning(argv: list[str], command: str | None = None, **kwargs) -> "VGGTLightningCLI | None":
+    """LightningCLI on ``argv`` (``[subcommand, --config, recipe.yaml, ...]``), seeded as every command is (so
+    random-init weights agree between commands); ``kwargs`` go to it (``run=False``: build only). ``None`` after
+    printing a user error as ``vggt-ft {command}: error: ...`` (``command``: default ``argv[0]``)."""
     import_tasks()
     # The arguments are passed explicitly (recipes expanded), and LightningCLI warns when sys.argv holds others too.
     # sys.argv itself must stay: Lightning's DDP launcher starts the other ranks by re-running it.
     warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended to run from within Python")
     try:
-        VGGTLightningCLI(TaskModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
-                         args=argv, seed_everything_default=0, save_config_kwargs={"overwrite": True},
-                         recipes=recipe_paths(argv))
+        return VGGTLightningCLI(TaskModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
+                                args=argv, seed_everything_default=0, recipes=recipe_paths(argv), **kwargs)
     except Exception as err:  # noqa: BLE001 - re-raised unless it is one of ours
         cause = user_error(err)
         if cause is None or os.environ.get("VGGT_FT_TRACEBACK"):
             raise
-        print(f"vggt-ft {argv[0]}: error: {cause}\n(set VGGT_FT_TRACEBACK=1 for the traceback)", file=sys.stderr)
-        return 2
-    return 0
+        print(f"vggt-ft {command or argv[0]}: error: {cause}\n(set VGGT_FT_TRACEBACK=1 for the traceback)",
+              file=sys.stderr)
+        return None
+
+
+def run_lightning(argv: list[str]) -> int:
+    """Run LightningCLI on ``argv`` (``[subcommand, --config, recipe.yaml, ...]``); 2 on a user error."""
+    return 0 if build_lightning(argv, save_config_kwargs={"overwrite": True}) is not None else 2

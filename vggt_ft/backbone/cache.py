@@ -51,7 +51,6 @@ from torch import Tensor, nn
 
 from vggt_ft.io import (parse_temporary, remove_stale_temporaries, save_safetensors_atomic, temporary_is_stale,
                          write_text_atomic)
-# How atomic_write names its temporaries (target, host, pid), to tell a killed writer's file from a live one's.
 
 FORMAT_VERSION = 1
 STORAGE_DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
