@@ -57,7 +57,8 @@ def build(args) -> TrackingTask:
                    num_virtual_tracks=args.virtual_tracks, hidden_size=args.hidden, num_heads=4,
                    space_depth=args.depth, time_depth=args.depth, latent_dim=args.latent_dim)
     vggt_size = (args.vggt_size, args.vggt_size) if args.vggt_size else None
-    task = TrackingTask(backbone, tracker=tracker, vggt_size=vggt_size, train_iters=args.train_iters,
+    task = TrackingTask(backbone, tracker=tracker, vggt_size=vggt_size, feature_norm=args.feature_norm,
+                        train_iters=args.train_iters,
                         eval_iters=args.eval_iters,
                         vis_weight=args.vis_weight,
                         optimizer=partial(torch.optim.AdamW, lr=args.lr, weight_decay=1e-5),
@@ -92,7 +93,7 @@ class PixelFeatures(torch.nn.Module):
 def scenes(args, n: int, seed: int, motion: str) -> list[dict]:
     """``n`` scenes rendered once (rendering is the costly part of an item); a list serves as the dataset."""
     kwargs = dict(num_frames=args.frames, height=args.size, width=args.size, num_tracks=args.tracks,
-                  num_objects=args.objects, background=args.background)
+                  num_objects=args.objects, background=args.background, texture_noise=args.texture_noise)
     dataset = SyntheticTracks(n, motion=motion, seed=seed, **kwargs)
     return [dataset[i] for i in range(n)]
 
@@ -121,6 +122,8 @@ def main() -> None:
     p.add_argument("--patch-embed", default="", help="override the backbone's patch embedding: dinov2 or conv")
     p.add_argument("--objects", type=int, default=4, help="objects per synthetic scene")
     p.add_argument("--background", default="room", help="synthetic scenes' background: room or white")
+    p.add_argument("--texture-noise", type=float, default=0.0, help="synthetic scenes' texture_noise (albedo std)")
+    p.add_argument("--feature-norm", action="store_true", help="standardise VGGT's features (TrackingTask's)")
     p.add_argument("--fnet", default="vggt", help="vggt, or pixels: a lossless pixel stand-in (diagnosis only)")
     p.add_argument("--pixel-norm", action="store_true", help="--fnet pixels: standardise its channels per frame")
     p.add_argument("--trainable", default="full", help="the backbone's policy: full, frozen, ...")

@@ -93,7 +93,7 @@ def test_size_validation_names_field(field):
 @pytest.mark.parametrize(
     "kw, field",
     [({"motion": "wobble"}, "motion"), ({"camera": "ortho"}, "camera"), ({"background": "sky"}, "background"),
-     ({"num_frames": 0}, "num_frames"), ({"fov_deg": 0.0}, "fov_deg")],
+     ({"num_frames": 0}, "num_frames"), ({"fov_deg": 0.0}, "fov_deg"), ({"texture_noise": -0.1}, "texture_noise")],
 )
 def test_other_validation(kw, field):
     with pytest.raises(ValueError, match=field):
@@ -329,3 +329,33 @@ def test_dynamic_mask_and_motion(motion):
     # Frame 0's dynamic point cloud, moved by its entities' motion to the last frame, lands on the last frame's
     # surfaces: its maximum motion is at least the straight distance between first and last frame.
     assert float(moved[0][dyn[0]].max()) > 0.05
+
+
+def _high_frequency_energy(images: torch.Tensor) -> float:
+    """Mean |Laplacian| of ``[S, 3, H, W]`` images: how much they vary from pixel to pixel."""
+    lap = (4 * images[..., 1:-1, 1:-1] - images[..., :-2, 1:-1] - images[..., 2:, 1:-1]
+           - images[..., 1:-1, :-2] - images[..., 1:-1, 2:])
+    return float(lap.abs().mean())
+
+
+@pytest.mark.parametrize("motion", ["rigid", "deform"])
+def test_texture_noise_changes_only_the_images_and_moves_with_the_surface(motion):
+    cfg = _cfg(motion=motion, height=112, width=112, num_tracks=512, seed=3)
+    plain, noisy = render_scene(cfg), render_scene(dataclasses.replace(cfg, texture_noise=0.2))
+    for key in plain:  # the same scene: geometry, cameras and tracks untouched by the noise's own generator
+        if key != "images":
+            assert torch.equal(plain[key], noisy[key]), key
+    assert noisy["images"].min() >= 0 and noisy["images"].max() <= 1
+    assert _high_frequency_energy(noisy["images"]) > 2 * _high_frequency_energy(plain["images"])
+    # Attached to the surface: a visible track point's colour (nearest pixel) changes by shading alone, so
+    # frame to frame it changes much less than the colour at a random other pixel does.
+    images, tracks, vis = noisy["images"], noisy["tracks"], noisy["track_visibility"]
+    H, W = images.shape[-2:]
+    px = tracks.round().long()
+    inside = vis & (px[..., 0] >= 1) & (px[..., 0] < W - 1) & (px[..., 1] >= 1) & (px[..., 1] < H - 1)
+    colour = images.permute(0, 2, 3, 1)[torch.arange(len(images))[:, None], px[..., 1].clamp(0, H - 1),
+                                        px[..., 0].clamp(0, W - 1)]  # [S, N, 3]
+    both = inside[1:] & inside[:-1]
+    same_point = (colour[1:] - colour[:-1]).abs().sum(-1)[both].median()
+    other_point = (colour[1:] - colour[:-1].roll(1, dims=1)).abs().sum(-1)[both].median()
+    assert both.sum() > 100 and same_point < 0.6 * other_point, (same_point, other_point)

@@ -60,6 +60,19 @@ def test_adapter_starts_as_identity_when_channels_match():
     assert torch.equal(feats.proj.weight[:, :, 0, 0], torch.eye(32)) and not feats.proj.bias.any()
 
 
+def test_normalize_standardises_each_channel_over_each_frame():
+    torch.manual_seed(0)
+    feats = VGGTTrackingFeatures(tiny_backbone(), latent_dim=32, normalize=True).eval()  # identity 1x1 conv
+    with torch.no_grad():
+        out = feats(torch.rand(1, 3, 3, 56, 56))  # [1, 3, 32, 14, 14]
+        plain = VGGTTrackingFeatures(feats.vggt, latent_dim=32).eval()(torch.rand(1, 3, 3, 56, 56))
+    mean, std = out.mean(dim=(-2, -1)), out.std(dim=(-2, -1), unbiased=False)
+    assert mean.abs().max() < 1e-5 and (std - 1).abs().max() < 1e-3
+    assert plain.std(dim=(-2, -1)).mean() < 0.1  # what it fixes: untrained features hardly vary over a frame
+    task = TrackingTask(feats.vggt, tracker=SMALL_TRACKER, feature_norm=True)
+    assert task.features.normalize
+
+
 def test_bad_arguments_name_the_field():
     with pytest.raises(ValueError, match="vggt_size"):
         VGGTTrackingFeatures(tiny_backbone(), vggt_size=(50, 66))

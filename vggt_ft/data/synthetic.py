@@ -66,6 +66,12 @@ class SceneConfig:
             generator of its own, so the rest of the scene is the one ``fov_deg`` alone gives).
         max_ray_deg: fisheye only: the image circle. Pixels whose ray is further than this from the optical axis
             see nothing (black, invalid), as on a circular fisheye lens; at most 135.
+        texture_noise: standard deviation (albedo units, per colour channel) of a band-limited colour noise added
+            to every surface: wavelengths of 0.12..0.5 world units on objects (3..13 pixels at the default
+            112-pixel 60-degree view), 3x longer on the room's walls, attached to the surface (it moves and deforms with it). It gives every
+            surface point a neighbourhood unlike its neighbours', which point tracking needs (the smooth
+            checkers, stripes and waves alone leave whole regions that look the same). 0 (default): none, and
+            the scene is exactly the one without this field; its draws come from a generator of its own.
         seed: seed of the scene's private generator.
     """
 
@@ -80,6 +86,7 @@ class SceneConfig:
     fov_deg: float = 60.0
     fov_deg_max: float | None = None
     max_ray_deg: float = 120.0
+    texture_noise: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -99,6 +106,8 @@ class SceneConfig:
             raise ValueError(f"camera must be one of {_CAMERAS}, got {self.camera!r}")
         if self.background not in _BACKGROUNDS:
             raise ValueError(f"background must be one of {_BACKGROUNDS}, got {self.background!r}")
+        if not 0.0 <= float(self.texture_noise) <= 1.0:
+            raise ValueError(f"texture_noise must be in [0, 1] (albedo units), got {self.texture_noise}")
         if not 0.0 < float(self.max_ray_deg) <= 135.0:
             raise ValueError(f"max_ray_deg must be in (0, 135], got {self.max_ray_deg}")
         widest = 2 * float(self.max_ray_deg) if self.camera == "fisheye" else 170.0
@@ -280,8 +289,35 @@ def _sample_entities(cfg: SceneConfig, gen: torch.Generator, times: torch.Tensor
         "waves": _unit(gen, (E, K)) * (math.pi * tex_freq[:, None, None] * _uniform(gen, (E, K, 1), 0.5, 1.5)),
         "wave_phase": _uniform(gen, (E, K), 0.0, 2 * math.pi),
     }
+    if cfg.texture_noise > 0:
+        tex.update(_noise_waves(cfg, size[0], is_room))
     return _Entities(R=R.contiguous(), c=centre.contiguous(), scale=size.contiguous(), is_box=is_box,
                      is_room=is_room, tex=tex)
+
+
+_NOISE_WAVES = 8  # plane waves per colour channel
+_NOISE_WAVELENGTH = (0.12, 0.5)  # world units, on objects
+_NOISE_ROOM_SCALE = 3.0  # the room's walls are 2-3x further away than the objects: the same size in pixels
+
+
+def _noise_waves(cfg: SceneConfig, rest_size: torch.Tensor, is_room: torch.Tensor) -> dict:
+    """The random plane waves of ``texture_noise`` for ``E`` entities of rest half-sizes ``rest_size [E, 3]``.
+
+    Each colour channel is a sum of ``_NOISE_WAVES`` plane waves in the entity's metric frame (canonical
+    coordinates times the rest size, so a deforming surface carries its texture), log-uniform wavelengths,
+    random directions and phases: band-limited noise of unit variance. The room's waves are longer, so that
+    its far walls do not alias (one ray per pixel).
+    """
+    # A generator of its own: drawing from the scene's would change every later draw of the scene.
+    gen = torch.Generator().manual_seed(int(cfg.seed) * 15485863 + 32452843)
+    E, K = rest_size.shape[0], _NOISE_WAVES
+    lo, hi = (math.log(v) for v in _NOISE_WAVELENGTH)
+    wavelength = torch.exp(_uniform(gen, (E, 3, K, 1), lo, hi))
+    wavelength = wavelength * torch.where(is_room, _NOISE_ROOM_SCALE, 1.0).to(wavelength)[:, None, None, None]
+    return {"noise_waves": _unit(gen, (E, 3, K)) * (2 * math.pi / wavelength),  # [E, 3, K, 3] rad per world unit
+            "noise_phase": _uniform(gen, (E, 3, K), 0.0, 2 * math.pi),
+            "noise_rest_size": rest_size.clone(),
+            "noise_std": torch.full((E,), float(cfg.texture_noise), dtype=torch.float64)}
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -347,7 +383,13 @@ def _texture(q: torch.Tensor, idx: torch.Tensor, tex: dict) -> torch.Tensor:
     mixture = (0.5 + 0.8 * waves).clamp(0.0, 1.0)
     kind = g["kind"]
     pattern = torch.where(kind == 0, checker, torch.where(kind == 1, stripes, mixture))
-    return g["c0"] + (g["c1"] - g["c0"]) * pattern[:, None]
+    albedo = g["c0"] + (g["c1"] - g["c0"]) * pattern[:, None]
+    if "noise_waves" in g:
+        x = q * g["noise_rest_size"]  # [P, 3] metric surface coordinates at rest
+        phase = (g["noise_waves"] @ x[:, None, :, None]).squeeze(-1) + g["noise_phase"]  # [P, 3, K]
+        noise = torch.sin(phase).sum(-1) * math.sqrt(2.0 / phase.shape[-1])  # unit variance per channel
+        albedo = (albedo + g["noise_std"][:, None] * noise).clamp(0.0, 1.0)
+    return albedo
 
 
 # --------------------------------------------------------------------------------------------------------------

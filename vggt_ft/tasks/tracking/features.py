@@ -15,6 +15,10 @@ features that enter the rest of CoTracker2 unchanged. :class:`VGGTTrackingFeatur
    the features to the output grid (bilinear, antialiased: an average over each output cell, not a 2x decimation
    that would alias) and applies a 1x1 convolution to ``latent_dim``. When the channels already agree, the 1x1
    convolution starts as the identity, so pretrained VGGT features reach the tracker unchanged at step 0.
+   ``normalize=True`` standardises each channel over each frame first (instance norm, no affine: the 1x1
+   convolution is the affine). CoTracker2 correlates features by dot products next to position and time
+   embeddings of size ~1, so features that hardly vary over a frame give it no signal to learn from; an
+   untrained VGGT's do (a per-channel spread of ~0.01 over a frame for the tiny preset).
 3. **Long clips.** ``max_frames_per_chunk`` bounds the frames one aggregator pass sees (global attention is
    quadratic in frames x patches). Chunk 0 holds frames ``0 .. m-1``; every later chunk is frame 0 followed by the
    next ``m - 1`` frames, and frame 0's output is used from chunk 0 only. Frame 0 is repeated because VGGT treats
@@ -40,6 +44,8 @@ from torch import Tensor, nn
 from vggt_ft.backbone.module import VGGTBackbone
 
 __all__ = ["CoTrackerFnetAdapter", "VGGTTrackingFeatures", "chunk_frame_indices", "round_to_multiple"]
+
+_NORM_EPS = 1e-8  # variance floor of ``normalize`` (a std of 1e-4)
 
 
 def round_to_multiple(size: tuple[int, int], multiple: int) -> tuple[int, int]:
@@ -74,6 +80,7 @@ class VGGTTrackingFeatures(nn.Module):
         vggt_size: ``(H, W)`` the clip is resized to for VGGT, multiples of the patch size; ``None``: the input
             size with each side rounded to the nearest multiple (384x512 -> 378x518).
         max_frames_per_chunk: frames per aggregator pass, frame 0 shared by all passes (``None``: the whole clip).
+        normalize: standardise each DPT channel over each frame before the 1x1 convolution (see above).
         register_backbone: hold ``backbone`` as a submodule. A task that already registers the backbone (under
             ``backbone.``, the prefix slim checkpoints and parameter groups key on) passes ``False`` so that its
             state dict has one copy; the module then follows the task's device and mode through that copy.
@@ -81,7 +88,7 @@ class VGGTTrackingFeatures(nn.Module):
 
     def __init__(self, backbone: VGGTBackbone, latent_dim: int = 128, stride: int = 4,
                  vggt_size: tuple[int, int] | None = None, max_frames_per_chunk: int | None = None,
-                 register_backbone: bool = True) -> None:
+                 normalize: bool = False, register_backbone: bool = True) -> None:
         super().__init__()
         if backbone.model.track_head is None:
             raise ValueError("backbone: build it with heads including 'track_features' (the DPT feature extractor "
@@ -104,6 +111,7 @@ class VGGTTrackingFeatures(nn.Module):
         self.latent_dim, self.stride = int(latent_dim), int(stride)
         self.vggt_size = vggt_size
         self.max_frames_per_chunk = max_frames_per_chunk
+        self.normalize = bool(normalize)
         self.feature_dim = int(backbone.config.track_head.features)
         self.proj = nn.Conv2d(self.feature_dim, self.latent_dim, kernel_size=1)
         if self.feature_dim == self.latent_dim:
@@ -124,10 +132,14 @@ class VGGTTrackingFeatures(nn.Module):
         return self.vggt_size or round_to_multiple(image_hw, self.vggt.patch_size)
 
     def _adapt(self, feats: Tensor, out_hw: tuple[int, int]) -> Tensor:
-        """``[N, C_vggt, h, w]`` DPT features -> ``[N, latent_dim, *out_hw]``: resample, then 1x1 conv."""
+        """``[N, C_vggt, h, w]`` DPT features -> ``[N, latent_dim, *out_hw]``: resample, [standardise], 1x1 conv."""
         if tuple(feats.shape[-2:]) != out_hw:
             shrink = feats.shape[-2] > out_hw[0] or feats.shape[-1] > out_hw[1]
             feats = F.interpolate(feats, size=out_hw, mode="bilinear", align_corners=False, antialias=shrink)
+        if self.normalize:
+            # eps far below the default 1e-5: an untrained VGGT's channels vary by ~0.005-0.01 over a frame, and
+            # eps = 1e-5 would shrink those to 0.7-0.95 of unit variance instead of standardising them.
+            feats = F.instance_norm(feats, eps=_NORM_EPS)
         return self.proj(feats)
 
     def forward(self, video: Tensor) -> Tensor:

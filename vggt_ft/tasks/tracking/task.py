@@ -61,6 +61,9 @@ class TrackingTask(TaskModule):
         gamma: iteration weighting of the coordinate loss.
         vis_weight: weight of the visibility loss (CoTracker2: 10).
         vggt_size, max_frames_per_chunk: see :class:`VGGTTrackingFeatures`.
+        feature_norm: standardise VGGT's features per channel and frame before the tracker
+            (:class:`VGGTTrackingFeatures`'s ``normalize``): what a backbone trained from scratch needs to give
+            CoTracker2's correlations any signal; off for released weights, whose features have their own scale.
         zero_init_updates: without ``tracker_weights``, start the update head's coordinate outputs at zero, so
             that an untrained tracker predicts "points do not move". With PyTorch's default init the first
             updates move points by tens of pixels, and training from scratch first spends its steps undoing that.
@@ -84,7 +87,8 @@ class TrackingTask(TaskModule):
                  local_extent: float = 50.0, single_point_batch: int = 16,
                  gamma: float = 0.8, vis_weight: float = 10.0,
                  vggt_size: tuple[int, int] | None = None, max_frames_per_chunk: int | None = None,
-                 zero_init_updates: bool = True, num_example_frames: int = 4, **kwargs) -> None:
+                 feature_norm: bool = False, zero_init_updates: bool = True, num_example_frames: int = 4,
+                 **kwargs) -> None:
         super().__init__(backbone, **kwargs)
         if isinstance(tracker, CoTrackerConfig):
             config = tracker
@@ -105,7 +109,7 @@ class TrackingTask(TaskModule):
         # The backbone is registered once, as ``backbone`` (TaskModule's); the features module only borrows it.
         self.features = VGGTTrackingFeatures(backbone, latent_dim=config.latent_dim, stride=config.stride,
                                              vggt_size=vggt_size, max_frames_per_chunk=max_frames_per_chunk,
-                                             register_backbone=False)
+                                             normalize=feature_norm, register_backbone=False)
         self.train_iters, self.eval_iters = int(train_iters), int(eval_iters)
         self.query_mode = query_mode
         if eval_protocol not in EVAL_PROTOCOLS:
