@@ -58,12 +58,17 @@ def build(args) -> TrackingTask:
                    space_depth=args.depth, time_depth=args.depth, latent_dim=args.latent_dim)
     vggt_size = (args.vggt_size, args.vggt_size) if args.vggt_size else None
     task = TrackingTask(backbone, tracker=tracker, vggt_size=vggt_size, feature_norm=args.feature_norm,
+                        correspondence_weight=args.correspondence_weight,
                         train_iters=args.train_iters,
                         eval_iters=args.eval_iters,
                         vis_weight=args.vis_weight,
                         optimizer=partial(torch.optim.AdamW, lr=args.lr, weight_decay=1e-5),
                         lr_scheduler=partial(WarmupCosine, warmup_steps=args.warmup, min_lr_ratio=0.05),
                         grad_clip={"*": 10.0}, log_images_every_n_epochs=0)
+    if args.init_features:  # features trained by benchmarks/tracking_features.py --save
+        state = torch.load(args.init_features, map_location="cpu")
+        backbone.load_state_dict(state["backbone"])
+        task.features.proj.load_state_dict(state["proj"])
     if args.fnet == "pixels":
         # Diagnosis only: the tracker on features that carry every pixel, so a run that still does not learn
         # puts the bottleneck in the tracker's training, not in VGGT's features. VGGT stays built but unused.
@@ -123,6 +128,8 @@ def main() -> None:
     p.add_argument("--objects", type=int, default=4, help="objects per synthetic scene")
     p.add_argument("--background", default="room", help="synthetic scenes' background: room or white")
     p.add_argument("--texture-noise", type=float, default=0.0, help="synthetic scenes' texture_noise (albedo std)")
+    p.add_argument("--correspondence-weight", type=float, default=0.0,
+                   help="TrackingTask's auxiliary loss on the features (0: CoTracker2's losses alone)")
     p.add_argument("--feature-norm", action="store_true", help="standardise VGGT's features (TrackingTask's)")
     p.add_argument("--fnet", default="vggt", help="vggt, or pixels: a lossless pixel stand-in (diagnosis only)")
     p.add_argument("--pixel-norm", action="store_true", help="--fnet pixels: standardise its channels per frame")
@@ -136,6 +143,8 @@ def main() -> None:
     p.add_argument("--eval-iters", type=int, default=6)
     p.add_argument("--vis-weight", type=float, default=1.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--init-features", default="",
+                   help="start from features trained by benchmarks/tracking_features.py --save (same backbone flags)")
     p.add_argument("--train-eval", action="store_true", help="also score the first --eval-scenes training scenes")
     args = p.parse_args()
     torch.set_num_threads(1)

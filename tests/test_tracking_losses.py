@@ -10,6 +10,7 @@ import torch.nn.functional as F
 
 from vggt_ft.tasks.tracking.losses import (
     balanced_bce,
+    correspondence_loss,
     cotracker2_losses,
     query_frame_mask,
     sequence_loss,
@@ -116,3 +117,67 @@ def test_cotracker2_losses_sum_windows_with_the_query_mask():
     assert out["total"].item() == pytest.approx(float(flow) + 10 * float(vis_loss), rel=1e-5)
     with pytest.raises(ValueError, match="2 windows"):
         cotracker2_losses(coords[:1], logits, gt, vis, valid, q, window_len=S)
+
+
+# ------------------------------------------------------------------------------ correspondence (auxiliary)
+
+def _cell_features(h: int, w: int, shift_x: list[int]) -> torch.Tensor:
+    """``[1, T, h*w, h, w]``: one-hot features naming a scene cell; frame t shows the scene moved shift_x[t] cells."""
+    ident = torch.eye(h * w).view(h * w, h, w)
+    return torch.stack([torch.roll(ident, shifts=s, dims=2) for s in shift_x])[None]
+
+
+def _tracks_on_cells(h: int, w: int, shift_x: list[int], stride: int):
+    """Every scene cell as a track, queried on frame 0 (pixels at cell positions, CoTracker's convention)."""
+    ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    xy = torch.stack([xs.flatten(), ys.flatten()], -1).float() * stride  # [N, 2]
+    tracks = torch.stack([xy + torch.tensor([s * stride, 0.0]) for s in shift_x])[None]  # [1, T, N, 2]
+    queries = torch.cat([torch.zeros(len(xy), 1), xy], -1)[None]
+    visible = (tracks[..., 0] < w * stride)  # a cell moved off the right edge is out of view
+    return queries, tracks, visible
+
+
+def test_correspondence_loss_is_low_when_features_follow_the_points_and_high_when_they_do_not():
+    h, w, stride, shift = 4, 6, 4, [0, 1, 2]
+    queries, tracks, visible = _tracks_on_cells(h, w, shift, stride)
+    assert visible.sum() > h * w * 2  # some cells leave the view, most stay
+    following = correspondence_loss(_cell_features(h, w, shift), queries, tracks, visible, stride, temperature=0.05)
+    static = correspondence_loss(_cell_features(h, w, [0, 0, 0]), queries, tracks, visible, stride, temperature=0.05)
+    # Cosine 1 at the true cell, 0 elsewhere (roll wraps, so the cell that wrapped is not the target either):
+    # -log(e^20 / (e^20 + (hw - 1))) and, when the features stay put, the target holds another point's feature.
+    assert following.item() == pytest.approx(math.log1p((h * w - 1) * math.exp(-20.0)), abs=1e-6)
+    assert static.item() == pytest.approx(math.log(math.exp(20.0) + h * w - 1), rel=1e-4)
+
+
+def test_correspondence_loss_skips_the_query_frame_and_invisible_points_and_flows_gradients():
+    h, w, stride, shift = 4, 6, 4, [0, 1, 2]
+    queries, tracks, visible = _tracks_on_cells(h, w, shift, stride)
+    noise = torch.rand(1, 3, h * w, h, w, generator=torch.Generator().manual_seed(0))
+    fmaps = _cell_features(h, w, shift) + 0.3 * noise
+    fmaps.requires_grad_()
+    loss = correspondence_loss(fmaps, queries, tracks, visible, stride)
+    # Frame 0 is every track's query frame: marking it invisible changes nothing.
+    no_query_frame = visible.clone()
+    no_query_frame[:, 0] = False
+    assert torch.equal(loss, correspondence_loss(fmaps, queries, tracks, no_query_frame, stride))
+    # Frame 2 marked invisible: its features do not matter (frame 0's still give the queries' features).
+    only_frame_1 = visible.clone()
+    only_frame_1[:, 2] = False
+    scrambled = fmaps.detach().clone()
+    scrambled[0, 2] = torch.randn(h * w, h, w)
+    assert torch.equal(correspondence_loss(fmaps.detach(), queries, tracks, only_frame_1, stride),
+                       correspondence_loss(scrambled, queries, tracks, only_frame_1, stride))
+    assert not torch.equal(loss.detach(), correspondence_loss(scrambled, queries, tracks, visible, stride))
+    loss.backward()
+    assert fmaps.grad is not None and fmaps.grad[0, 1:].abs().sum() > 0
+    none = correspondence_loss(fmaps, queries, tracks, torch.zeros_like(visible), stride)
+    assert none.item() == 0.0 and none.requires_grad
+
+
+def test_correspondence_loss_checks_shapes_and_temperature():
+    fmaps = torch.rand(1, 3, 8, 4, 4)
+    visible = torch.ones(1, 3, 5, dtype=torch.bool)
+    with pytest.raises(ValueError, match="gt_tracks"):
+        correspondence_loss(fmaps, torch.zeros(1, 5, 3), torch.zeros(1, 2, 5, 2), visible, 4)
+    with pytest.raises(ValueError, match="temperature"):
+        correspondence_loss(fmaps, torch.zeros(1, 5, 3), torch.zeros(1, 3, 5, 2), visible, 4, temperature=0.0)

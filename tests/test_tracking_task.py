@@ -175,6 +175,27 @@ def test_task_rescales_videos_to_the_model_resolution():
     torch.testing.assert_close(scale, torch.tensor([55 / 69, 55 / 41]))
 
 
+def test_correspondence_weight_adds_the_feature_loss_to_cotracker2s():
+    batch = default_collate([SyntheticTracks(1, num_frames=4, height=56, width=56, num_tracks=8)[0]])
+    torch.manual_seed(0)
+    plain = _task()
+    torch.manual_seed(0)
+    with_aux = _task(correspondence_weight=0.5)
+    assert "correspondence" not in plain.compute_loss(batch, "train")[0]
+    losses, _ = with_aux.compute_loss(batch, "train")
+    base, _ = plain.compute_loss(batch, "train")  # the same weights: CoTracker2's terms are the same
+    torch.testing.assert_close(losses["flow"], base["flow"])
+    assert losses["correspondence"] > 0
+    torch.testing.assert_close(losses["loss"], base["loss"] + losses["correspondence"])
+    losses["correspondence"].backward()  # it reaches the backbone, not the tracker
+    head = with_aux.backbone.model.track_head.feature_extractor
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters())
+    assert all(p.grad is None for p in with_aux.tracker.parameters())
+    for bad in (dict(correspondence_weight=-1.0), dict(correspondence_temperature=0.0)):
+        with pytest.raises(ValueError, match="correspondence"):
+            _task(**bad)
+
+
 def test_visibility_threshold_passes_to_the_metrics():
     assert all(m.visibility_threshold == 0.9 for m in _task().metrics.values())  # CoTracker2's evaluator
     assert all(m.visibility_threshold == 0.5 for m in _task(visibility_threshold=0.5).metrics.values())
@@ -461,11 +482,10 @@ def test_learning_beats_points_do_not_move(tmp_path):
     """The issue's check: on a fixed synthetic set, delta_avg^vis after training beats "points do not move".
 
     Scored on the 8 scenes it trains on: this shows the whole pipeline (features, tracker, losses, optimiser)
-    learns, not that it generalises. On held-out scenes (another seed) the tiny model trained for a CPU test
-    does not yet beat the baseline (measured: delta_avg 0.211 vs 0.203 with rigid motion and 64 training scenes,
-    0.286 vs 0.291 with camera motion only). Issue 13 is open: ``benchmarks/tracking_learning.py`` measures the
-    held-out check (rigid and deforming scenes, seeds never trained on); no CPU-minutes setting tried so far
-    beats the baseline there by 0.05 (see the recipe's header), so this test keeps the fixed-set check.
+    learns, not that it generalises. Issue 13 (open) asks for held-out scenes: there, VGGT-tiny from random init
+    does not beat the baseline by 0.05 in CPU minutes (its untrained features are mostly a function of position;
+    ``benchmarks/tracking_features.py`` and ``benchmarks/tracking_learning.py`` measure it, the recipe's header
+    has the numbers), so this test keeps the fixed-set check.
     """
     L.seed_everything(0)
     rendered = SyntheticTracks(8, num_frames=8, height=56, width=56, num_tracks=16, motion="rigid", seed=0)

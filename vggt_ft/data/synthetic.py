@@ -68,10 +68,11 @@ class SceneConfig:
             see nothing (black, invalid), as on a circular fisheye lens; at most 135.
         texture_noise: standard deviation (albedo units, per colour channel) of a band-limited colour noise added
             to every surface: wavelengths of 0.12..0.5 world units on objects (3..13 pixels at the default
-            112-pixel 60-degree view), 3x longer on the room's walls, attached to the surface (it moves and deforms with it). It gives every
-            surface point a neighbourhood unlike its neighbours', which point tracking needs (the smooth
-            checkers, stripes and waves alone leave whole regions that look the same). 0 (default): none, and
-            the scene is exactly the one without this field; its draws come from a generator of its own.
+            112-pixel 60-degree view), 3x longer on the room's walls, attached to the surface (it moves and
+            deforms with it). It gives every surface point a neighbourhood unlike its neighbours', which point
+            tracking needs (the smooth checkers, stripes and waves alone leave whole regions that look the
+            same). 0 (default): none, and the scene is exactly the one without this field; its draws come
+            from a generator of its own.
         seed: seed of the scene's private generator.
     """
 

@@ -119,13 +119,15 @@ class WindowPredictions:
     ``coords[w][i]``: ``[B, S_w, N, 2]`` pixels of window ``w`` (frames ``starts[w] .. starts[w] + S_w``)
     after update ``i``; ``vis_logits[w]``: ``[B, S_w, N]``; ``valid``: ``[B, T, N]`` bool, True from each
     track's query frame on. The reference hands ``sigmoid(vis_logits)`` (:attr:`vis`) to its balanced BCE,
-    which treats them as logits; ``vis_logits`` is there for a proper BCE.
+    which treats them as logits; ``vis_logits`` is there for a proper BCE. ``fmaps``: ``[B, T', C, h, w]`` the
+    feature maps of the (padded) clip the windows read, when the caller keeps them (:class:`TrackingTask` does).
     """
 
     starts: list[int] = field(default_factory=list)
     coords: list[list[Tensor]] = field(default_factory=list)
     vis_logits: list[Tensor] = field(default_factory=list)
     valid: Tensor | None = None
+    fmaps: Tensor | None = None
 
     @property
     def vis(self) -> list[Tensor]:

@@ -17,6 +17,9 @@ CoTracker2 feeds ``sigmoid`` outputs into a formula written for logits (``softpl
 :func:`balanced_bce` takes ``from_logits=True`` for logits (that formula, a proper BCE); for probabilities,
 ``from_logits=False`` computes the proper BCE, while passing the probabilities with ``from_logits=True``
 reproduces CoTracker2's numbers exactly.
+
+:func:`correspondence_loss` is not CoTracker2's: an optional auxiliary loss on the feature maps themselves
+(``TrackingTask(correspondence_weight=...)``), for backbones trained from scratch (see its docstring).
 """
 
 from __future__ import annotations
@@ -26,8 +29,10 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
-__all__ = ["balanced_bce", "cotracker2_losses", "masked_mean", "query_frame_mask", "sequence_loss",
-           "sliding_windows"]
+from .cotracker_blocks import sample_points_3d
+
+__all__ = ["balanced_bce", "correspondence_loss", "cotracker2_losses", "masked_mean", "query_frame_mask",
+           "sequence_loss", "sliding_windows"]
 
 EPS = 1e-6  # CoTracker2's masked-mean denominator guard
 
@@ -147,3 +152,45 @@ def cotracker2_losses(coord_windows: Sequence[Sequence[torch.Tensor]], vis_windo
         vis = vis + balanced_bce(vis_pred, gt_visible[:, w], mask[:, w], from_logits=vis_from_logits)
     vis = vis_weight * vis
     return {"flow": flow, "visibility": vis, "total": flow + vis}
+
+
+def correspondence_loss(fmaps: torch.Tensor, queries: torch.Tensor, gt_tracks: torch.Tensor, visible: torch.Tensor,
+                        stride: int, temperature: float = 0.05) -> torch.Tensor:
+    """Dense feature matching on the exact tracks: each query's feature against every cell of every other frame.
+
+    Per track and frame where it is visible (its query frame left out), a cross-entropy over the frame's
+    ``h * w`` cells of the cosine similarities between the track's feature at its query (bilinear) and each cell,
+    divided by ``temperature``; the target is the cell nearest the ground-truth position. The mean over those
+    entries. It trains the feature maps to tell a point from the rest of the frame, which CoTracker2's losses
+    teach them only through the tracker: a backbone trained from scratch starts with features that are mostly a
+    function of position, and the tracker trained on those learns to hold points still (issue 13).
+
+    Args:
+        fmaps: ``[B, T, C, h, w]`` the tracker's feature maps (CoTracker's convention: cell ``(i, j)`` sits at
+            pixel ``(x, y) = (stride * j, stride * i)``, i.e. coordinates divided by ``stride``, corners aligned).
+        queries: ``[B, N, 3]`` ``(t, x, y)``, t a frame index, x / y pixels.
+        gt_tracks: ``[B, T, N, 2]`` pixels ``(x, y)``; ``visible``: ``[B, T, N]`` bool (visible and valid).
+        stride: pixels per feature cell.
+        temperature: softmax temperature of the cosine similarities.
+
+    Returns:
+        a 0-d tensor (0 when no entry is visible).
+    """
+    B, T, C, h, w = fmaps.shape
+    N = queries.shape[1]
+    _check("queries", queries, (B, N, 3))
+    _check("gt_tracks", gt_tracks, (B, T, N, 2))
+    _check("visible", visible, (B, T, N))
+    if not temperature > 0:
+        raise ValueError(f"temperature must be > 0, got {temperature}")
+    unit = F.normalize(fmaps.float(), dim=2)
+    points = torch.cat([queries[..., :1].round(), queries[..., 1:] / stride], dim=-1).to(unit.dtype)
+    query_feats = F.normalize(sample_points_3d(unit, points), dim=-1)  # [B, N, C]
+    query_frame = queries[..., 0].round().long()  # [B, N]
+    mask = visible.bool() & (torch.arange(T, device=fmaps.device)[None, :, None] != query_frame[:, None, :])
+    if not bool(mask.any()):
+        return unit.sum() * 0.0  # keeps the graph (DDP expects every parameter's gradient)
+    logits = torch.einsum("bnc,btchw->btnhw", query_feats, unit).flatten(3) / temperature  # [B, T, N, h * w]
+    cell = (gt_tracks.float() / stride).round().long()
+    target = cell[..., 1].clamp(0, h - 1) * w + cell[..., 0].clamp(0, w - 1)  # [B, T, N]
+    return F.cross_entropy(logits[mask], target[mask])

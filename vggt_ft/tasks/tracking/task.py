@@ -24,7 +24,7 @@ from .cotracker import (
     VIS_INIT_LOGIT, CoTracker2Tracker, CoTrackerConfig, WindowPredictions, load_cotracker2_weights,
 )
 from .features import VGGTTrackingFeatures
-from .losses import cotracker2_losses
+from .losses import correspondence_loss, cotracker2_losses
 from .metrics import DEFAULT_VISIBILITY_THRESHOLD, TapVidMetrics
 from .protocol import EVAL_PROTOCOLS, support_queries
 from .render import compare_tracks
@@ -64,6 +64,13 @@ class TrackingTask(TaskModule):
         feature_norm: standardise VGGT's features per channel and frame before the tracker
             (:class:`VGGTTrackingFeatures`'s ``normalize``): what a backbone trained from scratch needs to give
             CoTracker2's correlations any signal; off for released weights, whose features have their own scale.
+        correspondence_weight: weight of an auxiliary loss on the feature maps (:func:`.losses.correspondence_loss`:
+            each track's feature at its query matched against every cell of the frames where it is visible, the
+            true cell as the target); 0 (default): CoTracker2's losses alone, as the paper trains. For a backbone
+            trained from scratch (the embedded recipe): its untrained features are mostly a function of position,
+            and CoTracker2's losses alone then teach the tracker to hold points still. Memory: ``B T N h w``
+            logits (1 x 24 x 768 tracks x 96 x 128 cells: 0.9 GB in float32).
+        correspondence_temperature: temperature of that loss's cosine similarities.
         zero_init_updates: without ``tracker_weights``, start the update head's coordinate outputs at zero, so
             that an untrained tracker predicts "points do not move". With PyTorch's default init the first
             updates move points by tens of pixels, and training from scratch first spends its steps undoing that.
@@ -87,7 +94,8 @@ class TrackingTask(TaskModule):
                  local_extent: float = 50.0, single_point_batch: int = 16,
                  gamma: float = 0.8, vis_weight: float = 10.0,
                  vggt_size: tuple[int, int] | None = None, max_frames_per_chunk: int | None = None,
-                 feature_norm: bool = False, zero_init_updates: bool = True, num_example_frames: int = 4,
+                 feature_norm: bool = False, correspondence_weight: float = 0.0,
+                 correspondence_temperature: float = 0.05, zero_init_updates: bool = True, num_example_frames: int = 4,
                  **kwargs) -> None:
         super().__init__(backbone, **kwargs)
         if isinstance(tracker, CoTrackerConfig):
@@ -122,6 +130,11 @@ class TrackingTask(TaskModule):
         self.local_extent, self.single_point_batch = float(local_extent), int(single_point_batch)
         self.visibility_threshold = float(visibility_threshold)
         self.gamma, self.vis_weight = float(gamma), float(vis_weight)
+        if correspondence_weight < 0 or not correspondence_temperature > 0:
+            raise ValueError(f"correspondence_weight must be >= 0 and correspondence_temperature > 0, got "
+                             f"{correspondence_weight}, {correspondence_temperature}")
+        self.correspondence_weight = float(correspondence_weight)
+        self.correspondence_temperature = float(correspondence_temperature)
         self.num_example_frames = int(num_example_frames)
         self.metrics = nn.ModuleDict({stage: TapVidMetrics(query_mode, visibility_threshold=visibility_threshold)
                                       for stage in ("val", "test")})
@@ -168,7 +181,10 @@ class TrackingTask(TaskModule):
         # mantissa) would round positions of a 512-pixel frame to 2-4 pixels under bf16-mixed.
         fmaps = self.features(padded).float()
         if keep is None or bool(keep.all()):
-            return self.tracker.forward_fmaps(fmaps, queries, T, iters=iters, return_all=return_all)
+            out = self.tracker.forward_fmaps(fmaps, queries, T, iters=iters, return_all=return_all)
+            if return_all:
+                out[2].fmaps = fmaps
+            return out
 
         N = queries.shape[1]
         dtype = fmaps.dtype
@@ -204,6 +220,7 @@ class TrackingTask(TaskModule):
             return tracks, vis
         record.valid = (queries[:, None, :, 0].long() <= torch.arange(T, device=video.device)[None, :, None]) \
             & keep[:, None, :]
+        record.fmaps = fmaps
         return tracks, vis, record
 
     def forward(self, video: Tensor, queries: Tensor, iters: int | None = None, return_all: bool = False,
@@ -331,6 +348,16 @@ class TrackingTask(TaskModule):
                                   batch["queries"][..., 0], self.tracker_config.window_len, gamma=self.gamma,
                                   vis_weight=self.vis_weight, vis_from_logits=True)
         losses = {"loss": terms["total"], "flow": terms["flow"], "visibility": terms["visibility"]}
+        if self.correspondence_weight > 0:
+            # Model-resolution pixels, as the tracker's: the feature maps are those of the resized clip.
+            queries = torch.cat([batch["queries"][..., :1], batch["queries"][..., 1:] * scale.to(tracks.dtype)], -1)
+            T = gt.shape[1]
+            visible = batch["visibility"].bool() & batch["valid"].bool()
+            term = self.correspondence_weight * correspondence_loss(
+                record.fmaps[:, :T], queries, gt, visible, self.tracker_config.stride,
+                temperature=self.correspondence_temperature)
+            losses["correspondence"] = term
+            losses["loss"] = losses["loss"] + term
         if stage in ("val", "test") and self.eval_protocol == "single_point":
             # The metrics take CoTracker2's published protocol; the losses above stay the joint pass's, which is
             # what training optimises.
