@@ -58,12 +58,12 @@ def build(args) -> TrackingTask:
                    space_depth=args.depth, time_depth=args.depth, latent_dim=args.latent_dim)
     vggt_size = (args.vggt_size, args.vggt_size) if args.vggt_size else None
     task = TrackingTask(backbone, tracker=tracker, vggt_size=vggt_size, feature_norm=args.feature_norm,
-                        correspondence_weight=args.correspondence_weight,
+                        correspondence_weight=args.correspondence_weight, feature_warmup_steps=args.feature_warmup,
                         train_iters=args.train_iters,
                         eval_iters=args.eval_iters,
                         vis_weight=args.vis_weight,
                         optimizer=partial(torch.optim.AdamW, lr=args.lr, weight_decay=1e-5),
-                        lr_scheduler=partial(WarmupCosine, warmup_steps=args.warmup, min_lr_ratio=0.05),
+                        lr_scheduler=partial(WarmupCosine, warmup_steps=args.warmup, min_lr_ratio=args.min_lr_ratio),
                         grad_clip={"*": 10.0}, log_images_every_n_epochs=0)
     if args.init_features:  # features trained by benchmarks/tracking_features.py --save
         state = torch.load(args.init_features, map_location="cpu")
@@ -130,6 +130,9 @@ def main() -> None:
     p.add_argument("--texture-noise", type=float, default=0.0, help="synthetic scenes' texture_noise (albedo std)")
     p.add_argument("--correspondence-weight", type=float, default=0.0,
                    help="TrackingTask's auxiliary loss on the features (0: CoTracker2's losses alone)")
+    p.add_argument("--feature-warmup", type=int, default=0,
+                   help="TrackingTask's feature_warmup_steps: the features trained alone first (part of --steps)")
+    p.add_argument("--min-lr-ratio", type=float, default=0.05, help="WarmupCosine's final lr / peak lr")
     p.add_argument("--feature-norm", action="store_true", help="standardise VGGT's features (TrackingTask's)")
     p.add_argument("--fnet", default="vggt", help="vggt, or pixels: a lossless pixel stand-in (diagnosis only)")
     p.add_argument("--pixel-norm", action="store_true", help="--fnet pixels: standardise its channels per frame")

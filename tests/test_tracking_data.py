@@ -335,6 +335,19 @@ def test_synthetic_tracks():
     assert torch.equal(s["queries"][v, 0].long(), first[v])
 
 
+def test_synthetic_tracks_motion_list_alternates_by_scene():
+    kw = dict(num_scenes=4, num_frames=3, height=28, width=28, num_tracks=8, seed=3)
+    mixed = SyntheticTracks(motion=["rigid", "deform"], **kw)
+    for i, motion in enumerate(["rigid", "deform", "rigid", "deform"]):
+        alone = SyntheticTracks(motion=motion, **kw)[i]
+        assert torch.equal(mixed[i]["tracks"], alone["tracks"]) and torch.equal(mixed[i]["video"], alone["video"])
+    assert not torch.equal(mixed[1]["tracks"], SyntheticTracks(motion="rigid", **kw)[1]["tracks"])
+    with pytest.raises(ValueError, match="motion"):
+        SyntheticTracks(motion=["rigid", "wobble"], **kw)
+    with pytest.raises(ValueError, match="motion"):
+        SyntheticTracks(motion=[], **kw)
+
+
 def test_synthetic_tracks_pads_when_too_few_visible():
     ds = SyntheticTracks(num_scenes=1, num_frames=3, height=28, width=28, num_tracks=40, oversample=1, seed=0)
     s = ds[0]

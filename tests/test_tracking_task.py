@@ -191,9 +191,41 @@ def test_correspondence_weight_adds_the_feature_loss_to_cotracker2s():
     head = with_aux.backbone.model.track_head.feature_extractor
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters())
     assert all(p.grad is None for p in with_aux.tracker.parameters())
-    for bad in (dict(correspondence_weight=-1.0), dict(correspondence_temperature=0.0)):
+    for bad in (dict(correspondence_weight=-1.0), dict(correspondence_temperature=0.0),
+                dict(feature_warmup_steps=-1)):
         with pytest.raises(ValueError, match="correspondence"):
             _task(**bad)
+
+
+def test_feature_warmup_trains_the_features_alone_first(tmp_path):
+    """``feature_warmup_steps``: the correspondence loss alone (the tracker untouched), then CoTracker2's losses."""
+    scenes = [SyntheticTracks(2, num_frames=4, height=56, width=56, num_tracks=8)[i] for i in range(2)]
+    torch.manual_seed(0)
+    task = _task(feature_warmup_steps=2, optimizer=partial(torch.optim.AdamW, lr=1e-3, weight_decay=0.1),
+                 log_images_every_n_epochs=0)
+    tracker0 = {k: v.clone() for k, v in task.tracker.state_dict().items()}
+    head0 = {k: v.clone() for k, v in task.backbone.model.track_head.state_dict().items()}
+    logged = []
+
+    class Record(L.Callback):
+        def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+            logged.append(set(trainer.callback_metrics))
+
+    def fit(steps: int, ckpt: str | None = None) -> None:
+        trainer = L.Trainer(max_steps=steps, accelerator="cpu", logger=False, enable_progress_bar=False,
+                            enable_model_summary=False, limit_val_batches=0, num_sanity_val_steps=0,
+                            default_root_dir=str(tmp_path), callbacks=[Record()], enable_checkpointing=False)
+        trainer.fit(task, SceneDataModule(train=scenes, val=scenes, frames=None, batch_size=1))
+
+    fit(2)
+    # Weight decay 0.1 would move any parameter the optimiser touched: the tracker got no gradient at all.
+    assert all(torch.equal(v, tracker0[k]) for k, v in task.tracker.state_dict().items())
+    assert any(not torch.equal(v, head0[k]) for k, v in task.backbone.model.track_head.state_dict().items())
+    assert all("train/loss/correspondence" in keys and "train/loss/flow" not in keys for keys in logged)
+    task.feature_warmup_steps = 0  # past the warm-up: CoTracker2's losses train the tracker
+    fit(1)
+    assert "train/loss/flow" in logged[-1]
+    assert any(not torch.equal(v, tracker0[k]) for k, v in task.tracker.state_dict().items())
 
 
 def test_visibility_threshold_passes_to_the_metrics():

@@ -631,19 +631,26 @@ class SyntheticTracks(Dataset):
         num_scenes: dataset length; scene ``i`` uses seed ``seed + i``.
         num_frames, height, width: ``T`` and the frame size (multiples of 14).
         num_tracks: ``N``.
-        motion: ``"static"``, ``"rigid"`` or ``"deform"``.
+        motion: ``"static"``, ``"rigid"`` or ``"deform"``; or a list of them, taken in turn (scene ``i`` moves
+            as ``motion[i % len(motion)]``): ``[rigid, deform]`` trains on both kinds.
         oversample: rendered tracks per kept track.
         **scene_kwargs: other :class:`SceneConfig` fields (``num_objects``, ``camera``, ``background``, ...).
     """
 
     def __init__(self, num_scenes: int, num_frames: int = 8, height: int = 112, width: int = 112,
-                 num_tracks: int = 64, seed: int = 0, motion: str = "rigid", oversample: int = 4,
+                 num_tracks: int = 64, seed: int = 0, motion: str | list[str] = "rigid", oversample: int = 4,
                  **scene_kwargs: Any) -> None:
         if num_tracks < 1 or oversample < 1:
             raise ValueError(f"num_tracks and oversample must be >= 1, got {num_tracks}, {oversample}")
-        cfg = SceneConfig(num_frames=num_frames, height=height, width=width, motion=motion,
+        motions = [motion] if isinstance(motion, str) else list(motion)
+        if not motions:
+            raise ValueError("motion: expected a motion or a non-empty list of motions, got []")
+        cfg = SceneConfig(num_frames=num_frames, height=height, width=width, motion=motions[0],
                           num_tracks=num_tracks * oversample, **scene_kwargs)
+        for other in motions[1:]:
+            dataclasses.replace(cfg, motion=other)  # validates it (SceneConfig checks its fields)
         self.scenes = SyntheticScenes(num_scenes, cfg, seed=seed)
+        self.motions = motions
         self.num_tracks = int(num_tracks)
 
     def __len__(self) -> int:
@@ -651,6 +658,8 @@ class SyntheticTracks(Dataset):
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         cfg = self.scenes.config(index)
+        if len(self.motions) > 1:
+            cfg = dataclasses.replace(cfg, motion=self.motions[index % len(self.motions)])
         scene = render_scene(cfg)
         visible = scene["track_visibility"].numpy()
         tracks = scene["tracks"].numpy()

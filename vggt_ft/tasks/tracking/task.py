@@ -71,6 +71,10 @@ class TrackingTask(TaskModule):
             and CoTracker2's losses alone then teach the tracker to hold points still. Memory: ``B T N h w``
             logits (1 x 24 x 768 tracks x 96 x 128 cells: 0.9 GB in float32).
         correspondence_temperature: temperature of that loss's cosine similarities.
+        feature_warmup_steps: train the features alone, with that loss, for this many optimiser steps first (the
+            tracker does not run: ~3x faster steps), then CoTracker2's losses (plus ``correspondence_weight``
+            times the feature loss). 0 (default): none. A tracker trained from the first step on features that do
+            not yet tell points apart learns to hold them still, and does not unlearn it in CPU minutes.
         zero_init_updates: without ``tracker_weights``, start the update head's coordinate outputs at zero, so
             that an untrained tracker predicts "points do not move". With PyTorch's default init the first
             updates move points by tens of pixels, and training from scratch first spends its steps undoing that.
@@ -95,7 +99,8 @@ class TrackingTask(TaskModule):
                  gamma: float = 0.8, vis_weight: float = 10.0,
                  vggt_size: tuple[int, int] | None = None, max_frames_per_chunk: int | None = None,
                  feature_norm: bool = False, correspondence_weight: float = 0.0,
-                 correspondence_temperature: float = 0.05, zero_init_updates: bool = True, num_example_frames: int = 4,
+                 correspondence_temperature: float = 0.05, feature_warmup_steps: int = 0,
+                 zero_init_updates: bool = True, num_example_frames: int = 4,
                  **kwargs) -> None:
         super().__init__(backbone, **kwargs)
         if isinstance(tracker, CoTrackerConfig):
@@ -130,9 +135,11 @@ class TrackingTask(TaskModule):
         self.local_extent, self.single_point_batch = float(local_extent), int(single_point_batch)
         self.visibility_threshold = float(visibility_threshold)
         self.gamma, self.vis_weight = float(gamma), float(vis_weight)
-        if correspondence_weight < 0 or not correspondence_temperature > 0:
-            raise ValueError(f"correspondence_weight must be >= 0 and correspondence_temperature > 0, got "
-                             f"{correspondence_weight}, {correspondence_temperature}")
+        if correspondence_weight < 0 or not correspondence_temperature > 0 or feature_warmup_steps < 0:
+            raise ValueError(f"correspondence_weight and feature_warmup_steps must be >= 0 and "
+                             f"correspondence_temperature > 0, got {correspondence_weight}, {feature_warmup_steps}, "
+                             f"{correspondence_temperature}")
+        self.feature_warmup_steps = int(feature_warmup_steps)
         self.correspondence_weight = float(correspondence_weight)
         self.correspondence_temperature = float(correspondence_temperature)
         self.num_example_frames = int(num_example_frames)
@@ -329,10 +336,35 @@ class TrackingTask(TaskModule):
         vis = torch.where(before, inv_vis.flip(1).to(vis.dtype), vis)
         return tracks, vis
 
+    def _feature_warmup_loss(self, batch: dict) -> dict[str, Tensor]:
+        """The first ``feature_warmup_steps`` training steps: the correspondence loss alone, no tracker pass."""
+        video, queries, scale = self._to_model_resolution(batch["video"], batch["queries"])
+        fmaps = self.features(video).float()
+        visible = batch["visibility"].bool() & batch["valid"].bool()
+        term = correspondence_loss(fmaps, queries, batch["tracks"].to(fmaps.dtype) * scale.to(fmaps.dtype),
+                                   visible, self.tracker_config.stride,
+                                   temperature=self.correspondence_temperature)
+        # A zero with every tracker parameter in the graph: DDP (find_unused_parameters off) expects a gradient
+        # for each parameter on every step. Those zeros are dropped before the optimiser step (below).
+        unused = sum(p.sum() for p in self.tracker.parameters() if p.requires_grad) * 0.0
+        return {"loss": term + unused, "correspondence": term.detach()}
+
+    def _in_feature_warmup(self) -> bool:
+        return self._trainer is not None and self.global_step < self.feature_warmup_steps
+
+    def on_before_optimizer_step(self, optimizer) -> None:
+        super().on_before_optimizer_step(optimizer)
+        if self._in_feature_warmup():
+            # No gradient, not a zero one: AdamW's weight decay and moments leave a parameter without one alone.
+            for p in self.tracker.parameters():
+                p.grad = None
+
     def compute_loss(self, batch: dict, stage: str) -> tuple[dict[str, Tensor], dict]:
         self._check_batch(batch, ("video", "queries", "tracks", "visibility", "valid"))
         if stage != "train":
             self._check_query_mode(batch)
+        elif self._in_feature_warmup():
+            return self._feature_warmup_loss(batch), {}
         iters = self.train_iters if stage == "train" else self.eval_iters
         track_valid = batch["valid"].bool().any(dim=1)  # [B, N]: False on padded tracks
         # TAP-Vid's strided mode also scores the frames before each query: CoTracker's backward tracking, in
