@@ -348,6 +348,25 @@ def test_synthetic_tracks_motion_list_alternates_by_scene():
         SyntheticTracks(motion=[], **kw)
 
 
+def test_synthetic_tracks_keep_in_memory_renders_each_scene_once(monkeypatch):
+    import vggt_ft.tasks.tracking.data as data_module
+
+    calls = []
+    render = data_module.render_scene
+    monkeypatch.setattr(data_module, "render_scene", lambda cfg: calls.append(cfg.seed) or render(cfg))
+    kw = dict(num_scenes=2, num_frames=3, height=28, width=28, num_tracks=8, seed=3)
+    kept, fresh = SyntheticTracks(keep_in_memory=True, **kw), SyntheticTracks(**kw)
+    first = kept[1]
+    first["video"] = None  # a caller's edit of its sample
+    again, last = kept[1], kept[-1]
+    assert calls.count(4) == 1
+    reference = fresh[1]
+    assert all(torch.equal(again[k], reference[k]) and torch.equal(last[k], reference[k])
+               for k in reference if isinstance(reference[k], torch.Tensor))
+    with pytest.raises(IndexError):
+        kept[2]
+
+
 def test_synthetic_tracks_pads_when_too_few_visible():
     ds = SyntheticTracks(num_scenes=1, num_frames=3, height=28, width=28, num_tracks=40, oversample=1, seed=0)
     s = ds[0]

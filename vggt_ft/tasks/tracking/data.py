@@ -634,12 +634,15 @@ class SyntheticTracks(Dataset):
         motion: ``"static"``, ``"rigid"`` or ``"deform"``; or a list of them, taken in turn (scene ``i`` moves
             as ``motion[i % len(motion)]``): ``[rigid, deform]`` trains on both kinds.
         oversample: rendered tracks per kept track.
+        keep_in_memory: keep each sample once rendered (scenes are deterministic: the same sample either way).
+            Rendering costs ~0.25 s per 112-pixel, 8-frame scene, more than a tiny model's training step; kept,
+            each epoch after the first reads memory (~1.3 MB per such scene, per dataloader worker).
         **scene_kwargs: other :class:`SceneConfig` fields (``num_objects``, ``camera``, ``background``, ...).
     """
 
     def __init__(self, num_scenes: int, num_frames: int = 8, height: int = 112, width: int = 112,
                  num_tracks: int = 64, seed: int = 0, motion: str | list[str] = "rigid", oversample: int = 4,
-                 **scene_kwargs: Any) -> None:
+                 keep_in_memory: bool = False, **scene_kwargs: Any) -> None:
         if num_tracks < 1 or oversample < 1:
             raise ValueError(f"num_tracks and oversample must be >= 1, got {num_tracks}, {oversample}")
         motions = [motion] if isinstance(motion, str) else list(motion)
@@ -652,11 +655,20 @@ class SyntheticTracks(Dataset):
         self.scenes = SyntheticScenes(num_scenes, cfg, seed=seed)
         self.motions = motions
         self.num_tracks = int(num_tracks)
+        self._kept: dict[int, dict[str, Any]] | None = {} if keep_in_memory else None
 
     def __len__(self) -> int:
         return len(self.scenes)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
+        if self._kept is None:
+            return self._render(index)
+        index = index + len(self) if index < 0 else index
+        if index not in self._kept:
+            self._kept[index] = self._render(index)
+        return dict(self._kept[index])  # a new dict: a caller's edits to it do not reach the kept one
+
+    def _render(self, index: int) -> dict[str, Any]:
         cfg = self.scenes.config(index)
         if len(self.motions) > 1:
             cfg = dataclasses.replace(cfg, motion=self.motions[index % len(self.motions)])
