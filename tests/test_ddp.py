@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from conftest import REPO
-from test_recipes import RECIPES, fast_overrides
+from test_recipes import PHASES, RECIPES, fast_overrides
 
 # Per-scene means summed in another order across ranks: float64 means agree to ~1e-12, float32 to ~1e-6.
 REL_TOL = 1e-6
@@ -46,7 +46,8 @@ def _last_val_metrics(run: Path) -> dict[str, float]:
 @pytest.mark.parametrize("recipe", RECIPES, ids=lambda p: p.stem)
 def test_recipe_trains_and_validates_under_ddp_with_synced_metrics(recipe, tmp_path):
     # All validation scenes (no batch limit), so both runs see the same data.
-    overrides = fast_overrides(tmp_path / "ddp", steps=2, extra={"trainer.limit_val_batches": 1.0})
+    overrides = fast_overrides(tmp_path / "ddp", steps=2,
+                               extra={"trainer.limit_val_batches": 1.0, **PHASES.get(recipe.stem, {})})
     ddp = _run(["fit", str(recipe), overrides, "--trainer.strategy=ddp", "--trainer.devices=2",
                 "--trainer.accelerator=cpu"], cwd=tmp_path)
     assert ddp.returncode == 0, ddp.stderr[-3000:]

@@ -14,6 +14,14 @@ from conftest import REPO
 from vggt_ft.cli import RECIPES_DIR, builtin_recipes, expand_recipes, main, resolve_recipe
 
 RECIPES = sorted((REPO / "recipes").glob("*.yaml"))
+# Recipes whose training changes phase after some steps, the change brought within a test's few steps so that
+# every phase runs: tracking trains its features alone first (feature_warmup_steps), then the tracker.
+PHASES = {"tracking": {"model.init_args.feature_warmup_steps": 1}}
+
+
+def phase_flags(recipe) -> list[str]:
+    """:data:`PHASES` of ``recipe`` as command-line flags."""
+    return [f"--{key}={value}" for key, value in PHASES.get(recipe.stem, {}).items()]
 
 
 def fast_overrides(tmp_path, steps: int = 2, extra: dict | None = None):
@@ -54,6 +62,16 @@ def test_positional_recipes_become_configs_in_order(tmp_path):
                     "--trainer.max_steps=3"]
 
 
+@pytest.mark.parametrize("stem", sorted(PHASES))
+def test_phase_overrides_change_what_their_recipe_sets(stem):
+    node = yaml.safe_load((REPO / "recipes" / f"{stem}.yaml").read_text())
+    for key, value in PHASES[stem].items():
+        for part in key.split("."):
+            assert part in node, f"recipes/{stem}.yaml sets no {key}: the test override would change nothing"
+            node = node[part]
+        assert node != value
+
+
 @pytest.mark.parametrize("recipe", RECIPES, ids=lambda p: p.stem)
 def test_recipe_prints_its_config(recipe, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -67,7 +85,7 @@ def test_recipe_prints_its_config(recipe, capsys):
 @pytest.mark.parametrize("recipe", RECIPES, ids=lambda p: p.stem)
 def test_recipe_fits_a_few_steps_on_cpu(recipe, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    assert main(["fit", str(recipe), fast_overrides(tmp_path)]) == 0
+    assert main(["fit", str(recipe), fast_overrides(tmp_path, extra=PHASES.get(recipe.stem))]) == 0
     run = tmp_path / "run"
     assert (run / "checkpoints" / "last.ckpt").is_file()
     assert not list((run / "checkpoints").glob(".*.tmp")), "a temporary checkpoint file was left behind"
@@ -137,7 +155,7 @@ def test_recipe_runs_as_shipped_with_its_loggers_and_callbacks(recipe, tmp_path,
     root = yaml.safe_load(recipe.read_text())["trainer"]["default_root_dir"]
     assert main(["fit", recipe.stem, "--trainer.max_steps=4", "--trainer.val_check_interval=2",
                  "--trainer.limit_val_batches=1", "--trainer.log_every_n_steps=1",
-                 "--trainer.enable_progress_bar=false"]) == 0
+                 "--trainer.enable_progress_bar=false", *phase_flags(recipe)]) == 0
     wandb.finish()  # as the process's exit would: flushes the offline run file
     assert sorted(p.name for p in tmp_path.iterdir()) == ["runs"], "the run wrote outside its run folder"
     run = tmp_path / root

@@ -514,10 +514,9 @@ def test_learning_beats_points_do_not_move(tmp_path):
     """The issue's check: on a fixed synthetic set, delta_avg^vis after training beats "points do not move".
 
     Scored on the 8 scenes it trains on: this shows the whole pipeline (features, tracker, losses, optimiser)
-    learns, not that it generalises. Issue 13 (open) asks for held-out scenes: there, VGGT-tiny from random init
-    does not beat the baseline by 0.05 in CPU minutes (its untrained features are mostly a function of position;
-    ``benchmarks/tracking_features.py`` and ``benchmarks/tracking_learning.py`` measure it, the recipe's header
-    has the numbers), so this test keeps the fixed-set check.
+    learns, not that it generalises. The held-out check (seeds never trained on, rigid and deforming scenes) is
+    ``benchmarks/tracking_learning.py`` with the recipe's settings: 27 minutes on one CPU thread for +0.05
+    delta_avg (the recipe's header has the numbers), too long for this suite, so this test keeps the fixed set.
     """
     L.seed_everything(0)
     rendered = SyntheticTracks(8, num_frames=8, height=56, width=56, num_tracks=16, motion="rigid", seed=0)

@@ -16,6 +16,7 @@
 # weights, configs or inputs are never read: `vggt-ft cache clean` reclaims their space.
 model:
   init_args:
+    feature_warmup_steps: 0        # fixed features: nothing for the recipe's feature warm-up to train but the adapter
     backbone:
       init_args:
         trainable: frozen          # the aggregator...

@@ -32,6 +32,10 @@ model:
     tracker_weights: checkpoints/cotracker2.pth  # SET ME: the released CoTracker2 checkpoint (its fnet is unused)
     train_iters: 4
     eval_iters: 6
+    vis_weight: 10.0               # CoTracker2's; the recipe's from-scratch aids off (pretrained features):
+    feature_norm: false
+    feature_warmup_steps: 0
+    correspondence_weight: 0.0
     query_mode: first              # must match data.val / data.test query_mode (checked per batch); strided
                                    # also tracks backward from each query, as CoTracker's backward_tracking
     vggt_size: null                # 384x512 clips run through VGGT at 378x518 (nearest multiples of 14)
