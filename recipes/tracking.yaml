@@ -2,8 +2,9 @@
 #
 # As it is, this runs on a fresh machine on a CPU (27 minutes of training on one thread, 3000 steps): synthetic
 # dynamic scenes with exact tracks (no download), the `tiny` backbone from random init, a small CoTracker2 (one
-# time and one space block), trained fully. For the paper setup (VGGT-1B weights, CoTracker2 initialisation, Kubric MOVi-F training, TAP-Vid
-# evaluation, CoTracker2's optimiser, bf16) add `configs/paper/tracking-kubric.yaml` and set its paths.
+# time and one space block), trained fully. For the paper setup (VGGT-1B weights, CoTracker2 initialisation,
+# Kubric MOVi-F training, TAP-Vid evaluation, CoTracker2's optimiser, bf16) add
+# `configs/paper/tracking-kubric.yaml` and set its paths.
 #
 #   vggt-ft fit tracking
 #   vggt-ft fit tracking configs/paper/tracking-kubric.yaml --trainer.devices 8
@@ -125,7 +126,7 @@ data:
     num_workers: 0
 
 trainer:
-  max_steps: 3000                  # 2000 feature steps (~0.2 s each on 2 CPU cores) + 1000 tracker steps
+  max_steps: 3000                  # 2000 feature steps + 1000 tracker steps (~0.5 s / ~0.65 s each, one thread)
   val_check_interval: 500
   check_val_every_n_epoch: null    # validate by steps: an epoch is 128 steps
   precision: 32-true               # bf16-mixed on GPUs (the paper preset)

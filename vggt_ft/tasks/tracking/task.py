@@ -72,7 +72,7 @@ class TrackingTask(TaskModule):
             logits (1 x 24 x 768 tracks x 96 x 128 cells: 0.9 GB in float32).
         correspondence_temperature: temperature of that loss's cosine similarities.
         feature_warmup_steps: train the features alone, with that loss, for this many optimiser steps first (the
-            tracker does not run: ~3x faster steps), then CoTracker2's losses (plus ``correspondence_weight``
+            tracker does not run), then CoTracker2's losses (plus ``correspondence_weight``
             times the feature loss). 0 (default): none. A tracker trained from the first step on features that do
             not yet tell points apart learns to hold them still, and does not unlearn it in CPU minutes.
         zero_init_updates: without ``tracker_weights``, start the update head's coordinate outputs at zero, so
