@@ -28,8 +28,8 @@ import time
 import torch
 import torch.nn.functional as F
 
+from tracking_learning import add_backbone_args, backbone_config  # benchmarks/ is this script's sys.path[0]
 from vggt_ft.backbone import VGGTBackbone
-from vggt_ft.backbone.config import VGGTConfig
 from vggt_ft.tasks.tracking import SyntheticTracks
 from vggt_ft.tasks.tracking.features import VGGTTrackingFeatures
 from vggt_ft.tasks.tracking.metrics import TapVidMetrics
@@ -39,13 +39,7 @@ STRIDE = 4
 
 def build(args) -> VGGTTrackingFeatures:
     torch.manual_seed(args.seed)
-    config = VGGTConfig.resolve(args.backbone).to_dict()
-    if args.patch_embed:
-        config["patch_embed"] = {**config["patch_embed"], "kind": args.patch_embed}
-    if args.patch_size:  # img_size (the DINOv2 position grid's) must stay a multiple of the patch
-        config.update(patch_size=args.patch_size,
-                      img_size=args.patch_size * round(config["img_size"] / args.patch_size))
-    backbone = VGGTBackbone(config, heads=["track_features"], trainable="full", verbose=False)
+    backbone = VGGTBackbone(backbone_config(args), heads=["track_features"], trainable="full", verbose=False)
     return VGGTTrackingFeatures(backbone, latent_dim=args.latent_dim, stride=STRIDE, normalize=True)
 
 
@@ -140,9 +134,7 @@ def train_correspondence(features: VGGTTrackingFeatures, train: list[dict], args
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--backbone", default="tiny")
-    p.add_argument("--patch-size", type=int, default=0, help="override the backbone's patch size (0: keep it)")
-    p.add_argument("--patch-embed", default="", help="override the patch embedding: dinov2 or conv")
+    add_backbone_args(p)
     p.add_argument("--size", type=int, default=112)
     p.add_argument("--frames", type=int, default=8)
     p.add_argument("--tracks", type=int, default=64)

@@ -44,15 +44,28 @@ class LossLog(L.Callback):
             self.losses.append(float(loss))
 
 
-def build(args) -> TrackingTask:
-    torch.manual_seed(args.seed)
+def add_backbone_args(p: argparse.ArgumentParser) -> None:
+    """The VGGT config flags (also benchmarks/tracking_features.py's, whose ``--save`` this script loads)."""
+    p.add_argument("--backbone", default="tiny", help="a backbone preset or config file")
+    p.add_argument("--patch-size", type=int, default=0, help="override the backbone's patch size (0: keep it)")
+    p.add_argument("--patch-embed", default="", help="override the backbone's patch embedding: dinov2 or conv")
+
+
+def backbone_config(args) -> dict:
+    """The VGGT config :func:`add_backbone_args`' flags ask for."""
     config = VGGTConfig.resolve(args.backbone).to_dict()
     if args.patch_embed:  # e.g. a plain patch conv in place of a 2-block DINOv2
         config["patch_embed"] = {**config["patch_embed"], "kind": args.patch_embed}
     if args.patch_size:  # img_size (the DINOv2 position grid's) must stay a multiple of the patch
         config.update(patch_size=args.patch_size,
                       img_size=args.patch_size * round(config["img_size"] / args.patch_size))
-    backbone = VGGTBackbone(config, heads=["track_features"], trainable=args.trainable, verbose=False)
+    return config
+
+
+def build(args) -> TrackingTask:
+    torch.manual_seed(args.seed)
+    backbone = VGGTBackbone(backbone_config(args), heads=["track_features"], trainable=args.trainable,
+                            verbose=False)
     tracker = dict(window_len=args.window_len, stride=4, model_resolution=(args.size, args.size),
                    num_virtual_tracks=args.virtual_tracks, hidden_size=args.hidden, num_heads=4,
                    space_depth=args.depth, time_depth=args.depth, latent_dim=args.latent_dim)
@@ -122,9 +135,7 @@ def main() -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--warmup", type=int, default=20)
     p.add_argument("--vggt-size", type=int, default=0, help="side VGGT runs at (0: the frame side)")
-    p.add_argument("--backbone", default="tiny", help="a backbone preset or config file")
-    p.add_argument("--patch-size", type=int, default=0, help="override the backbone's patch size (0: keep it)")
-    p.add_argument("--patch-embed", default="", help="override the backbone's patch embedding: dinov2 or conv")
+    add_backbone_args(p)
     p.add_argument("--objects", type=int, default=4, help="objects per synthetic scene")
     p.add_argument("--background", default="room", help="synthetic scenes' background: room or white")
     p.add_argument("--texture-noise", type=float, default=0.0, help="synthetic scenes' texture_noise (albedo std)")

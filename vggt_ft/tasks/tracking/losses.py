@@ -184,9 +184,9 @@ def correspondence_loss(fmaps: torch.Tensor, queries: torch.Tensor, gt_tracks: t
     if not temperature > 0:
         raise ValueError(f"temperature must be > 0, got {temperature}")
     unit = F.normalize(fmaps.float(), dim=2)
-    points = torch.cat([queries[..., :1].round(), queries[..., 1:] / stride], dim=-1).to(unit.dtype)
-    query_feats = F.normalize(sample_points_3d(unit, points), dim=-1)  # [B, N, C]
     query_frame = queries[..., 0].round().long()  # [B, N]
+    points = torch.cat([query_frame[..., None].to(unit.dtype), queries[..., 1:].to(unit.dtype) / stride], dim=-1)
+    query_feats = F.normalize(sample_points_3d(unit, points), dim=-1)  # [B, N, C]
     mask = visible.bool() & (torch.arange(T, device=fmaps.device)[None, :, None] != query_frame[:, None, :])
     if not bool(mask.any()):
         return unit.sum() * 0.0  # keeps the graph (DDP expects every parameter's gradient)

@@ -336,14 +336,17 @@ class TrackingTask(TaskModule):
         vis = torch.where(before, inv_vis.flip(1).to(vis.dtype), vis)
         return tracks, vis
 
+    def _correspondence_loss(self, fmaps: Tensor, batch: dict, queries: Tensor, scale: Tensor) -> Tensor:
+        """:func:`correspondence_loss` of ``fmaps`` ``[B, T, C, h, w]`` (the clip at the model resolution), for the
+        batch's tracks; ``queries`` at the model resolution, ``scale`` from the video's pixels to it."""
+        visible = batch["visibility"].bool() & batch["valid"].bool()
+        return correspondence_loss(fmaps, queries, batch["tracks"].to(fmaps.dtype) * scale.to(fmaps.dtype), visible,
+                                   self.tracker_config.stride, temperature=self.correspondence_temperature)
+
     def _feature_warmup_loss(self, batch: dict) -> dict[str, Tensor]:
         """The first ``feature_warmup_steps`` training steps: the correspondence loss alone, no tracker pass."""
         video, queries, scale = self._to_model_resolution(batch["video"], batch["queries"])
-        fmaps = self.features(video).float()
-        visible = batch["visibility"].bool() & batch["valid"].bool()
-        term = correspondence_loss(fmaps, queries, batch["tracks"].to(fmaps.dtype) * scale.to(fmaps.dtype),
-                                   visible, self.tracker_config.stride,
-                                   temperature=self.correspondence_temperature)
+        term = self._correspondence_loss(self.features(video).float(), batch, queries, scale)
         # A zero with every tracker parameter in the graph: DDP (find_unused_parameters off) expects a gradient
         # for each parameter on every step. Those zeros are dropped before the optimiser step (below).
         unused = sum(p.sum() for p in self.tracker.parameters() if p.requires_grad) * 0.0
@@ -381,13 +384,10 @@ class TrackingTask(TaskModule):
                                   vis_weight=self.vis_weight, vis_from_logits=True)
         losses = {"loss": terms["total"], "flow": terms["flow"], "visibility": terms["visibility"]}
         if self.correspondence_weight > 0:
-            # Model-resolution pixels, as the tracker's: the feature maps are those of the resized clip.
+            # The feature maps are the padded clip's at the model resolution: its first T frames, queries scaled.
             queries = torch.cat([batch["queries"][..., :1], batch["queries"][..., 1:] * scale.to(tracks.dtype)], -1)
             T = gt.shape[1]
-            visible = batch["visibility"].bool() & batch["valid"].bool()
-            term = self.correspondence_weight * correspondence_loss(
-                record.fmaps[:, :T], queries, gt, visible, self.tracker_config.stride,
-                temperature=self.correspondence_temperature)
+            term = self.correspondence_weight * self._correspondence_loss(record.fmaps[:, :T], batch, queries, scale)
             losses["correspondence"] = term
             losses["loss"] = losses["loss"] + term
         if stage in ("val", "test") and self.eval_protocol == "single_point":
