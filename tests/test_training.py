@@ -3,6 +3,7 @@ policies, parameter groups, export, and DDP on CPU (gloo)."""
 
 from __future__ import annotations
 
+import math
 from functools import partial
 from pathlib import Path
 
@@ -246,6 +247,32 @@ def test_warmup_then_cosine():
     assert lrs[4] == pytest.approx(0.5)
     assert lrs[9] == pytest.approx(0.5 * (0.1 + 0.9 * 0.5))
     assert lrs[14] == pytest.approx(0.05)
+
+
+def test_warmup_cosine_restarts_at_each_phase():
+    opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+    sched = WarmupCosine(opt, warmup_steps=2, total_steps=16, min_lr_ratio=0.0, restarts=[6])
+    lrs = []
+    for _ in range(16):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    # phase 1: steps 0..5, warm-up 2 then cosine over 4 steps; phase 2: steps 6..15, warm-up 2 then 8 cosine steps
+    assert lrs[:2] == pytest.approx([0.5, 1.0]) and lrs[6:8] == pytest.approx([0.5, 1.0])
+    assert lrs[4] == pytest.approx(0.5) and lrs[5] == pytest.approx(0.5 * (1 + math.cos(math.pi * 3 / 4)))
+    assert lrs[12] == pytest.approx(0.5) and lrs[15] == pytest.approx(0.5 * (1 + math.cos(math.pi * 7 / 8)))
+    assert WarmupCosine(opt, warmup_steps=2, total_steps=16).factor(6) < 1.0  # without restarts: one cosine
+
+
+@pytest.mark.parametrize("restarts, total, match", [([0], 10, "> 0"), ([5, 3], 10, "increasing"),
+                                                     ([4, 4], 10, "increasing"), ([10], 10, "before")])
+def test_warmup_cosine_rejects_bad_restarts(restarts, total, match):
+    opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+    with pytest.raises(ValueError, match=match):
+        WarmupCosine(opt, total_steps=total, restarts=restarts)
+    if match == "before":  # the horizon filled in later from the trainer is checked too
+        with pytest.raises(ValueError, match=match):
+            WarmupCosine(opt, restarts=restarts).set_total_steps(total)
 
 
 _SCHEDULERS = {

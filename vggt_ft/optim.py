@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 from torch import nn
 from torch.optim import Optimizer
@@ -82,6 +83,11 @@ class WarmupCosine(LambdaLR):
     """Linear warm-up (lr / warmup_steps at step 0, the full lr at step ``warmup_steps``), then cosine decay to
     ``min_lr_ratio`` x lr at ``total_steps``.
 
+    ``restarts``: optimiser steps at which the schedule starts over (warm-up, then cosine to the next restart or
+    to ``total_steps``): one schedule per training phase, e.g. ``[feature_warmup_steps]`` of a task whose
+    training changes what it trains there. torch's ``CosineAnnealingWarmRestarts`` has no warm-up and only
+    periodic cycles; ``SequentialLR`` cannot be written in a recipe (its schedulers take the optimiser).
+
     Each parameter group's lr is its ``initial_lr`` times ``lr_mult`` (from :func:`param_groups`) times the
     schedule. ``total_steps=None`` is filled in by the task from the trainer's estimated optimiser steps, also on
     resume (so a resumed run with a larger ``max_steps`` stretches the cosine to the new horizon).
@@ -89,29 +95,44 @@ class WarmupCosine(LambdaLR):
     """
 
     def __init__(self, optimizer: Optimizer, warmup_steps: int = 0, total_steps: int | None = None,
-                 min_lr_ratio: float = 0.0) -> None:
+                 min_lr_ratio: float = 0.0, restarts: Sequence[int] = ()) -> None:
         if warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0, got {warmup_steps}")
         if not 0.0 <= min_lr_ratio <= 1.0:
             raise ValueError(f"min_lr_ratio must be in [0, 1], got {min_lr_ratio}")
+        restarts = [int(r) for r in restarts]
+        if any(r <= 0 for r in restarts) or restarts != sorted(set(restarts)):
+            raise ValueError(f"restarts must be increasing optimiser steps > 0, got {restarts}")
         self.warmup_steps = int(warmup_steps)
+        self.restarts = restarts
         self.total_steps = total_steps
+        self._check_restarts()
         self.horizon_from_trainer = total_steps is None
         self.min_lr_ratio = float(min_lr_ratio)
         mults = [g.get("lr_mult", 1.0) for g in optimizer.param_groups]
         super().__init__(optimizer, [lambda step, m=m: m * self.factor(step) for m in mults])
 
     def factor(self, step: int) -> float:
-        if self.warmup_steps and step < self.warmup_steps:
-            return (step + 1) / self.warmup_steps
-        if self.total_steps is None:
+        start = max([0] + [r for r in self.restarts if r <= step])
+        later = [r for r in self.restarts if r > step]
+        end = later[0] if later else self.total_steps
+        local = step - start
+        if self.warmup_steps and local < self.warmup_steps:
+            return (local + 1) / self.warmup_steps
+        if end is None:
             return 1.0
-        span = max(self.total_steps - self.warmup_steps, 1)
-        progress = min(max(step - self.warmup_steps, 0) / span, 1.0)
+        span = max(end - start - self.warmup_steps, 1)
+        progress = min(max(local - self.warmup_steps, 0) / span, 1.0)
         return self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+    def _check_restarts(self) -> None:
+        if self.total_steps is not None and self.restarts and self.restarts[-1] >= self.total_steps:
+            raise ValueError(f"restarts {self.restarts} must come before the schedule's end, step "
+                             f"{self.total_steps} (trainer.max_steps or total_steps)")
 
     def set_total_steps(self, total_steps: int) -> None:
         self.total_steps = int(total_steps)
+        self._check_restarts()
         # Recompute the current lr now that the horizon is known.
         for group, lr_lambda, base in zip(self.optimizer.param_groups, self.lr_lambdas, self.base_lrs):
             group["lr"] = base * lr_lambda(self.last_epoch)
