@@ -8,6 +8,12 @@ never trained on) with rigid and with deforming motion, beside the "points do no
 position copied to every frame) on the same scenes. Also prints the training loss at the start and at the end,
 and, with ``--train-eval``, the metrics on the first training scenes (over- vs under-fitting).
 
+``--thresholds 0.5 ...``: the trained model also scored at visibility thresholds other than the task's (0.9,
+CoTracker2's). ``--tapvid-protocols``: the held-out scenes are also written as one TAP-Vid file (RGB-Stacking's
+layout: a list of ``{video, points, occluded}``), read back by :class:`TapVidDataset` and scored by the trained
+model with both evaluation protocols, ``joint`` (a video's queries tracked together) and ``single_point``
+(CoTracker2's: each query alone with its support grids).
+
 ``--fnet pixels`` swaps VGGT for a lossless pixel stand-in (diagnosis: is it the features or the tracker's
 training that does not learn?); ``--backbone`` / ``--patch-size`` / ``--patch-embed`` vary the VGGT config and
 ``--objects`` / ``--background`` the synthetic scenes.
@@ -16,7 +22,10 @@ training that does not learn?); ``--backbone`` / ``--patch-size`` / ``--patch-em
 from __future__ import annotations
 
 import argparse
+import pickle
+import tempfile
 import time
+from pathlib import Path
 from functools import partial
 
 import lightning as L
@@ -26,7 +35,7 @@ from vggt_ft.backbone import VGGTBackbone
 from vggt_ft.backbone.config import VGGTConfig
 from vggt_ft.data import SceneDataModule
 from vggt_ft.optim import WarmupCosine
-from vggt_ft.tasks.tracking import SyntheticTracks, TrackingTask
+from vggt_ft.tasks.tracking import SyntheticTracks, TapVidDataset, TrackingTask
 from vggt_ft.tasks.tracking.metrics import static_baseline
 
 QUIET = dict(logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
@@ -76,7 +85,8 @@ def build(args) -> TrackingTask:
                         eval_iters=args.eval_iters,
                         vis_weight=args.vis_weight,
                         optimizer=partial(torch.optim.AdamW, lr=args.lr, weight_decay=1e-5),
-                        lr_scheduler=partial(WarmupCosine, warmup_steps=args.warmup, min_lr_ratio=args.min_lr_ratio),
+                        lr_scheduler=partial(WarmupCosine, warmup_steps=args.warmup, min_lr_ratio=args.min_lr_ratio,
+                                             restarts=args.restarts),
                         grad_clip={"*": 10.0}, log_images_every_n_epochs=0)
     if args.init_features:  # features trained by benchmarks/tracking_features.py --save
         state = torch.load(args.init_features, map_location="cpu")
@@ -116,10 +126,44 @@ def scenes(args, n: int, seed: int, motion: str) -> list[dict]:
     return [dataset[i] for i in range(n)]
 
 
-def score(task: TrackingTask, data: list[dict]) -> dict:
+def score(task: TrackingTask, data: list[dict], threshold: float | None = None) -> dict:
+    """TAP-Vid metrics of ``task`` on ``data``; ``threshold``: the visibility threshold instead of the task's."""
+    metric = task.metrics["test"]
+    saved = metric.visibility_threshold
+    metric.visibility_threshold = saved if threshold is None else threshold
     dm = SceneDataModule(train=data, test=data, frames=None, batch_size=2)
     (result,) = L.Trainer(**QUIET).test(task, datamodule=dm, verbose=False)
+    metric.visibility_threshold = saved
     return {k: result[f"test/{k}"] for k in ("AJ", "delta_avg", "OA")}
+
+
+def write_tapvid(samples: list[dict], path: Path) -> None:
+    """``samples`` as a TAP-Vid RGB-Stacking-style pickle: uint8 frames, points in [0, 1] (pixel centres at
+    ``(x + 0.5) / W``: read back with ``point_scale="pixel_centers"`` they are the same pixels), ``occluded``.
+    Tracks that are not valid in every frame (padding, behind the camera) are left out."""
+    videos = []
+    for s in samples:
+        keep = s["valid"].all(dim=0)
+        video = (s["video"].permute(0, 2, 3, 1) * 255).round().clamp(0, 255).to(torch.uint8).numpy()
+        H, W = video.shape[1:3]
+        points = (s["tracks"][:, keep] + 0.5) / torch.tensor([W, H], dtype=torch.float32)
+        videos.append({"video": video, "points": points.permute(1, 0, 2).numpy(),
+                       "occluded": (~s["visibility"][:, keep]).T.numpy()})
+    path.write_bytes(pickle.dumps(videos, protocol=4))
+
+
+def score_protocols(task: TrackingTask, path: Path) -> dict[str, dict]:
+    data = TapVidDataset(path, "rgb_stacking", query_mode="first", resize=None, point_scale="pixel_centers")
+    saved, results = task.eval_protocol, {}
+    for protocol in ("joint", "single_point"):
+        task.eval_protocol = protocol
+        dm = SceneDataModule(test=data, frames=None, batch_size=1)
+        start = time.perf_counter()
+        (result,) = L.Trainer(**QUIET).test(task, datamodule=dm, verbose=False)
+        results[protocol] = {k: result[f"test/{k}"] for k in ("AJ", "delta_avg", "OA")}
+        results[protocol]["seconds"] = time.perf_counter() - start
+    task.eval_protocol = saved
+    return results
 
 
 def main() -> None:
@@ -144,6 +188,7 @@ def main() -> None:
     p.add_argument("--feature-warmup", type=int, default=0,
                    help="TrackingTask's feature_warmup_steps: the features trained alone first (part of --steps)")
     p.add_argument("--min-lr-ratio", type=float, default=0.05, help="WarmupCosine's final lr / peak lr")
+    p.add_argument("--restarts", type=int, nargs="*", default=[], help="WarmupCosine's restarts (optimiser steps)")
     p.add_argument("--feature-norm", action="store_true", help="standardise VGGT's features (TrackingTask's)")
     p.add_argument("--fnet", default="vggt", help="vggt, or pixels: a lossless pixel stand-in (diagnosis only)")
     p.add_argument("--pixel-norm", action="store_true", help="--fnet pixels: standardise its channels per frame")
@@ -160,6 +205,10 @@ def main() -> None:
     p.add_argument("--init-features", default="",
                    help="start from features trained by benchmarks/tracking_features.py --save (same backbone flags)")
     p.add_argument("--train-eval", action="store_true", help="also score the first --eval-scenes training scenes")
+    p.add_argument("--thresholds", type=float, nargs="*", default=[],
+                   help="also score the trained model on the held-out scenes at these visibility thresholds")
+    p.add_argument("--tapvid-protocols", action="store_true",
+                   help="also score the held-out scenes as a TAP-Vid file, joint and single_point protocols")
     args = p.parse_args()
     torch.set_num_threads(1)
     L.seed_everything(args.seed, verbose=False)
@@ -188,6 +237,13 @@ def main() -> None:
     if args.train_eval:
         seen = train[: args.eval_scenes]
         results["training scenes"] = {"static": static_baseline(seen), "trained": score(task, seen)}
+    by_threshold = {thr: {m: score(task, d, thr) for m, d in held_out.items()} for thr in args.thresholds}
+    protocols = {}
+    if args.tapvid_protocols:
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "held_out_tapvid.pkl"
+            write_tapvid([s for d in held_out.values() for s in d], path)
+            protocols = score_protocols(task, path)
 
     k = max(1, len(log.losses) // 10)
     first, last = sum(log.losses[:k]) / k, sum(log.losses[-k:]) / k
@@ -195,8 +251,11 @@ def main() -> None:
           f"mean of the first / last {k} steps: {first:.3f} -> {last:.3f}")
     curve = [sum(log.losses[i:i + k]) / len(log.losses[i:i + k]) for i in range(0, len(log.losses), k)]
     print("training loss by tenths: " + " ".join(f"{v:.3f}" for v in curve))
-    flags = [f"--{k.replace('_', '-')}" + ("" if v is True else f" {v}") for k, v in vars(args).items()
-             if k != "train_eval" and v is not False and v != ""]  # a command line that reruns this
+    # A command line that reruns this training (what is only scored differently left out).
+    shown = {k: v for k, v in vars(args).items()
+             if k not in ("train_eval", "tapvid_protocols", "thresholds") and v is not False and v not in ("", [])}
+    flags = [" ".join([f"--{k.replace('_', '-')}"] + ([] if v is True else [str(x) for x in v] if isinstance(v, list)
+                                                       else [str(v)])) for k, v in shown.items()]
     print(" ".join(flags))
     print(f"{'scenes':18}{'metric':11}{'static':>9}{'step 0':>9}{'trained':>9}{'trained-static':>16}"
           f"{'trained/static':>16}")
@@ -205,6 +264,20 @@ def main() -> None:
             s, t = r["static"][key], r["trained"][key]
             s0 = f"{r['step 0'][key]:9.3f}" if "step 0" in r else f"{'':9}"
             print(f"{name:18}{key:11}{s:9.3f}{s0}{t:9.3f}{t - s:+16.3f}{t / s if s else float('nan'):15.2f}x")
+    if by_threshold:
+        task_thr = task.metrics["test"].visibility_threshold
+        print(f"the trained model at other visibility thresholds (the task's: {task_thr})")
+        print(f"{'threshold':>10}{'scenes':>18}{'AJ':>8}{'OA':>8}")
+        for thr, r in by_threshold.items():
+            for m, v in r.items():
+                print(f"{thr:10.2f}{m + ' held-out':>18}{v['AJ']:8.3f}{v['OA']:8.3f}")
+    if protocols:
+        joint, single = protocols["joint"], protocols["single_point"]
+        print(f"held-out scenes (rigid + deforming) as one TAP-Vid file, the trained model: "
+              f"joint {joint['seconds']:.0f} s, single_point {single['seconds']:.0f} s")
+        print(f"{'metric':11}{'joint':>9}{'single_point':>14}{'single-joint':>14}")
+        for key in ("AJ", "delta_avg", "OA"):
+            print(f"{key:11}{joint[key]:9.3f}{single[key]:14.3f}{single[key] - joint[key]:+14.3f}")
 
 
 if __name__ == "__main__":
