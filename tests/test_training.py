@@ -264,15 +264,19 @@ def test_warmup_cosine_restarts_at_each_phase():
     assert WarmupCosine(opt, warmup_steps=2, total_steps=16).factor(6) < 1.0  # without restarts: one cosine
 
 
-@pytest.mark.parametrize("restarts, total, match", [([0], 10, "> 0"), ([5, 3], 10, "increasing"),
-                                                     ([4, 4], 10, "increasing"), ([10], 10, "before")])
-def test_warmup_cosine_rejects_bad_restarts(restarts, total, match):
+@pytest.mark.parametrize("restarts", [[0], [5, 3], [4, 4], [-2]])
+def test_warmup_cosine_rejects_bad_restarts(restarts):
     opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
-    with pytest.raises(ValueError, match=match):
-        WarmupCosine(opt, total_steps=total, restarts=restarts)
-    if match == "before":  # the horizon filled in later from the trainer is checked too
-        with pytest.raises(ValueError, match=match):
-            WarmupCosine(opt, restarts=restarts).set_total_steps(total)
+    with pytest.raises(ValueError, match="increasing optimiser steps > 0"):
+        WarmupCosine(opt, total_steps=10, restarts=restarts)
+
+
+def test_warmup_cosine_restart_beyond_the_horizon_is_never_reached():
+    # A run shortened by max_steps: the first phase's cosine still spans its own length, cut short.
+    opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+    sched = WarmupCosine(opt, total_steps=4, restarts=[8])
+    assert [sched.factor(s) for s in range(4)] == pytest.approx([0.5 * (1 + math.cos(math.pi * s / 8))
+                                                                 for s in range(4)])
 
 
 _SCHEDULERS = {

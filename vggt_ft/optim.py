@@ -86,7 +86,8 @@ class WarmupCosine(LambdaLR):
     ``restarts``: optimiser steps at which the schedule starts over (warm-up, then cosine to the next restart or
     to ``total_steps``): one schedule per training phase, e.g. ``[feature_warmup_steps]`` of a task whose
     training changes what it trains there. torch's ``CosineAnnealingWarmRestarts`` has no warm-up and only
-    periodic cycles; ``SequentialLR`` cannot be written in a recipe (its schedulers take the optimiser).
+    periodic cycles; ``SequentialLR`` cannot be written in a recipe (its schedulers take the optimiser). A
+    restart at or after ``total_steps`` is never reached: a run shortened by ``max_steps`` sees its first phases.
 
     Each parameter group's lr is its ``initial_lr`` times ``lr_mult`` (from :func:`param_groups`) times the
     schedule. ``total_steps=None`` is filled in by the task from the trainer's estimated optimiser steps, also on
@@ -106,7 +107,6 @@ class WarmupCosine(LambdaLR):
         self.warmup_steps = int(warmup_steps)
         self.restarts = restarts
         self.total_steps = total_steps
-        self._check_restarts()
         self.horizon_from_trainer = total_steps is None
         self.min_lr_ratio = float(min_lr_ratio)
         mults = [g.get("lr_mult", 1.0) for g in optimizer.param_groups]
@@ -125,14 +125,8 @@ class WarmupCosine(LambdaLR):
         progress = min(max(local - self.warmup_steps, 0) / span, 1.0)
         return self.min_lr_ratio + (1 - self.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
 
-    def _check_restarts(self) -> None:
-        if self.total_steps is not None and self.restarts and self.restarts[-1] >= self.total_steps:
-            raise ValueError(f"restarts {self.restarts} must come before the schedule's end, step "
-                             f"{self.total_steps} (trainer.max_steps or total_steps)")
-
     def set_total_steps(self, total_steps: int) -> None:
         self.total_steps = int(total_steps)
-        self._check_restarts()
         # Recompute the current lr now that the horizon is known.
         for group, lr_lambda, base in zip(self.optimizer.param_groups, self.lr_lambdas, self.base_lrs):
             group["lr"] = base * lr_lambda(self.last_epoch)
