@@ -1,6 +1,6 @@
 # Dynamic point tracking: CoTracker2 on VGGT's tracking features (the paper's Table 8), trained end to end.
 #
-# As it is, this runs on a fresh machine on a CPU (27 minutes of training on one thread, 3000 steps): synthetic
+# As it is, this runs on a fresh machine on a CPU (28 minutes of training on one thread, 3000 steps): synthetic
 # dynamic scenes with exact tracks (no download), the `tiny` backbone from random init, a small CoTracker2 (one
 # time and one space block), trained fully. For the paper setup (VGGT-1B weights, CoTracker2 initialisation,
 # Kubric MOVi-F training, TAP-Vid evaluation, CoTracker2's optimiser, bf16) add
@@ -24,21 +24,29 @@
 # tracker trained on them from step 0 learns to hold points still and stays there (+0.008 delta_avg after 1000
 # steps; with 7-px patches too). So the recipe trains the features alone first, for `feature_warmup_steps`, with
 # a correspondence loss on the exact synthetic tracks (each query's feature against every cell of every frame;
-# TrackingTask's docstring), then CoTracker2 itself, unchanged, with its own losses. Also for from scratch:
-# `feature_norm` (CoTracker2's correlations need features of unit scale), `texture_noise` (every point a
-# neighbourhood of its own), a smaller tracker and vis_weight 1. The paper preset turns all of that off.
+# TrackingTask's docstring), then CoTracker2 itself, unchanged, with its own losses, on a learning-rate schedule
+# of its own (`restarts`). Also for from scratch: `feature_norm` (CoTracker2's correlations need features of
+# unit scale), `texture_noise` (every point a neighbourhood of its own), a smaller tracker and vis_weight 1.
 #
-# Measured (issue 13, open), held-out seeds, 16 rigid / 16 deforming scenes, this recipe's model and data on one
-# CPU thread (27 minutes; about half that on two cores):
+# Visibility threshold 0.5: CoTracker2's visibility loss is balanced (visible and occluded entries weigh alike),
+# so its probability is one under even odds and 0.5 its decision boundary. CoTracker2's evaluator uses 0.9, for
+# its fully trained model; a tracker 2000 steps old is rarely that sure and at 0.9 calls most visible points
+# occluded (AJ below "points do not move", table). The paper preset sets 0.9 back.
+#
+# Measured (issue 13), held-out seeds, 16 rigid / 16 deforming scenes, this recipe's model and data on one CPU
+# thread (28 minutes):
 #   OMP_NUM_THREADS=1 python benchmarks/tracking_learning.py --size 112 --tracks 64 --texture-noise 0.2 \
-#       --train-motion mix --feature-norm --lr 2e-3 --min-lr-ratio 1.0 --steps 3000 --feature-warmup 2000
+#       --train-motion mix --feature-norm --lr 2e-3 --steps 3000 --feature-warmup 1000 --restarts 1000 \
+#       --thresholds 0.5
 #                 static         trained (3000 steps)
-#   delta_avg     0.206 / 0.191  0.258 / 0.244  (+0.051 / +0.053; rigid / deforming scenes)
-#   AJ            0.109 / 0.094  0.039 / 0.041  (visibility lags: OA 0.35 / 0.40 against 0.74 / 0.67)
-# The positions beat "points do not move" by the margin asked for; visibility (AJ, OA at CoTracker2's 0.9
-# threshold) does not yet. Two separate runs did better (the tracker's 1000 steps on a fresh cosine schedule,
-# benchmarks/tracking_features.py --save then tracking_learning.py --init-features): +0.071 / +0.060, AJ 0.057 /
-# 0.052; one cosine schedule over the 3000 steps (lr 3e-3) leaves the tracker too small an lr: +0.008 / -0.003.
+#   delta_avg     0.206 / 0.191  0.273 / 0.244  (+0.066 / +0.053; rigid / deforming scenes)
+#   AJ            0.109 / 0.094  0.145 / 0.124  (threshold 0.5; at 0.9: 0.036 / 0.034)
+#   OA            0.735 / 0.673  0.617 / 0.619  (threshold 0.5; at 0.9: 0.343 / 0.396)
+# Positions and AJ beat "points do not move"; OA does not yet (that baseline calls every point visible, and ~70 %
+# are).
+# Before the per-phase schedule (one constant lr after 2000 feature steps): +0.051 / +0.053, AJ at 0.9 0.039 /
+# 0.041. CoTracker2's evaluation protocol (each query alone with support grids, `eval_protocol: single_point`)
+# scores the same held-out scenes within 0.013 of the joint one (--tapvid-protocols).
 
 seed_everything: 0
 
@@ -71,11 +79,12 @@ model:
                                    # must equal the evaluation data's query_mode (checked per batch)
     eval_protocol: joint           # joint: a video's queries tracked together; single_point: CoTracker2's
                                    # published protocol, each query alone with support points (tapvid-table8.yaml)
-    visibility_threshold: 0.9      # visible where p > 0.9 in the metrics: CoTracker2's TAP-Vid evaluator's thr
+    visibility_threshold: 0.5      # visible where p > 0.5 in the metrics: the balanced visibility loss's decision
+                                   # boundary (header); CoTracker2's evaluator uses 0.9 (its paper presets)
     max_frames_per_chunk: null     # frames per VGGT pass; later chunks repeat frame 0 as their reference
     vis_weight: 1.0                # CoTracker2: 10; from scratch the positions must come first (header)
     feature_norm: true             # standardise VGGT's features per frame: untrained ones hardly vary (header)
-    feature_warmup_steps: 2000     # the features trained alone first, on the exact tracks; then the tracker
+    feature_warmup_steps: 1000     # the features trained alone first, on the exact tracks; then the tracker
     correspondence_weight: 0.0     # that feature loss after the warm-up (0: CoTracker2's losses alone)
     optimizer:
       class_path: torch.optim.AdamW
@@ -86,7 +95,8 @@ model:
       class_path: vggt_ft.optim.WarmupCosine
       init_args:
         warmup_steps: 20
-        min_lr_ratio: 1.0          # constant after the warm-up: the tracker starts at step 2000 at full lr
+        min_lr_ratio: 0.05
+        restarts: [1000]           # = feature_warmup_steps: the tracker's phase gets a schedule of its own
     grad_clip:                     # max gradient norm (CoTracker2 clips all parameters together at 10)
       "*": 10.0
 
@@ -126,7 +136,7 @@ data:
     num_workers: 0
 
 trainer:
-  max_steps: 3000                  # 2000 feature steps + 1000 tracker steps (~0.5 s / ~0.65 s each, one thread)
+  max_steps: 3000                  # 1000 feature steps + 2000 tracker steps (~0.5 s / ~0.65 s each, one thread)
   val_check_interval: 500
   check_val_every_n_epoch: null    # validate by steps: an epoch is 128 steps
   precision: 32-true               # bf16-mixed on GPUs (the paper preset)

@@ -31,9 +31,25 @@ def need_shared(*parts: str) -> Path:
     return SHARED.joinpath(*parts)
 
 
+def pytest_addoption(parser) -> None:
+    parser.addoption("--run-long", action="store_true", default=bool(os.environ.get("VGGT_FT_LONG_TESTS")),
+                     help="also run the tests marked long: a recipe's whole training (tens of CPU minutes each); "
+                          "or set VGGT_FT_LONG_TESTS=1")
+
+
 def pytest_configure(config) -> None:
     if os.environ.get("CI", "").lower() == "true" and not SHARED.is_dir():
         raise pytest.UsageError(f"CI=true, but {SHARED} is missing: CI must run the tests that read it")
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    if config.getoption("--run-long"):
+        return
+    skip = pytest.mark.skip(reason="a recipe's whole training, tens of CPU minutes: run with --run-long "
+                                   "(or VGGT_FT_LONG_TESTS=1)")
+    for item in items:
+        if "long" in item.keywords:
+            item.add_marker(skip)
 
 
 @pytest.fixture(autouse=True)

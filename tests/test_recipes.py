@@ -16,7 +16,8 @@ from vggt_ft.cli import RECIPES_DIR, builtin_recipes, expand_recipes, main, reso
 RECIPES = sorted((REPO / "recipes").glob("*.yaml"))
 # Recipes whose training changes phase after some steps, the change brought within a test's few steps so that
 # every phase runs: tracking trains its features alone first (feature_warmup_steps), then the tracker.
-PHASES = {"tracking": {"model.init_args.feature_warmup_steps": 1}}
+PHASES = {"tracking": {"model.init_args.feature_warmup_steps": 1,
+                       "model.init_args.lr_scheduler.init_args.restarts": [1]}}
 
 
 def phase_flags(recipe) -> list[str]:
@@ -64,8 +65,9 @@ def test_positional_recipes_become_configs_in_order(tmp_path):
 
 @pytest.mark.parametrize("stem", sorted(PHASES))
 def test_phase_overrides_change_what_their_recipe_sets(stem):
-    node = yaml.safe_load((REPO / "recipes" / f"{stem}.yaml").read_text())
+    recipe = yaml.safe_load((REPO / "recipes" / f"{stem}.yaml").read_text())
     for key, value in PHASES[stem].items():
+        node = recipe
         for part in key.split("."):
             assert part in node, f"recipes/{stem}.yaml sets no {key}: the test override would change nothing"
             node = node[part]

@@ -3,6 +3,7 @@ policies, the predict path (npz + mp4) and a learning check against the "points 
 
 from __future__ import annotations
 
+import csv
 import importlib.util
 import math
 from functools import partial
@@ -507,7 +508,87 @@ def test_predict_writes_npz_and_mp4(tmp_path, monkeypatch):
     assert count == 5 and cap.get(cv2.CAP_PROP_FRAME_WIDTH) >= 64
 
 
+# The recipe's from-scratch aids and what each preset layered on it sets instead (a preset that inherited a
+# from-scratch setting would train or score differently from what it says).
+PRESET_SETTINGS = {
+    "configs/paper/tracking-kubric.yaml": {"vis_weight": 10.0, "feature_norm": False, "feature_warmup_steps": 0,
+                                           "correspondence_weight": 0.0, "visibility_threshold": 0.9,
+                                           "lr_scheduler": "torch.optim.lr_scheduler.OneCycleLR"},
+    "configs/cache/tracking-frozen.yaml": {"feature_warmup_steps": 0, "restarts": []},
+}
+
+
+def test_recipe_restarts_its_schedule_where_the_tracker_starts():
+    model = yaml.safe_load((REPO / "recipes" / "tracking.yaml").read_text())["model"]["init_args"]
+    assert model["feature_warmup_steps"] > 0
+    assert model["lr_scheduler"]["init_args"]["restarts"] == [model["feature_warmup_steps"]]
+
+
+@pytest.mark.parametrize("preset", sorted(PRESET_SETTINGS))
+def test_presets_undo_the_recipes_from_scratch_phases(preset, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["fit", "tracking", preset, "--print_config"])
+    assert exit_info.value.code in (0, None)
+    model = yaml.safe_load(capsys.readouterr().out)["model"]["init_args"]
+    scheduler = model["lr_scheduler"]
+    got = {**model, "lr_scheduler": scheduler["class_path"], **scheduler.get("init_args", {})}
+    for key, value in PRESET_SETTINGS[preset].items():
+        assert got[key] == value, (preset, key, got[key])
+
+
 # ------------------------------------------------------------------------------------------ learning check
+
+HELD_OUT = dict(num_frames=8, height=112, width=112, num_tracks=64, texture_noise=0.2, seed=100000)  # 100000..
+HELD_OUT_MARGIN = 0.05  # delta_avg above "points do not move": the issue's "clear margin"
+
+
+def fit_recipe_and_score_held_out(tmp_path, num_scenes: int, *fit_flags: str) -> dict[str, tuple[dict, dict]]:
+    """``vggt-ft fit tracking [fit_flags]``, then ``vggt-ft test`` of its last checkpoint on ``num_scenes`` rigid
+    and ``num_scenes`` deforming scenes it never trained on; per motion (its metrics, "points do not move"'s)."""
+    run = tmp_path / "run"
+    assert main(["fit", "tracking", f"--trainer.default_root_dir={run}", "--trainer.enable_progress_bar=false",
+                 *fit_flags]) == 0
+    results = {}
+    for motion in ("rigid", "deform"):
+        held_out = {"class_path": "vggt_ft.tasks.tracking.SyntheticTracks",
+                    "init_args": dict(HELD_OUT, num_scenes=num_scenes, motion=motion)}
+        logs = tmp_path / f"test-{motion}"
+        overrides = tmp_path / f"{motion}.yaml"
+        overrides.write_text(yaml.safe_dump({
+            "data": {"init_args": {"test": held_out}},
+            "trainer": {"default_root_dir": str(run), "enable_progress_bar": False,
+                        "logger": [{"class_path": "lightning.pytorch.loggers.CSVLogger",
+                                    "init_args": {"save_dir": str(logs), "name": "csv"}}]}}))
+        assert main(["test", "tracking", str(overrides), "--ckpt_path", str(run / "checkpoints" / "last.ckpt")]) == 0
+        (metrics,) = logs.glob("csv/version_*/metrics.csv")
+        (row,) = [r for r in csv.DictReader(metrics.open()) if r.get("test/AJ")]
+        data = SyntheticTracks(num_scenes, motion=motion, **HELD_OUT)
+        results[motion] = ({k: float(row[f"test/{k}"]) for k in ("AJ", "delta_avg", "OA")},
+                           static_baseline(data[i] for i in range(len(data))))
+    return results
+
+
+def test_held_out_check_runs_the_recipe_and_scores_unseen_scenes(tmp_path, monkeypatch):
+    """The harness of the long check below, in a few steps: fit, test on held-out scenes, baseline on the same."""
+    monkeypatch.chdir(tmp_path)
+    results = fit_recipe_and_score_held_out(tmp_path, 2, "--trainer.max_steps=2",
+                                            "--model.init_args.feature_warmup_steps=1")
+    for motion, (result, baseline) in results.items():
+        assert all(math.isfinite(v) and 0 <= v <= 1 for v in (*result.values(), *baseline.values())), motion
+        assert baseline["delta_avg"] < 1 and result != baseline
+
+
+@pytest.mark.long
+def test_recipe_as_shipped_tracks_held_out_scenes(tmp_path, monkeypatch):
+    """Issue 13's check: ``vggt-ft fit tracking`` exactly as shipped (its 3000 steps, ~30 minutes on one CPU
+    thread), then ``vggt-ft test`` on 16 rigid and 16 deforming scenes it never trained on. On both kinds its
+    delta_avg beats "points do not move" by :data:`HELD_OUT_MARGIN` and its AJ beats that baseline's."""
+    monkeypatch.chdir(tmp_path)
+    for motion, (result, baseline) in fit_recipe_and_score_held_out(tmp_path, 16).items():
+        print(f"{motion} held-out: {result}; points do not move: {baseline}")
+        assert result["delta_avg"] >= baseline["delta_avg"] + HELD_OUT_MARGIN, (motion, result, baseline)
+        assert result["AJ"] > baseline["AJ"], (motion, result, baseline)
+
 
 @pytest.mark.slow
 def test_learning_beats_points_do_not_move(tmp_path):

@@ -17,6 +17,9 @@
 model:
   init_args:
     feature_warmup_steps: 0        # fixed features: nothing for the recipe's feature warm-up to train but the adapter
+    lr_scheduler:
+      init_args:
+        restarts: []               # one phase: one schedule
     backbone:
       init_args:
         trainable: frozen          # the aggregator...
