@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import importlib.util
+import inspect
 import math
 from functools import partial
 
@@ -482,6 +483,23 @@ def _small_overrides(tmp_path, extra: dict) -> str:
     return str(path)
 
 
+def test_evaluation_settings_come_from_the_command_not_the_checkpoint(tmp_path, monkeypatch):
+    """`vggt-ft test ... --ckpt_path`: what was trained comes from the checkpoint, how to evaluate from the command
+    (else the checkpoint's kept hyper-parameters would override e.g. the Table 8 preset's protocol)."""
+    monkeypatch.chdir(tmp_path)
+    small = _small_overrides(tmp_path, {})
+    assert main(["fit", "tracking", small, "--model.init_args.train_iters=3"]) == 0
+    ckpt = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    built = []
+    monkeypatch.setattr(TrackingTask, "on_validation_start", lambda self: built.append(self), raising=False)
+    assert main(["validate", "tracking", small, "--ckpt_path", str(ckpt), "--model.init_args.visibility_threshold=0.7",
+                 "--model.init_args.eval_protocol=single_point"]) == 0
+    (task,) = built
+    assert task.train_iters == 3  # the checkpoint's
+    assert task.eval_protocol == "single_point" and task.metrics["val"].visibility_threshold == 0.7  # the command's
+    assert set(TrackingTask.evaluation_hparams) <= set(inspect.signature(TrackingTask).parameters)
+
+
 def test_predict_writes_npz_and_mp4(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     recipe = str(REPO / "recipes" / "tracking.yaml")
@@ -584,10 +602,13 @@ def test_recipe_as_shipped_tracks_held_out_scenes(tmp_path, monkeypatch):
     thread), then ``vggt-ft test`` on 16 rigid and 16 deforming scenes it never trained on. On both kinds its
     delta_avg beats "points do not move" by :data:`HELD_OUT_MARGIN` and its AJ beats that baseline's."""
     monkeypatch.chdir(tmp_path)
-    for motion, (result, baseline) in fit_recipe_and_score_held_out(tmp_path, 16).items():
-        print(f"{motion} held-out: {result}; points do not move: {baseline}")
-        assert result["delta_avg"] >= baseline["delta_avg"] + HELD_OUT_MARGIN, (motion, result, baseline)
-        assert result["AJ"] > baseline["AJ"], (motion, result, baseline)
+    results = fit_recipe_and_score_held_out(tmp_path, 16)
+    report = {m: ({k: round(r[k], 3) for k in ("AJ", "delta_avg", "OA")},
+                  {k: round(b[k], 3) for k in ("AJ", "delta_avg", "OA")}) for m, (r, b) in results.items()}
+    print(f"held-out (trained, points do not move): {report}")
+    for motion, (result, baseline) in results.items():  # both scored before either is judged
+        assert result["delta_avg"] >= baseline["delta_avg"] + HELD_OUT_MARGIN, report
+        assert result["AJ"] > baseline["AJ"], report
 
 
 @pytest.mark.slow

@@ -255,7 +255,9 @@ class VGGTLightningCLI(LightningCLI):
         """Lightning's: the model config is updated from the hyper-parameters a ``--ckpt_path`` checkpoint holds (so
         the task is rebuilt as it was trained). Here the file is checked first (readable, safe, of this recipe's
         task: otherwise Lightning would swap in the checkpoint's task and run it on this recipe's data) and read
-        once, memory-mapped."""
+        once, memory-mapped. The task's ``evaluation_hparams`` (how it is evaluated, not what was trained: e.g.
+        tracking's TAP-Vid protocol) are left out of that update: they are this command's, so ``vggt-ft test ...
+        configs/paper/tapvid-table8.yaml --ckpt_path ...`` evaluates in the preset's protocol."""
         subcommand = self.config.get("subcommand")
         if not subcommand:
             return
@@ -266,6 +268,8 @@ class VGGTLightningCLI(LightningCLI):
         checkpoint = check_ckpt_path(config.get("ckpt_path"), _get(config.get("model"), "class_path"))
         hparams = dict((checkpoint or {}).get("hyper_parameters") or {})
         hparams.pop("_instantiator", None)
+        for name in _task_class(hparams.get("_class_path")).evaluation_hparams:
+            hparams.pop(name, None)
         if not hparams:
             return
         if "_class_path" in hparams:
@@ -279,6 +283,14 @@ class VGGTLightningCLI(LightningCLI):
     def instantiate_classes(self) -> None:
         super().instantiate_classes()
         self.model.recipe = self.recipes
+
+
+def _task_class(class_path: str | None) -> type:
+    """The task class a checkpoint names (``check_ckpt_path`` made sure it is this recipe's); TaskModule without."""
+    if not class_path:
+        return TaskModule
+    module, _, name = class_path.rpartition(".")
+    return getattr(importlib.import_module(module), name)
 
 
 def recipe_paths(argv: list[str]) -> list[str]:

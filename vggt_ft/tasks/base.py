@@ -87,6 +87,10 @@ class TaskModule(L.LightningModule):
         log_images_every_n_epochs: validation batches 0 logs example images every this many epochs (0: never).
     """
 
+    #: init args that say how the task is evaluated, not what it trained: `vggt-ft test / validate / predict /
+    #: fit --ckpt_path` take them from the command's config, not from the checkpoint's kept hyper-parameters.
+    evaluation_hparams: tuple[str, ...] = ()
+
     def __init__(self, backbone: VGGTBackbone, optimizer: OptimizerCallable = default_optimizer,
                  lr_scheduler: LRSchedulerCallable = default_scheduler, backbone_lr_mult: float = 1.0,
                  grad_clip: dict[str, float] | None = None, max_nonfinite_steps: int = 5,

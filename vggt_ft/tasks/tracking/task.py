@@ -91,6 +91,9 @@ class TrackingTask(TaskModule):
     delta_avg^vis) and ``<stage>/OA``, with the per-threshold values beside them.
     """
 
+    evaluation_hparams = ("eval_iters", "query_mode", "visibility_threshold", "eval_protocol", "support_grid",
+                          "local_grid", "local_extent", "single_point_batch", "max_frames_per_chunk")
+
     def __init__(self, backbone: VGGTBackbone, tracker: CoTrackerConfig | dict | None = None,
                  tracker_weights: str | None = None, train_iters: int = 4, eval_iters: int = 6,
                  query_mode: str = "first", visibility_threshold: float = DEFAULT_VISIBILITY_THRESHOLD,
