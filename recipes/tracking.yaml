@@ -43,7 +43,9 @@
 #   AJ            0.109 / 0.094  0.145 / 0.124  (threshold 0.5; at 0.9: 0.036 / 0.034)
 #   OA            0.735 / 0.673  0.617 / 0.619  (threshold 0.5; at 0.9: 0.343 / 0.396)
 # Positions and AJ beat "points do not move"; OA does not yet (that baseline calls every point visible, and ~70 %
-# are).
+# are). `vggt-ft fit tracking` itself, then `vggt-ft test` on the same held-out scenes (the long test
+# test_recipe_as_shipped_tracks_held_out_scenes, 34 minutes on one thread): delta_avg 0.252 / 0.242 (+0.046 /
+# +0.051), AJ 0.126 / 0.117, OA 0.616 / 0.605; between runs of different scene order the margin moves by ~0.02.
 # Before the per-phase schedule (one constant lr after 2000 feature steps): +0.051 / +0.053, AJ at 0.9 0.039 /
 # 0.041. CoTracker2's evaluation protocol (each query alone with support grids, `eval_protocol: single_point`)
 # scores the same held-out scenes within 0.013 of the joint one (--tapvid-protocols).

@@ -600,7 +600,8 @@ def test_held_out_check_runs_the_recipe_and_scores_unseen_scenes(tmp_path, monke
 def test_recipe_as_shipped_tracks_held_out_scenes(tmp_path, monkeypatch):
     """Issue 13's check: ``vggt-ft fit tracking`` exactly as shipped (its 3000 steps, ~30 minutes on one CPU
     thread), then ``vggt-ft test`` on 16 rigid and 16 deforming scenes it never trained on. On both kinds its
-    delta_avg beats "points do not move" by :data:`HELD_OUT_MARGIN` and its AJ beats that baseline's."""
+    delta_avg beats "points do not move" by :data:`HELD_OUT_MARGIN` and its AJ beats that baseline's. Measured
+    (issue 13): AJ passes; delta_avg +0.046 rigid / +0.051 deforming, so the rigid margin fails by 0.004."""
     monkeypatch.chdir(tmp_path)
     results = fit_recipe_and_score_held_out(tmp_path, 16)
     report = {m: ({k: round(r[k], 3) for k in ("AJ", "delta_avg", "OA")},
