@@ -46,6 +46,8 @@
 # are). `vggt-ft fit tracking` itself, then `vggt-ft test` on the same held-out scenes (the long test
 # test_recipe_as_shipped_tracks_held_out_scenes, 34 minutes on one thread): delta_avg 0.252 / 0.242 (+0.046 /
 # +0.051), AJ 0.126 / 0.117, OA 0.616 / 0.605; between runs of different scene order the margin moves by ~0.02.
+# Longer is better: `--trainer.max_steps 4000` (3000 tracker steps, ~41 minutes on one thread; the benchmark with
+# --steps 4000) scores +0.082 / +0.069 delta_avg, AJ 0.156 / 0.135, OA 0.638 / 0.641.
 # Before the per-phase schedule (one constant lr after 2000 feature steps): +0.051 / +0.053, AJ at 0.9 0.039 /
 # 0.041. CoTracker2's evaluation protocol (each query alone with support grids, `eval_protocol: single_point`)
 # scores the same held-out scenes within 0.013 of the joint one (--tapvid-protocols).
