@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -350,6 +351,9 @@ def view(args: argparse.Namespace) -> int:
     paths = find_scenes(args.predictions)
     viewer = Viewer(paths, host=args.host, port=args.port, conf_percentile=args.conf_percentile,
                     max_points=args.max_points, points_from=args.points)
+    # A process started in the background by a non-interactive shell inherits SIGINT as ignored: Ctrl-C (or
+    # kill -INT) must stop the viewer all the same.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     print(f"vggt-ft view: {len(paths)} scene(s) from {args.predictions} at {viewer.url} (Ctrl-C stops)", flush=True)
     viewer.serve_forever()
     return 0
