@@ -268,7 +268,7 @@ class VGGTLightningCLI(LightningCLI):
         checkpoint = check_ckpt_path(config.get("ckpt_path"), _get(config.get("model"), "class_path"))
         hparams = dict((checkpoint or {}).get("hyper_parameters") or {})
         hparams.pop("_instantiator", None)
-        for name in _task_class(hparams.get("_class_path")).evaluation_hparams:
+        for name in getattr(resolve_class(hparams.get("_class_path")), "evaluation_hparams", ()):
             hparams.pop(name, None)
         if not hparams:
             return
@@ -283,14 +283,6 @@ class VGGTLightningCLI(LightningCLI):
     def instantiate_classes(self) -> None:
         super().instantiate_classes()
         self.model.recipe = self.recipes
-
-
-def _task_class(class_path: str | None) -> type:
-    """The task class a checkpoint names (``check_ckpt_path`` made sure it is this recipe's); TaskModule without."""
-    if not class_path:
-        return TaskModule
-    module, _, name = class_path.rpartition(".")
-    return getattr(importlib.import_module(module), name)
 
 
 def recipe_paths(argv: list[str]) -> list[str]:
