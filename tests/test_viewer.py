@@ -161,18 +161,36 @@ def _browser() -> str:
     pytest.skip("no headless Chromium on this machine (apt-get install chromium); .ci/run installs it")
 
 
-def _screenshot(browser: str, url: str, path: Path) -> np.ndarray:
-    """The page after 10 s of the browser's virtual time (connect, receive the scene, render), [H, W, 3] uint8."""
+def _screenshot(browser: str, url: str, path: Path, budget_ms: int = 10_000) -> np.ndarray:
+    """The page after ``budget_ms`` of the browser's virtual time (connect, receive the scene, render), [H, W, 3]
+    uint8."""
     from PIL import Image
 
     profile = path.parent / f"profile-{path.stem}"
     # --no-sandbox: CI runs as root; swiftshader: software WebGL, no GPU needed.
     result = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-dev-shm-usage",
                              "--enable-unsafe-swiftshader", "--use-angle=swiftshader", f"--user-data-dir={profile}",
-                             "--window-size=1280,720", "--virtual-time-budget=10000", f"--screenshot={path}", url],
-                            capture_output=True, text=True, timeout=120)
+                             "--window-size=1280,720", f"--virtual-time-budget={budget_ms}", f"--screenshot={path}",
+                             url], capture_output=True, text=True, timeout=120)
     assert path.is_file(), f"no screenshot (exit {result.returncode}):\n{result.stderr[-2000:]}"
     return np.asarray(Image.open(path).convert("RGB"))
+
+
+def _screenshot_showing(browser: str, url: str, path: Path, measure, shows) -> tuple[np.ndarray, list]:
+    """The first of up to three screenshots (10, 20, 40 s of virtual time) for which ``shows(measure(shot))``, else
+    the last; and each one's ``measure``, in order (the last is the returned shot's).
+
+    Why more than one: ``--virtual-time-budget`` holds the shot while the page *loads*, not while it waits for the
+    scene on viser's websocket, and idle virtual time runs ahead of the clock; on a loaded machine (the end of the
+    full suite, both cores busy) the scene or the initial camera can land after the shot. A page that never shows
+    the scene still fails, after three tries."""
+    history = []
+    for attempt, budget in enumerate((10_000, 20_000, 40_000)):
+        shot = _screenshot(browser, url, path.with_name(f"{path.stem}-{attempt}.png"), budget)
+        history.append(measure(shot))
+        if shows(history[-1]):
+            break
+    return shot, history
 
 
 def _plane(tmp_path: Path) -> Path:
@@ -207,22 +225,31 @@ def test_the_page_shows_the_points_and_the_slider_reaches_the_browser(tmp_path):
     port = free_port()
     viewer = Viewer([_plane(tmp_path)], port=port, conf_percentile=50.0)
     viewer.show_cameras.value = False  # the frusta show the input image, green half included
+
+    def red_and_green(shot: np.ndarray) -> tuple[float, float]:
+        return _colour_fraction(shot, 0), _colour_fraction(shot, 1)
+
     try:
-        shot = _screenshot(browser, f"http://127.0.0.1:{port}/", tmp_path / "default.png")
-        assert shot.std() > 5, "a blank page"
-        red, green = _colour_fraction(shot, 0), _colour_fraction(shot, 1)
         # Measured: red 0.11, green 0 at 1280x720, the plane seen from behind frame 0's camera (wide enough that the
         # control panel, top right, covers none of it: its height changes while the page settles).
-        assert red > 0.05 and green < 0.005, (red, green)
+        shot, tries = _screenshot_showing(browser, f"http://127.0.0.1:{port}/", tmp_path / "default.png",
+                                          red_and_green, lambda rg: rg[0] > 0.05)
+        assert shot.std() > 5, "a blank page"
+        red, green = tries[-1]
+        assert red > 0.05 and green < 0.005, f"(red, green) of each try: {tries}"
         viewer.conf_slider.value = 0  # as a user drags it: every point, the unconfident green half too
-        shot = _screenshot(browser, f"http://127.0.0.1:{port}/", tmp_path / "all.png")
-        red, green = _colour_fraction(shot, 0), _colour_fraction(shot, 1)
-        assert red > 0.05 and green > 0.05, (red, green)  # measured: 0.10 and 0.10
+        _, tries = _screenshot_showing(browser, f"http://127.0.0.1:{port}/", tmp_path / "all.png",
+                                       red_and_green, lambda rg: min(rg) > 0.05)
+        red, green = tries[-1]
+        assert red > 0.05 and green > 0.05, f"(red, green) of each try: {tries}"  # measured: 0.10 and 0.10
     finally:
         viewer.stop()
 
 
-def test_vggt_ft_view_serves_on_the_given_port_until_ctrl_c(tmp_path):
+@pytest.mark.parametrize("sigint", ["default", "ignored"])
+def test_vggt_ft_view_serves_on_the_given_port_until_ctrl_c(tmp_path, sigint):
+    """``ignored``: started as a background job of a non-interactive shell (a CI script's ``cmd &``) starts it,
+    SIGINT ignored from birth; ``kill -INT`` must stop it all the same."""
     import signal
     import sys
     import urllib.request
@@ -233,8 +260,11 @@ def test_vggt_ft_view_serves_on_the_given_port_until_ctrl_c(tmp_path):
     assert main(["view", str(tmp_path / "missing"), "--port", str(free_port())]) == 2
     assert main(["view", str(npz), "--port", "0"]) == 2
     port = free_port()
+    # The child's SIGINT disposition set here, not inherited from whatever launched this pytest process.
+    disposition = signal.SIG_IGN if sigint == "ignored" else signal.SIG_DFL
     process = subprocess.Popen([sys.executable, "-m", "vggt_ft.cli", "view", str(npz), "--port", str(port)],
-                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, disposition))
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(process.stdout), daemon=True)
     reader.start()
@@ -247,7 +277,11 @@ def test_vggt_ft_view_serves_on_the_given_port_until_ctrl_c(tmp_path):
         page = urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=10).read().decode()
         assert "<html" in page.lower()
         process.send_signal(signal.SIGINT)  # Ctrl-C
-        process.wait(timeout=30)
+        try:
+            process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"still running 30 s after SIGINT (SIGINT {sigint} at its start); its output:\n"
+                        + "".join(lines))
         reader.join(timeout=10)
         output = "".join(lines)
     finally:
