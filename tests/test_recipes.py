@@ -6,18 +6,33 @@ Parametrized over ``recipes/*.yaml``, so a new recipe is covered by adding the f
 from __future__ import annotations
 
 import csv
+import inspect
 
 import pytest
 import yaml
 
 from conftest import REPO
+from vggt_ft.checkpointing import resolve_class
 from vggt_ft.cli import RECIPES_DIR, builtin_recipes, expand_recipes, main, resolve_recipe
+from vggt_ft.tasks.base import TaskModule
 
 RECIPES = sorted((REPO / "recipes").glob("*.yaml"))
 # Recipes whose training changes phase after some steps, the change brought within a test's few steps so that
 # every phase runs: tracking trains its features alone first (feature_warmup_steps), then the tracker.
 PHASES = {"tracking": {"model.init_args.feature_warmup_steps": 1,
                        "model.init_args.lr_scheduler.init_args.restarts": [1]}}
+
+
+# Per recipe: evaluation settings (its task's ``evaluation_hparams``) given to `vggt-ft validate --ckpt_path`, each
+# unlike what its checkpoint holds.
+EVALUATION = {
+    "dynamic": {"auc_thresholds": [5, 30], "video_depth_align": "scale_shift", "log_images_every_n_epochs": 2},
+    "fisheye": {"auc_thresholds": [5, 30], "log_images_every_n_epochs": 2},
+    "geometry": {"auc_thresholds": [5, 30], "log_images_every_n_epochs": 2},
+    "nvs": {"target_chunk_size": 1, "max_logged_scenes": 1, "log_images_every_n_epochs": 2},
+    "tracking": {"eval_iters": 2, "visibility_threshold": 0.7, "eval_protocol": "single_point", "support_grid": 3,
+                 "max_frames_per_chunk": 4, "log_images_every_n_epochs": 2},
+}
 
 
 def phase_flags(recipe) -> list[str]:
@@ -96,6 +111,32 @@ def test_recipe_fits_a_few_steps_on_cpu(recipe, tmp_path, monkeypatch):
     assert any(r.get("train/loss") for r in rows), "no training loss was logged"
     assert any(k.startswith("val/") and r[k] for r in rows for k in r), "no validation metric was logged"
     assert list((run / "images").rglob("*.png")), "no example images were logged"
+
+
+@pytest.mark.parametrize("recipe", RECIPES, ids=lambda p: p.stem)
+def test_evaluation_settings_come_from_the_command_not_the_checkpoint(recipe, tmp_path, monkeypatch):
+    """`vggt-ft validate / test --ckpt_path`: what was trained comes from the checkpoint's kept hyper-parameters,
+    how to evaluate (the task's ``evaluation_hparams``) from the command (else e.g. the Table 8 preset's protocol or
+    a user's AUC thresholds would be overridden by the checkpoint's)."""
+    task_class = resolve_class(yaml.safe_load(recipe.read_text())["model"]["class_path"])
+    evaluation = EVALUATION[recipe.stem]
+    parameters = {name for cls in task_class.__mro__ if issubclass(cls, TaskModule)
+                  for name in inspect.signature(cls.__init__).parameters}
+    assert set(task_class.evaluation_hparams) <= parameters, "an evaluation_hparams name that is no init argument"
+    assert evaluation and set(evaluation) <= set(task_class.evaluation_hparams)
+    monkeypatch.chdir(tmp_path)
+    built = []
+    monkeypatch.setattr(TaskModule, "on_validation_start", lambda self: built.append(self), raising=False)
+    fast = fast_overrides(tmp_path, steps=1, extra=PHASES.get(recipe.stem))
+    assert main(["fit", str(recipe), fast]) == 0
+    trained = dict(built[-1].hparams)
+    assert all(trained.get(name) != value for name, value in evaluation.items()), "the test needs other values"
+    flags = [f"--model.init_args.{name}={value}" for name, value in evaluation.items()]
+    assert main(["validate", str(recipe), fast, "--ckpt_path", str(tmp_path / "run" / "checkpoints" / "last.ckpt"),
+                 "--model.init_args.max_nonfinite_steps=7", *flags]) == 0
+    evaluated = built[-1].hparams
+    assert {name: evaluated[name] for name in evaluation} == evaluation  # the command's
+    assert evaluated["max_nonfinite_steps"] == trained["max_nonfinite_steps"] != 7  # trained: the checkpoint's
 
 
 @pytest.mark.parametrize("flag,needle", [

@@ -89,7 +89,8 @@ class TaskModule(L.LightningModule):
 
     #: init args that say how the task is evaluated, not what it trained: `vggt-ft test / validate / predict /
     #: fit --ckpt_path` take them from the command's config, not from the checkpoint's kept hyper-parameters.
-    evaluation_hparams: tuple[str, ...] = ()
+    #: Subclasses extend it: ``evaluation_hparams = TaskModule.evaluation_hparams + ("auc_thresholds",)``.
+    evaluation_hparams: tuple[str, ...] = ("log_images_every_n_epochs",)
 
     def __init__(self, backbone: VGGTBackbone, optimizer: OptimizerCallable = default_optimizer,
                  lr_scheduler: LRSchedulerCallable = default_scheduler, backbone_lr_mult: float = 1.0,

@@ -46,6 +46,8 @@ class DynamicTask(TaskModule):
         **kwargs: :class:`TaskModule`'s optimiser, schedule, clipping and logging options.
     """
 
+    evaluation_hparams = TaskModule.evaluation_hparams + ("auc_thresholds", "video_depth_align")
+
     def __init__(self, backbone: VGGTBackbone, loss: DynamicLoss | None = None, mask_block: int | None = None,
                  bias_blocks: Sequence[int] | None = None, auc_thresholds: tuple[int, ...] = (30,),
                  video_depth_align: str = "scale", **kwargs) -> None:

@@ -107,6 +107,8 @@ class FisheyeTask(TaskModule):
         **kwargs: :class:`TaskModule`'s optimiser, schedule, clipping and logging options.
     """
 
+    evaluation_hparams = TaskModule.evaluation_hparams + ("auc_thresholds",)
+
     def __init__(self, backbone: VGGTBackbone, loss: FisheyeLoss | None = None, distortion_hidden: int | None = None,
                  distortion_gain: float = 10.0, supervision: str = "ground_truth",
                  teacher: VGGTBackbone | None = None, auc_thresholds: tuple[int, ...] = (30,), **kwargs) -> None:

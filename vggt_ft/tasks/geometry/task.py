@@ -42,6 +42,8 @@ class GeometryTask(TaskModule):
         **kwargs: :class:`TaskModule`'s optimiser, schedule, clipping and logging options.
     """
 
+    evaluation_hparams = TaskModule.evaluation_hparams + ("auc_thresholds",)
+
     def __init__(self, backbone: VGGTBackbone, loss: GeometryLoss | None = None, num_query_points: int = 32,
                  auc_thresholds: tuple[int, ...] = (30,), **kwargs) -> None:
         super().__init__(backbone, **kwargs)

@@ -39,6 +39,8 @@ class NVSTask(TaskModule):
         **kwargs: :class:`TaskModule`'s optimiser, schedule, clipping and logging options.
     """
 
+    evaluation_hparams = TaskModule.evaluation_hparams + ("target_chunk_size", "lpips_metric", "max_logged_scenes")
+
     def __init__(self, backbone: VGGTBackbone, loss: NVSLoss | None = None, joint_targets: bool = False,
                  target_chunk_size: int | None = None, head_features: int | None = None, lpips_metric: bool = True,
                  max_logged_scenes: int = 4, **kwargs) -> None:
