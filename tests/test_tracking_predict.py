@@ -119,3 +119,45 @@ def test_queries_files(tmp_path):
     ok.write_text("1 63.5 -0.5\n")
     sample = VideoQueries(folder, queries=ok, resize=(24, 32))[0]
     assert sample["queries"].tolist() == [[1.0, 31.5, -0.5]] and sample["video_size"].tolist() == [H, W]
+
+
+def test_overlays_draw_visible_where_the_probability_passes_the_task_threshold(tmp_path, monkeypatch):
+    """A dot (visible) or a ring (occluded) by the task's ``visibility_threshold``, as its metrics count it: the
+    recipe's 0.25 shows a point of probability 0.3 as visible, 0.5 as occluded. The caller's frames stay as given."""
+    from types import SimpleNamespace
+
+    import torch
+
+    import vggt_ft.tasks.tracking.render as render
+
+    frames = np.zeros((2, 24, 24, 3), np.uint8)
+    tracks = np.full((2, 1, 2), 12.0)
+    centre = lambda image: int(image[..., 12, 12, :].sum())  # noqa: E731  a dot fills it, a ring leaves it black
+    probability = np.full((2, 1), 0.3)
+    assert centre(render.draw_tracks(frames, tracks, probability, visibility_threshold=0.25)[1]) > 0
+    assert not frames.any(), "drawn into the caller's frames"
+    assert centre(render.draw_tracks(frames, tracks, probability, visibility_threshold=0.5)[1]) == 0
+    assert centre(render.draw_tracks(frames, tracks, probability > 0.25)[1]) > 0  # booleans taken as they are
+    gt, gt_visible = np.full((2, 1, 2), 3.0), np.ones((2, 1), bool)  # the ground-truth dot away from the centre
+    for threshold, dot in ((0.25, True), (0.5, False)):
+        image = render.compare_tracks(frames, tracks, gt, gt_visible, probability, num_frames=1,
+                                      visibility_threshold=threshold)
+        # The prediction's colour fills its centre, or the grey line to the ground truth ends in a ring there.
+        assert (tuple(image[12, 12]) == render._PRED) == dot, threshold
+    assert not frames.any()
+
+    # TrackWriter's MP4: the task's threshold unless the writer is given one; 0.5 for a module without one.
+    batch = {"video": torch.zeros(1, 2, 3, 24, 24), "queries": torch.tensor([[[0.0, 12.0, 12.0]]]), "name": ["v"]}
+    prediction = {"tracks": torch.full((1, 2, 1, 2), 12.0), "visibility": torch.full((1, 2, 1), 0.3)}
+    used = []
+    draw = render.draw_tracks
+    monkeypatch.setattr(render, "draw_tracks",
+                        lambda *a, **k: (used.append(k["visibility_threshold"]), draw(*a, **k))[1])
+    trainer, task = SimpleNamespace(default_root_dir=str(tmp_path)), SimpleNamespace(visibility_threshold=0.25)
+    for writer, module in ((render.TrackWriter(str(tmp_path)), task),
+                           (render.TrackWriter(str(tmp_path), visibility_threshold=0.7), task),
+                           (render.TrackWriter(str(tmp_path)), SimpleNamespace())):
+        writer.write_on_batch_end(trainer, module, prediction, None, batch, 0)
+    assert used == [0.25, 0.7, 0.5]
+    assert (tmp_path / "v.mp4").is_file()
+    np.testing.assert_allclose(np.load(tmp_path / "v.npz")["visibility"], 0.3)  # probabilities, not thresholded

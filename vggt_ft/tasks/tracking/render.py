@@ -31,6 +31,8 @@ __all__ = ["TrackWriter", "VideoQueries", "compare_tracks", "draw_tracks", "grid
 
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 _GT, _PRED = (40, 220, 40), (235, 40, 40)  # RGB
+# Visible above this where no threshold is given (even odds); TrackingTask passes its own, what its metrics count.
+OVERLAY_VISIBILITY_THRESHOLD = 0.5
 
 
 # ----------------------------------------------------------------------------------------------------- drawing
@@ -58,14 +60,22 @@ def _pt(xy: np.ndarray, scale: float) -> tuple[int, int]:
     return int(round((xy[0] + 0.5) * scale - 0.5)), int(round((xy[1] + 0.5) * scale - 0.5))
 
 
+def _visible(visibility, threshold: float) -> np.ndarray:
+    """``[T, N]`` bool: as given, or probabilities above ``threshold``."""
+    visibility = np.asarray(visibility)
+    return visibility if visibility.dtype == bool else visibility > threshold
+
+
 def draw_tracks(frames: np.ndarray | torch.Tensor, tracks: np.ndarray, visibility: np.ndarray | None = None,
-                trail: int = 8, scale: float = 1.0, radius: int = 3) -> np.ndarray:
+                trail: int = 8, scale: float = 1.0, radius: int = 3,
+                visibility_threshold: float = OVERLAY_VISIBILITY_THRESHOLD) -> np.ndarray:
     """Tracks drawn on every frame: the last ``trail`` positions as a line, the current one as a dot
     (filled where visible, a ring where occluded).
 
     Args:
         frames: ``[T, 3, H, W]`` float in [0, 1] or ``[T, H, W, 3]`` uint8 RGB.
-        tracks: ``[T, N, 2]`` pixels; visibility: ``[T, N]`` bool or probabilities (> 0.5 visible).
+        tracks: ``[T, N, 2]`` pixels; visibility: ``[T, N]`` bool or probabilities, visible where
+            ``> visibility_threshold`` (pass the task's, as :class:`TrackWriter` does: what its metrics count).
         scale: upscale factor of the output (small frames are hard to read).
 
     Returns:
@@ -77,14 +87,14 @@ def draw_tracks(frames: np.ndarray | torch.Tensor, tracks: np.ndarray, visibilit
     if frames.shape[0] != T:
         raise ValueError(f"tracks: expected [T={frames.shape[0]}, N, 2] for {frames.shape[0]} frames, got "
                          f"{tracks.shape}")
-    vis = np.ones((T, N), bool) if visibility is None else np.asarray(visibility) > 0.5
+    vis = np.ones((T, N), bool) if visibility is None else _visible(visibility, visibility_threshold)
     colors = [tuple(int(c) for c in rgb) for rgb in track_colors(N)]
     out = []
     for t in range(T):
         img = frames[t]
         if scale != 1.0:
             img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-        img = np.ascontiguousarray(img)
+        img = img.copy()  # drawn on: never the caller's frames
         for n in range(N):
             if not np.isfinite(tracks[t, n]).all():
                 continue
@@ -97,22 +107,23 @@ def draw_tracks(frames: np.ndarray | torch.Tensor, tracks: np.ndarray, visibilit
 
 
 def compare_tracks(frames: np.ndarray | torch.Tensor, pred: np.ndarray, gt: np.ndarray, gt_visible: np.ndarray,
-                   pred_visible: np.ndarray | None = None, num_frames: int = 4, scale: float = 1.0) -> np.ndarray:
+                   pred_visible: np.ndarray | None = None, num_frames: int = 4, scale: float = 1.0,
+                   visibility_threshold: float = OVERLAY_VISIBILITY_THRESHOLD) -> np.ndarray:
     """Predicted (red) vs ground-truth (green) positions on ``num_frames`` evenly spaced frames, side by side.
 
     A grey line joins each visible ground-truth point to its prediction; predictions judged occluded are rings.
-    ``frames`` as :func:`draw_tracks`, ``pred`` / ``gt`` ``[T, N, 2]`` pixels, ``gt_visible`` ``[T, N]`` bool.
-    Returns ``[H * scale, k * W * scale, 3]`` uint8 RGB.
+    ``frames`` as :func:`draw_tracks`, ``pred`` / ``gt`` ``[T, N, 2]`` pixels, ``gt_visible`` ``[T, N]`` bool,
+    ``pred_visible`` as :func:`draw_tracks`'s ``visibility``. Returns ``[H * scale, k * W * scale, 3]`` uint8 RGB.
     """
     frames = _as_uint8_frames(frames)
     T = frames.shape[0]
-    pv = np.ones(gt_visible.shape, bool) if pred_visible is None else np.asarray(pred_visible) > 0.5
+    pv = np.ones(gt_visible.shape, bool) if pred_visible is None else _visible(pred_visible, visibility_threshold)
     tiles = []
     for t in np.unique(np.linspace(0, T - 1, min(num_frames, T)).round().astype(int)):
         img = frames[t]
         if scale != 1.0:
             img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-        img = np.ascontiguousarray(img)
+        img = img.copy()  # drawn on: never the caller's frames
         for n in np.flatnonzero(np.asarray(gt_visible[t]) > 0.5):
             g, p = _pt(gt[t, n], scale), _pt(pred[t, n], scale)
             cv2.line(img, g, p, (160, 160, 160), 1, cv2.LINE_AA)
@@ -273,13 +284,17 @@ class TrackWriter(BasePredictionWriter):
         write_video: also write the MP4.
         scale: upscale factor of the MP4 frames (``None``: at least 256 pixels high).
         trail: frames of track history drawn.
+        visibility_threshold: the MP4 draws a point as visible (a dot, not a ring) where its probability is above
+            this; ``None``: the task's ``visibility_threshold`` (what its metrics count as visible), else
+            :data:`OVERLAY_VISIBILITY_THRESHOLD`.
     """
 
     def __init__(self, out_dir: str | None = None, fps: float = 10.0, write_video: bool = True,
-                 scale: float | None = None, trail: int = 8) -> None:
+                 scale: float | None = None, trail: int = 8, visibility_threshold: float | None = None) -> None:
         super().__init__(write_interval="batch")
         self.out_dir = out_dir  # None: <run folder>/predictions
         self.fps, self.write_video, self.scale, self.trail = float(fps), bool(write_video), scale, int(trail)
+        self.visibility_threshold = visibility_threshold
         self.written: list[Path] = []
 
     def write_on_batch_end(self, trainer, pl_module, prediction: dict, batch_indices, batch: dict, batch_idx: int,
@@ -311,6 +326,10 @@ class TrackWriter(BasePredictionWriter):
             if self.write_video:
                 H = batch["video"].shape[-2]
                 scale = self.scale if self.scale is not None else max(1.0, float(np.ceil(256 / H)))
+                threshold = self.visibility_threshold
+                if threshold is None:
+                    threshold = float(getattr(pl_module, "visibility_threshold", OVERLAY_VISIBILITY_THRESHOLD))
                 frames = draw_tracks(batch["video"][b], frame_tracks.detach().float().cpu().numpy(),
-                                     arrays["visibility"], trail=self.trail, scale=scale)
+                                     arrays["visibility"], trail=self.trail, scale=scale,
+                                     visibility_threshold=threshold)
                 self.written.append(write_mp4(stem.with_suffix(".mp4"), frames, self.fps))

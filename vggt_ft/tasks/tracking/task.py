@@ -91,8 +91,9 @@ class TrackingTask(TaskModule):
     delta_avg^vis) and ``<stage>/OA``, with the per-threshold values beside them.
     """
 
-    evaluation_hparams = ("eval_iters", "query_mode", "visibility_threshold", "eval_protocol", "support_grid",
-                          "local_grid", "local_extent", "single_point_batch", "max_frames_per_chunk")
+    evaluation_hparams = TaskModule.evaluation_hparams + (
+        "eval_iters", "query_mode", "visibility_threshold", "eval_protocol", "support_grid", "local_grid",
+        "local_extent", "single_point_batch", "max_frames_per_chunk")
 
     def __init__(self, backbone: VGGTBackbone, tracker: CoTrackerConfig | dict | None = None,
                  tracker_weights: str | None = None, train_iters: int = 4, eval_iters: int = 6,
@@ -425,7 +426,8 @@ class TrackingTask(TaskModule):
                                batch["tracks"][0][:, keep].float().cpu().numpy(),
                                (batch["visibility"][0] & valid)[:, keep].cpu().numpy(),
                                outputs["visibility"][0][:, keep].float().cpu().numpy(),
-                               num_frames=self.num_example_frames, scale=max(1.0, float(-(-128 // H))))
+                               num_frames=self.num_example_frames, scale=max(1.0, float(-(-128 // H))),
+                               visibility_threshold=self.visibility_threshold)
         log_images(self, "val/tracks", [image], caption="ground truth green, prediction red (ring: predicted occluded)")
 
     def predict_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> dict:
