@@ -1,6 +1,6 @@
 # Dynamic point tracking: CoTracker2 on VGGT's tracking features (the paper's Table 8), trained end to end.
 #
-# As it is, this runs on a fresh machine on a CPU (28 minutes of training on one thread, 3000 steps): synthetic
+# As it is, this runs on a fresh machine on a CPU (35 minutes on one thread, 4000 steps): synthetic
 # dynamic scenes with exact tracks (no download), the `tiny` backbone from random init, a small CoTracker2 (one
 # time and one space block), trained fully. For the paper setup (VGGT-1B weights, CoTracker2 initialisation,
 # Kubric MOVi-F training, TAP-Vid evaluation, CoTracker2's optimiser, bf16) add
@@ -28,29 +28,31 @@
 # of its own (`restarts`). Also for from scratch: `feature_norm` (CoTracker2's correlations need features of
 # unit scale), `texture_noise` (every point a neighbourhood of its own), a smaller tracker and vis_weight 1.
 #
-# Visibility threshold 0.5: CoTracker2's visibility loss is balanced (visible and occluded entries weigh alike),
-# so its probability is one under even odds and 0.5 its decision boundary. CoTracker2's evaluator uses 0.9, for
-# its fully trained model; a tracker 2000 steps old is rarely that sure and at 0.9 calls most visible points
-# occluded (AJ below "points do not move", table). The paper preset sets 0.9 back.
+# Visibility threshold 0.25: CoTracker2's visibility loss is balanced (the visible and the occluded entries'
+# losses are averaged apart, then added), so the probability it learns is the posterior with the training prior's
+# odds divided out: it exceeds the prior's occluded fraction exactly where the posterior exceeds 1/2. Here 75 % of
+# the loss's entries (valid, from each query's frame on) are visible, so 0.25 is where a point is more likely
+# visible than not, what TAP-Vid's OA and AJ count. Derived, not tuned (0.1 .. 0.25 score alike, below). CoTracker2's
+# evaluator uses 0.9, for its fully trained model; the paper preset sets 0.9 back.
 #
-# Measured (issue 13), held-out seeds, 16 rigid / 16 deforming scenes, this recipe's model and data on one CPU
-# thread (28 minutes):
+# Measured (issue 13): `vggt-ft fit tracking` as shipped, then `vggt-ft test` on 16 rigid / 16 deforming scenes
+# never trained on (seeds 100000..; the long test test_recipe_as_shipped_tracks_held_out_scenes, 37-40 min on one
+# thread with its validations and tests):
+#                 points do not move   trained (4000 steps)
+#   delta_avg     0.206 / 0.191        0.271 / 0.254  (+0.065 / +0.063; rigid / deforming scenes)
+#   AJ            0.109 / 0.094        0.157 / 0.136  (threshold 0.25; 0.5: 0.142 / 0.126; 0.9: 0.059 / 0.058)
+#   OA            0.735 / 0.673        0.750 / 0.702  (threshold 0.25; 0.1: 0.762 / 0.710; 0.5: 0.654 / 0.628)
+# On 16 + 16 other unseen scenes (seeds 300000..): delta_avg +0.085 / +0.077, AJ 0.165 / 0.150 (static 0.103 /
+# 0.096), OA 0.742 / 0.722 (static 0.720 / 0.684). "Points do not move" calls every point visible, and ~70 % are.
+# 3000 steps (1000 + 2000) were not enough through the CLI: +0.046 / +0.051 (the benchmark, with another scene
+# order, +0.066 / +0.053: runs move by ~0.02). The benchmark with this recipe's model, data and schedule scores
+# 4000 steps at +0.082 / +0.069 delta_avg:
 #   OMP_NUM_THREADS=1 python benchmarks/tracking_learning.py --size 112 --tracks 64 --texture-noise 0.2 \
-#       --train-motion mix --feature-norm --lr 2e-3 --steps 3000 --feature-warmup 1000 --restarts 1000 \
-#       --thresholds 0.5
-#                 static         trained (3000 steps)
-#   delta_avg     0.206 / 0.191  0.273 / 0.244  (+0.066 / +0.053; rigid / deforming scenes)
-#   AJ            0.109 / 0.094  0.145 / 0.124  (threshold 0.5; at 0.9: 0.036 / 0.034)
-#   OA            0.735 / 0.673  0.617 / 0.619  (threshold 0.5; at 0.9: 0.343 / 0.396)
-# Positions and AJ beat "points do not move"; OA does not yet (that baseline calls every point visible, and ~70 %
-# are). `vggt-ft fit tracking` itself, then `vggt-ft test` on the same held-out scenes (the long test
-# test_recipe_as_shipped_tracks_held_out_scenes, 34 minutes on one thread): delta_avg 0.252 / 0.242 (+0.046 /
-# +0.051), AJ 0.126 / 0.117, OA 0.616 / 0.605; between runs of different scene order the margin moves by ~0.02.
-# Longer is better: `--trainer.max_steps 4000` (3000 tracker steps, ~41 minutes on one thread; the benchmark with
-# --steps 4000) scores +0.082 / +0.069 delta_avg, AJ 0.156 / 0.135, OA 0.638 / 0.641.
-# Before the per-phase schedule (one constant lr after 2000 feature steps): +0.051 / +0.053, AJ at 0.9 0.039 /
-# 0.041. CoTracker2's evaluation protocol (each query alone with support grids, `eval_protocol: single_point`)
-# scores the same held-out scenes within 0.013 of the joint one (--tapvid-protocols).
+#       --train-motion mix --feature-norm --lr 2e-3 --steps 4000 --feature-warmup 1000 --restarts 1000 \
+#       --thresholds 0.25 0.5
+# Before the per-phase schedule (one constant lr after 2000 feature steps, 3000 in all): +0.051 / +0.053.
+# CoTracker2's evaluation protocol (each query alone with support grids, `eval_protocol: single_point`) scores the
+# same held-out scenes within 0.013 of the joint one (the benchmark's --tapvid-protocols).
 
 seed_everything: 0
 
@@ -83,8 +85,8 @@ model:
                                    # must equal the evaluation data's query_mode (checked per batch)
     eval_protocol: joint           # joint: a video's queries tracked together; single_point: CoTracker2's
                                    # published protocol, each query alone with support points (tapvid-table8.yaml)
-    visibility_threshold: 0.5      # visible where p > 0.5 in the metrics: the balanced visibility loss's decision
-                                   # boundary (header); CoTracker2's evaluator uses 0.9 (its paper presets)
+    visibility_threshold: 0.25     # visible where p > 0.25 (metrics, overlays): the training data's occluded
+                                   # fraction, for a balanced loss (header); CoTracker2's evaluator: 0.9 (paper presets)
     max_frames_per_chunk: null     # frames per VGGT pass; later chunks repeat frame 0 as their reference
     vis_weight: 1.0                # CoTracker2: 10; from scratch the positions must come first (header)
     feature_norm: true             # standardise VGGT's features per frame: untrained ones hardly vary (header)
@@ -140,7 +142,7 @@ data:
     num_workers: 0
 
 trainer:
-  max_steps: 3000                  # 1000 feature steps + 2000 tracker steps (~0.5 s / ~0.65 s each, one thread)
+  max_steps: 4000                  # 1000 feature steps + 3000 tracker steps (~0.5 s each on one thread)
   val_check_interval: 500
   check_val_every_n_epoch: null    # validate by steps: an epoch is 128 steps
   precision: 32-true               # bf16-mixed on GPUs (the paper preset)

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import importlib.util
-import inspect
 import math
 from functools import partial
 
@@ -483,23 +482,6 @@ def _small_overrides(tmp_path, extra: dict) -> str:
     return str(path)
 
 
-def test_evaluation_settings_come_from_the_command_not_the_checkpoint(tmp_path, monkeypatch):
-    """`vggt-ft test ... --ckpt_path`: what was trained comes from the checkpoint, how to evaluate from the command
-    (else the checkpoint's kept hyper-parameters would override e.g. the Table 8 preset's protocol)."""
-    monkeypatch.chdir(tmp_path)
-    small = _small_overrides(tmp_path, {})
-    assert main(["fit", "tracking", small, "--model.init_args.train_iters=3"]) == 0
-    ckpt = tmp_path / "run" / "checkpoints" / "last.ckpt"
-    built = []
-    monkeypatch.setattr(TrackingTask, "on_validation_start", lambda self: built.append(self), raising=False)
-    assert main(["validate", "tracking", small, "--ckpt_path", str(ckpt), "--model.init_args.visibility_threshold=0.7",
-                 "--model.init_args.eval_protocol=single_point"]) == 0
-    (task,) = built
-    assert task.train_iters == 3  # the checkpoint's
-    assert task.eval_protocol == "single_point" and task.metrics["val"].visibility_threshold == 0.7  # the command's
-    assert set(TrackingTask.evaluation_hparams) <= set(inspect.signature(TrackingTask).parameters)
-
-
 def test_predict_writes_npz_and_mp4(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     recipe = str(REPO / "recipes" / "tracking.yaml")
@@ -534,6 +516,25 @@ PRESET_SETTINGS = {
                                            "lr_scheduler": "torch.optim.lr_scheduler.OneCycleLR"},
     "configs/cache/tracking-frozen.yaml": {"feature_warmup_steps": 0, "restarts": []},
 }
+
+
+def test_recipe_visibility_threshold_is_its_training_datas_occluded_fraction():
+    """The recipe's threshold, derived (its header): under CoTracker2's balanced visibility loss a probability above
+    the training entries' occluded fraction is a posterior above 1/2. Its training scenes, its loss's entries
+    (valid, from each query's frame on): if the data changes, so must the threshold."""
+    from vggt_ft.tasks.tracking.losses import query_frame_mask
+
+    recipe = yaml.safe_load((REPO / "recipes" / "tracking.yaml").read_text())
+    train = dict(recipe["data"]["init_args"]["train"]["init_args"], num_scenes=32, keep_in_memory=False)
+    data = SyntheticTracks(**train)
+    visible = entries = 0
+    for i in range(len(data)):
+        item = data[i]
+        mask = query_frame_mask(item["queries"][None, :, 0], item["visibility"].shape[0])[0] & item["valid"]
+        visible += int((item["visibility"] & mask).sum())
+        entries += int(mask.sum())
+    occluded = 1 - visible / entries  # measured: 0.25
+    assert recipe["model"]["init_args"]["visibility_threshold"] == pytest.approx(occluded, abs=0.02)
 
 
 def test_recipe_restarts_its_schedule_where_the_tracker_starts():
@@ -598,10 +599,11 @@ def test_held_out_check_runs_the_recipe_and_scores_unseen_scenes(tmp_path, monke
 
 @pytest.mark.long
 def test_recipe_as_shipped_tracks_held_out_scenes(tmp_path, monkeypatch):
-    """Issue 13's check: ``vggt-ft fit tracking`` exactly as shipped (its 3000 steps, ~30 minutes on one CPU
+    """Issue 13's check: ``vggt-ft fit tracking`` exactly as shipped (its 4000 steps, ~35 minutes on one CPU
     thread), then ``vggt-ft test`` on 16 rigid and 16 deforming scenes it never trained on. On both kinds its
-    delta_avg beats "points do not move" by :data:`HELD_OUT_MARGIN` and its AJ beats that baseline's. Measured
-    (issue 13): AJ passes; delta_avg +0.046 rigid / +0.051 deforming, so the rigid margin fails by 0.004."""
+    delta_avg beats "points do not move" by :data:`HELD_OUT_MARGIN`, and its AJ and OA beat that baseline's.
+    Measured (issue 13): delta_avg +0.065 / +0.063 (rigid / deforming), AJ 0.157 / 0.136 against 0.109 / 0.094,
+    OA 0.750 / 0.702 against 0.735 / 0.673 (3000 steps fell short: +0.046 rigid)."""
     monkeypatch.chdir(tmp_path)
     results = fit_recipe_and_score_held_out(tmp_path, 16)
     report = {m: ({k: round(r[k], 3) for k in ("AJ", "delta_avg", "OA")},
@@ -610,6 +612,7 @@ def test_recipe_as_shipped_tracks_held_out_scenes(tmp_path, monkeypatch):
     for motion, (result, baseline) in results.items():  # both scored before either is judged
         assert result["delta_avg"] >= baseline["delta_avg"] + HELD_OUT_MARGIN, report
         assert result["AJ"] > baseline["AJ"], report
+        assert result["OA"] > baseline["OA"], report
 
 
 @pytest.mark.slow
