@@ -22,6 +22,7 @@ training that does not learn?); ``--backbone`` / ``--patch-size`` / ``--patch-em
 from __future__ import annotations
 
 import argparse
+import contextlib
 import pickle
 import tempfile
 import time
@@ -126,15 +127,28 @@ def scenes(args, n: int, seed: int, motion: str) -> list[dict]:
     return [dataset[i] for i in range(n)]
 
 
+@contextlib.contextmanager
+def setting(obj, name: str, value):
+    """``obj.name = value`` for the block (``None``: left as it is), restored after it even if it fails."""
+    saved = getattr(obj, name)
+    setattr(obj, name, saved if value is None else value)
+    try:
+        yield
+    finally:
+        setattr(obj, name, saved)
+
+
+def evaluate(task: TrackingTask, data, batch_size: int) -> dict:
+    """TAP-Vid AJ / delta_avg / OA of ``task`` on ``data`` (a dataset or a list of items)."""
+    dm = SceneDataModule(train=data, test=data, frames=None, batch_size=batch_size)
+    (result,) = L.Trainer(**QUIET).test(task, datamodule=dm, verbose=False)
+    return {k: result[f"test/{k}"] for k in ("AJ", "delta_avg", "OA")}
+
+
 def score(task: TrackingTask, data: list[dict], threshold: float | None = None) -> dict:
     """TAP-Vid metrics of ``task`` on ``data``; ``threshold``: the visibility threshold instead of the task's."""
-    metric = task.metrics["test"]
-    saved = metric.visibility_threshold
-    metric.visibility_threshold = saved if threshold is None else threshold
-    dm = SceneDataModule(train=data, test=data, frames=None, batch_size=2)
-    (result,) = L.Trainer(**QUIET).test(task, datamodule=dm, verbose=False)
-    metric.visibility_threshold = saved
-    return {k: result[f"test/{k}"] for k in ("AJ", "delta_avg", "OA")}
+    with setting(task.metrics["test"], "visibility_threshold", threshold):
+        return evaluate(task, data, batch_size=2)
 
 
 def write_tapvid(samples: list[dict], path: Path) -> None:
@@ -153,17 +167,26 @@ def write_tapvid(samples: list[dict], path: Path) -> None:
 
 
 def score_protocols(task: TrackingTask, path: Path) -> dict[str, dict]:
+    """The TAP-Vid file at ``path`` scored with the ``joint`` and ``single_point`` protocols, each with its time."""
     data = TapVidDataset(path, "rgb_stacking", query_mode="first", resize=None, point_scale="pixel_centers")
-    saved, results = task.eval_protocol, {}
+    results = {}
     for protocol in ("joint", "single_point"):
-        task.eval_protocol = protocol
-        dm = SceneDataModule(test=data, frames=None, batch_size=1)
-        start = time.perf_counter()
-        (result,) = L.Trainer(**QUIET).test(task, datamodule=dm, verbose=False)
-        results[protocol] = {k: result[f"test/{k}"] for k in ("AJ", "delta_avg", "OA")}
-        results[protocol]["seconds"] = time.perf_counter() - start
-    task.eval_protocol = saved
+        with setting(task, "eval_protocol", protocol):
+            start = time.perf_counter()
+            results[protocol] = evaluate(task, data, batch_size=1)
+            results[protocol]["seconds"] = time.perf_counter() - start
     return results
+
+
+def command_line(args: argparse.Namespace, scoring_only: tuple[str, ...]) -> str:
+    """The flags that rerun this training: ``args`` but for the flags in ``scoring_only`` and those left unset."""
+    flags = []
+    for key, value in vars(args).items():
+        if key in scoring_only or value is False or value in ("", []):
+            continue
+        values = [] if value is True else [str(v) for v in value] if isinstance(value, list) else [str(value)]
+        flags.append(" ".join([f"--{key.replace('_', '-')}", *values]))
+    return " ".join(flags)
 
 
 def main() -> None:
@@ -252,11 +275,7 @@ def main() -> None:
     curve = [sum(log.losses[i:i + k]) / len(log.losses[i:i + k]) for i in range(0, len(log.losses), k)]
     print("training loss by tenths: " + " ".join(f"{v:.3f}" for v in curve))
     # A command line that reruns this training (what is only scored differently left out).
-    shown = {k: v for k, v in vars(args).items()
-             if k not in ("train_eval", "tapvid_protocols", "thresholds") and v is not False and v not in ("", [])}
-    flags = [" ".join([f"--{k.replace('_', '-')}"] + ([] if v is True else [str(x) for x in v] if isinstance(v, list)
-                                                       else [str(v)])) for k, v in shown.items()]
-    print(" ".join(flags))
+    print(command_line(args, scoring_only=("train_eval", "tapvid_protocols", "thresholds")))
     print(f"{'scenes':18}{'metric':11}{'static':>9}{'step 0':>9}{'trained':>9}{'trained-static':>16}"
           f"{'trained/static':>16}")
     for name, r in results.items():
