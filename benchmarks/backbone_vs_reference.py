@@ -26,6 +26,8 @@ itself. On CUDA both are ``torch.cuda.max_memory_allocated``-based. Weights are 
 bfloat16`` runs the forward under autocast, as the reference's README does (note: on the CPU the reference's heads
 stay under autocast, since it turns off CUDA autocast only, while ours run the heads in float32 as on a GPU).
 ``--ours-weights-dtype bfloat16`` loads our aggregator's weights as bfloat16 (``VGGT.from_pretrained(dtype=...)``).
+``--ours-frames-chunk-size N`` runs our DPT heads N frames at a time (``VGGT.set_frames_chunk_size``; the
+reference's and our default: 8), which bounds the heads' full-resolution activations.
 """
 
 from __future__ import annotations
@@ -144,6 +146,7 @@ def child(args) -> None:
         model = load_reference(Path(args.reference), Path(args.weights), device)
     else:
         model = load_ours(Path(args.weights), device, getattr(torch, args.ours_weights_dtype))
+        model.set_frames_chunk_size(args.ours_frames_chunk_size or None)
         if args.compile:
             model.compile_blocks()
     model.eval()
@@ -206,7 +209,8 @@ def run_child(args, impl: str, S: int, dtype: str, outputs: Path) -> dict:
     cmd = [sys.executable, __file__, "--child", impl, "--S", str(S), "--dtype", dtype, "--reference", args.reference,
            "--weights", str(args.weights), "--device", args.device, "--height", str(args.height),
            "--width", str(args.width), "--repeats", str(args.repeats), "--outputs", str(outputs),
-           "--ours-weights-dtype", args.ours_weights_dtype] + (["--profile"] if args.profile else []) \
+           "--ours-weights-dtype", args.ours_weights_dtype,
+           "--ours-frames-chunk-size", str(args.ours_frames_chunk_size)] + (["--profile"] if args.profile else []) \
         + (["--compile"] if args.compile else [])
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
@@ -235,6 +239,8 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--repeats", type=int, default=1, help="timed runs after the cold one (0: time the cold run)")
     p.add_argument("--ours-weights-dtype", default="float32", choices=["float32", "bfloat16"])
+    p.add_argument("--ours-frames-chunk-size", type=int, default=8,
+                   help="frames per DPT chunk in ours (the reference's heads: 8); 0: all frames at once")
     p.add_argument("--compile", action="store_true", help="ours with VGGT.compile_blocks() (the cold run compiles)")
     p.add_argument("--only", choices=["ours", "reference"], help="run one implementation (profiling)")
     p.add_argument("--profile", action="store_true")
