@@ -147,7 +147,7 @@ def evaluate(task: TrackingTask, data, batch_size: int) -> dict:
 
 def score(task: TrackingTask, data: list[dict], threshold: float | None = None) -> dict:
     """TAP-Vid metrics of ``task`` on ``data``; ``threshold``: the visibility threshold instead of the task's."""
-    with setting(task.metrics["test"], "visibility_threshold", threshold):
+    with setting(task, "visibility_threshold", threshold):
         return evaluate(task, data, batch_size=2)
 
 
@@ -284,7 +284,7 @@ def main() -> None:
             s0 = f"{r['step 0'][key]:9.3f}" if "step 0" in r else f"{'':9}"
             print(f"{name:18}{key:11}{s:9.3f}{s0}{t:9.3f}{t - s:+16.3f}{t / s if s else float('nan'):15.2f}x")
     if by_threshold:
-        task_thr = task.metrics["test"].visibility_threshold
+        task_thr = task.visibility_threshold
         print(f"the trained model at other visibility thresholds (the task's: {task_thr})")
         print(f"{'threshold':>10}{'scenes':>18}{'AJ':>8}{'OA':>8}")
         for thr, r in by_threshold.items():

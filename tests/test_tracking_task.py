@@ -232,6 +232,11 @@ def test_feature_warmup_trains_the_features_alone_first(tmp_path):
 def test_visibility_threshold_passes_to_the_metrics():
     assert all(m.visibility_threshold == 0.9 for m in _task().metrics.values())  # CoTracker2's evaluator
     assert all(m.visibility_threshold == 0.5 for m in _task(visibility_threshold=0.5).metrics.values())
+    task = _task()
+    task.visibility_threshold = 0.25  # e.g. a benchmark scoring other thresholds: metrics and overlays alike
+    assert task.visibility_threshold == 0.25 and all(m.visibility_threshold == 0.25 for m in task.metrics.values())
+    with pytest.raises(ValueError, match="visibility_threshold"):
+        task.visibility_threshold = 1.0
 
 
 def _moving_task() -> TrackingTask:

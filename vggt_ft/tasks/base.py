@@ -89,6 +89,8 @@ class TaskModule(L.LightningModule):
 
     #: init args that say how the task is evaluated, not what it trained: `vggt-ft test / validate / predict /
     #: fit --ckpt_path` take them from the command's config, not from the checkpoint's kept hyper-parameters.
+    #: Memory knobs belong here too (e.g. tracking's ``max_frames_per_chunk``), though they may move the numbers a
+    #: little: a run resumed or evaluated on a smaller device sets its own.
     #: Subclasses extend it: ``evaluation_hparams = TaskModule.evaluation_hparams + ("auc_thresholds",)``.
     evaluation_hparams: tuple[str, ...] = ("log_images_every_n_epochs",)
 

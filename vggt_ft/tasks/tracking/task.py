@@ -47,7 +47,8 @@ class TrackingTask(TaskModule):
             runs on the time-reversed clip with queries at ``T - 1 - t``, and its re-reversed predictions are
             used on the frames before each query's frame.
         visibility_threshold: predicted visibility probabilities above it count as visible in the TAP-Vid metrics
-            (default 0.9, CoTracker2's TAP-Vid evaluator; see :class:`TapVidMetrics`).
+            and in the logged and predicted overlays (default 0.9, CoTracker2's TAP-Vid evaluator; see
+            :class:`TapVidMetrics`). Setting the attribute later sets the metrics' too.
         eval_protocol: how validation and test run the queries through the tracker (orthogonal to
             ``query_mode``, which says which frames are scored). ``"joint"``: all of a video's queries together,
             in one tracker call. ``"single_point"``: CoTracker2's published protocol
@@ -93,7 +94,7 @@ class TrackingTask(TaskModule):
 
     evaluation_hparams = TaskModule.evaluation_hparams + (
         "eval_iters", "query_mode", "visibility_threshold", "eval_protocol", "support_grid", "local_grid",
-        "local_extent", "single_point_batch", "max_frames_per_chunk")
+        "local_extent", "single_point_batch", "max_frames_per_chunk", "num_example_frames")
 
     def __init__(self, backbone: VGGTBackbone, tracker: CoTrackerConfig | dict | None = None,
                  tracker_weights: str | None = None, train_iters: int = 4, eval_iters: int = 6,
@@ -137,7 +138,6 @@ class TrackingTask(TaskModule):
         self.eval_protocol = eval_protocol
         self.support_grid, self.local_grid = int(support_grid), int(local_grid)
         self.local_extent, self.single_point_batch = float(local_extent), int(single_point_batch)
-        self.visibility_threshold = float(visibility_threshold)
         self.gamma, self.vis_weight = float(gamma), float(vis_weight)
         if correspondence_weight < 0 or not correspondence_temperature > 0 or feature_warmup_steps < 0:
             raise ValueError(f"correspondence_weight and feature_warmup_steps must be >= 0 and "
@@ -149,6 +149,20 @@ class TrackingTask(TaskModule):
         self.num_example_frames = int(num_example_frames)
         self.metrics = nn.ModuleDict({stage: TapVidMetrics(query_mode, visibility_threshold=visibility_threshold)
                                       for stage in ("val", "test")})
+        self.visibility_threshold = visibility_threshold
+
+    @property
+    def visibility_threshold(self) -> float:
+        """Probabilities above it are visible, in the metrics and the overlays: one value, set in one place."""
+        return self._visibility_threshold
+
+    @visibility_threshold.setter
+    def visibility_threshold(self, value: float) -> None:
+        if not 0.0 <= float(value) < 1.0:
+            raise ValueError(f"visibility_threshold must lie in [0, 1), got {value!r}")
+        for metric in self.metrics.values():
+            metric.visibility_threshold = float(value)
+        self._visibility_threshold = float(value)
 
     # ------------------------------------------------------------------------------------------------
     def _scale(self, image_hw: tuple[int, int], device) -> Tensor:
