@@ -252,6 +252,9 @@ def main() -> None:
         args.dtype = args.dtype[0]
         child(args)
         return
+    if args.ours_frames_chunk_size < 0:
+        p.error(f"--ours-frames-chunk-size: expected frames per chunk >= 1, or 0 for all, got "
+                f"{args.ours_frames_chunk_size}")
     if not (Path(args.reference) / "vggt" / "models" / "vggt.py").is_file():
         p.error(f"--reference {args.reference}: no vggt/models/vggt.py there; pass a facebookresearch/vggt checkout")
     if not args.weights.exists():
@@ -259,9 +262,11 @@ def main() -> None:
         make_weights(args.weights)
     impls = [args.only] if args.only else ["reference", "ours"]
     gib = 2 ** 30
+    chunk = args.ours_frames_chunk_size or "all"
     print(f"# VGGT-1B (camera + depth + point heads) on {args.device}, {torch.get_num_threads()} threads, "
-          f"{args.height}x{args.width}, ours' weights {args.ours_weights_dtype}{', compiled' if args.compile else ''}; time: median of {args.repeats} warm "
-          f"runs (cold in brackets); memory: the cold run's peak RSS, GiB")
+          f"{args.height}x{args.width}, ours' weights {args.ours_weights_dtype}, DPT frames per chunk {chunk}"
+          f"{', compiled' if args.compile else ''}; time: median of {args.repeats} warm runs (cold in brackets); "
+          f"memory: the cold run's peak RSS, GiB")
     print(f"{'dtype':>8} {'S':>4} | {'ref s':>13} {'ours s':>13} {'ratio':>6} | {'ref above':>9} {'ours above':>10} "
           f"{'ratio':>6} | {'ref total':>9} {'ours total':>10} {'ratio':>6} | {'max rel diff':>12}")
     with tempfile.TemporaryDirectory() as tmp:

@@ -30,9 +30,10 @@
 #
 # Visibility threshold 0.25: CoTracker2's visibility loss is balanced (the visible and the occluded entries'
 # losses are averaged apart, then added), so the probability it learns is the posterior with the training prior's
-# odds divided out: it exceeds the prior's occluded fraction exactly where the posterior exceeds 1/2. Here 75 % of
-# the loss's entries (valid, from each query's frame on) are visible, so 0.25 is where a point is more likely
-# visible than not, what TAP-Vid's OA and AJ count. Derived, not tuned (0.1 .. 0.25 score alike, below). CoTracker2's
+# odds divided out: it exceeds the prior's occluded fraction where the posterior exceeds 1/2 (approximately: the
+# loss balances each batch's entries, the prior is pooled over the data). Here 75 % of the loss's entries (valid,
+# from each query's frame on) are visible, so 0.25 is where a point is more likely visible than not, what TAP-Vid's
+# OA and AJ count. Derived, not tuned: 0.1 scores OA a little higher, 0.5 AJ and OA lower (table). CoTracker2's
 # evaluator uses 0.9, for its fully trained model; the paper preset sets 0.9 back.
 #
 # Measured (issue 13): `vggt-ft fit tracking` as shipped, then `vggt-ft test` on 16 rigid / 16 deforming scenes

@@ -248,8 +248,8 @@ def test_the_page_shows_the_points_and_the_slider_reaches_the_browser(tmp_path):
 
 @pytest.mark.parametrize("sigint", ["default", "ignored"])
 def test_vggt_ft_view_serves_on_the_given_port_until_ctrl_c(tmp_path, sigint):
-    """``ignored``: started as a background job of a non-interactive shell (a CI script's ``cmd &``) starts it,
-    SIGINT ignored from birth; ``kill -INT`` must stop it all the same."""
+    """``ignored``: as a background job of a non-interactive shell starts it (a CI script's ``cmd &``), SIGINT
+    ignored from birth; ``kill -INT`` must stop it all the same."""
     import signal
     import sys
     import urllib.request
