@@ -118,7 +118,8 @@ def test_panoramas_go_through_the_same_losses_and_metrics():
     assert target["valid"].all()
     torch.testing.assert_close(target["rays"].norm(dim=-1), torch.ones(1, 3, 28, 56))
     task = _task()
-    losses, outputs = task.compute_loss(pano, "val")
+    with torch.no_grad():
+        losses, outputs = task.compute_loss(pano, "val")
     assert float(losses["loss_ray"]) == 0 and float(losses["loss_distortion"]) == 0
     assert float(losses["loss_range"]) > 0 and float(losses["loss_point"]) > 0
     task.update_metrics(pano, outputs, "val")
