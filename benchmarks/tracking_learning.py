@@ -8,11 +8,11 @@ never trained on) with rigid and with deforming motion, beside the "points do no
 position copied to every frame) on the same scenes. Also prints the training loss at the start and at the end,
 and, with ``--train-eval``, the metrics on the first training scenes (over- vs under-fitting).
 
-``--thresholds 0.5 ...``: the trained model also scored at visibility thresholds other than the task's (0.9,
-CoTracker2's). ``--tapvid-protocols``: the held-out scenes are also written as one TAP-Vid file (RGB-Stacking's
-layout: a list of ``{video, points, occluded}``), read back by :class:`TapVidDataset` and scored by the trained
-model with both evaluation protocols, ``joint`` (a video's queries tracked together) and ``single_point``
-(CoTracker2's: each query alone with its support grids).
+``--visibility-threshold``: the task's (default 0.9, CoTracker2's; the recipe's 0.25). ``--thresholds 0.5 ...``:
+the trained model also scored at other visibility thresholds. ``--tapvid-protocols``: the held-out scenes are
+also written as one TAP-Vid file (RGB-Stacking's layout: a list of ``{video, points, occluded}``), read back by
+:class:`TapVidDataset` and scored by the trained model with both evaluation protocols, ``joint`` (a video's
+queries tracked together) and ``single_point`` (CoTracker2's: each query alone with its support grids).
 
 ``--fnet pixels`` swaps VGGT for a lossless pixel stand-in (diagnosis: is it the features or the tracker's
 training that does not learn?); ``--backbone`` / ``--patch-size`` / ``--patch-embed`` vary the VGGT config and
@@ -84,7 +84,7 @@ def build(args) -> TrackingTask:
                         correspondence_weight=args.correspondence_weight, feature_warmup_steps=args.feature_warmup,
                         train_iters=args.train_iters,
                         eval_iters=args.eval_iters,
-                        vis_weight=args.vis_weight,
+                        vis_weight=args.vis_weight, visibility_threshold=args.visibility_threshold,
                         optimizer=partial(torch.optim.AdamW, lr=args.lr, weight_decay=1e-5),
                         lr_scheduler=partial(WarmupCosine, warmup_steps=args.warmup, min_lr_ratio=args.min_lr_ratio,
                                              restarts=args.restarts),
@@ -224,6 +224,8 @@ def main() -> None:
     p.add_argument("--train-iters", type=int, default=4)
     p.add_argument("--eval-iters", type=int, default=6)
     p.add_argument("--vis-weight", type=float, default=1.0)
+    p.add_argument("--visibility-threshold", type=float, default=0.9,
+                   help="the task's, for AJ / OA and both protocols (0.9: CoTracker2's; recipes/tracking.yaml: 0.25)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--init-features", default="",
                    help="start from features trained by benchmarks/tracking_features.py --save (same backbone flags)")
