@@ -46,14 +46,16 @@
 # On 16 + 16 other unseen scenes (seeds 300000..): delta_avg +0.085 / +0.077, AJ 0.165 / 0.150 (static 0.103 /
 # 0.096), OA 0.742 / 0.722 (static 0.720 / 0.684). "Points do not move" calls every point visible, and ~70 % are.
 # 3000 steps (1000 + 2000) were not enough through the CLI: +0.046 / +0.051 (the benchmark, with another scene
-# order, +0.066 / +0.053: runs move by ~0.02). The benchmark with this recipe's model, data and schedule scores
-# 4000 steps at +0.082 / +0.069 delta_avg:
+# order, +0.066 / +0.053: runs move by ~0.02). The benchmark with this recipe's model, data and schedule (another
+# scene order) scores 4000 steps on the same held-out scenes at delta_avg +0.082 / +0.069, AJ 0.169 / 0.145, OA
+# 0.735 / 0.708 (rigid OA only ties the baseline: its margin is the thinnest; 35 min on one thread):
 #   OMP_NUM_THREADS=1 python benchmarks/tracking_learning.py --size 112 --tracks 64 --texture-noise 0.2 \
 #       --train-motion mix --feature-norm --lr 2e-3 --steps 4000 --feature-warmup 1000 --restarts 1000 \
-#       --thresholds 0.25 0.5
+#       --visibility-threshold 0.25 --thresholds 0.5 0.9 --tapvid-protocols
 # Before the per-phase schedule (one constant lr after 2000 feature steps, 3000 in all): +0.051 / +0.053.
-# CoTracker2's evaluation protocol (each query alone with support grids, `eval_protocol: single_point`) scores the
-# same held-out scenes within 0.013 of the joint one (the benchmark's --tapvid-protocols).
+# CoTracker2's evaluation protocol (each query alone with support grids, `eval_protocol: single_point`) against the
+# joint one on the same 32 held-out scenes written as a TAP-Vid file (that run): AJ 0.142 vs 0.156, delta_avg
+# 0.261 vs 0.274, OA 0.692 vs 0.719; 138 s vs 4 s.
 
 seed_everything: 0
 

@@ -608,7 +608,8 @@ def test_recipe_as_shipped_tracks_held_out_scenes(tmp_path, monkeypatch):
     thread), then ``vggt-ft test`` on 16 rigid and 16 deforming scenes it never trained on. On both kinds its
     delta_avg beats "points do not move" by :data:`HELD_OUT_MARGIN`, and its AJ and OA beat that baseline's.
     Measured (issue 13): delta_avg +0.065 / +0.063 (rigid / deforming), AJ 0.157 / 0.136 against 0.109 / 0.094,
-    OA 0.750 / 0.702 against 0.735 / 0.673 (3000 steps fell short: +0.046 rigid)."""
+    OA 0.750 / 0.702 against 0.735 / 0.673 (3000 steps fell short: +0.046 rigid). OA's rigid margin is the
+    thinnest: the benchmark's run of the same recipe in another scene order ties it (0.735)."""
     monkeypatch.chdir(tmp_path)
     results = fit_recipe_and_score_held_out(tmp_path, 16)
     report = {m: ({k: round(r[k], 3) for k in ("AJ", "delta_avg", "OA")},
