@@ -151,14 +151,23 @@ class TapVidMetrics(Metric):
         super().__init__(**kwargs)
         if query_mode not in _QUERY_MODES:
             raise ValueError(f"query_mode must be one of {_QUERY_MODES}, got {query_mode!r}")
-        if not 0.0 <= float(visibility_threshold) < 1.0:
-            raise ValueError(f"visibility_threshold must lie in [0, 1) (a probability above it counts as visible), "
-                             f"got {visibility_threshold!r}")
         self.query_mode = query_mode
-        self.visibility_threshold = float(visibility_threshold)
+        self.visibility_threshold = visibility_threshold
         self.image_size = (int(image_size[0]), int(image_size[1]))
         for key in _KEYS:
             self.add_state(key, default=[], dist_reduce_fx="cat")
+
+    @property
+    def visibility_threshold(self) -> float:
+        """Probabilities above it count as visible; checked wherever it is set, at construction or later."""
+        return self._visibility_threshold
+
+    @visibility_threshold.setter
+    def visibility_threshold(self, value: float) -> None:
+        if not 0.0 <= float(value) < 1.0:
+            raise ValueError(f"visibility_threshold must lie in [0, 1) (a probability above it counts as visible), "
+                             f"got {value!r}")
+        self._visibility_threshold = float(value)
 
     @torch.no_grad()
     def update(self, queries: torch.Tensor, gt_tracks: torch.Tensor, gt_visible: torch.Tensor,

@@ -149,20 +149,17 @@ class TrackingTask(TaskModule):
         self.num_example_frames = int(num_example_frames)
         self.metrics = nn.ModuleDict({stage: TapVidMetrics(query_mode, visibility_threshold=visibility_threshold)
                                       for stage in ("val", "test")})
-        self.visibility_threshold = visibility_threshold
 
     @property
     def visibility_threshold(self) -> float:
-        """Probabilities above it are visible, in the metrics and the overlays: one value, set in one place."""
-        return self._visibility_threshold
+        """Probabilities above it are visible, in the metrics and the overlays: the metrics hold the one value
+        (:class:`TapVidMetrics` checks it), and setting it here sets every stage's."""
+        return self.metrics["val"].visibility_threshold
 
     @visibility_threshold.setter
     def visibility_threshold(self, value: float) -> None:
-        if not 0.0 <= float(value) < 1.0:
-            raise ValueError(f"visibility_threshold must lie in [0, 1), got {value!r}")
         for metric in self.metrics.values():
-            metric.visibility_threshold = float(value)
-        self._visibility_threshold = float(value)
+            metric.visibility_threshold = value
 
     # ------------------------------------------------------------------------------------------------
     def _scale(self, image_hw: tuple[int, int], device) -> Tensor:
