@@ -16,6 +16,10 @@ version the parity fixtures name (facebookresearch/vggt as of October 2025, e.g.
     python benchmarks/backbone_vs_reference.py --reference /tmp/vggt-ref --device cuda --dtype bfloat16 \
         --frames 1 2 4 8 10 20 50 100 200 --repeats 3       # the paper's Table 9 shapes on a GPU
 
+``--rounds N`` runs each (implementation, S) N times in fresh processes, alternating reference and ours with the
+order flipped each round, and prints every round's ratio: on a shared or thermally throttled machine the ratio of
+one pair moves by 10 % or more, and the median over rounds is the number to quote.
+
 ``--profile`` adds, per run, where the time goes (wall time per part, from forward hooks) and the top ATen ops.
 ``--compile`` runs ours with ``VGGT.compile_blocks()``; a first forward compiles before the measured ones.
 Nothing else may run on the machine meanwhile: on a 2-core CPU one other busy process moves times by 10-50 %.
@@ -238,6 +242,8 @@ def main() -> None:
     p.add_argument("--width", type=int, default=518)
     p.add_argument("--device", default="cpu")
     p.add_argument("--repeats", type=int, default=1, help="timed runs after the cold one (0: time the cold run)")
+    p.add_argument("--rounds", type=int, default=1,
+                   help="fresh-process pairs per S, order flipped each round; time: medians over rounds")
     p.add_argument("--ours-weights-dtype", default="float32", choices=["float32", "bfloat16"])
     p.add_argument("--ours-frames-chunk-size", type=int, default=8,
                    help="frames per DPT chunk in ours (the reference's heads: 8); 0: all frames at once")
@@ -255,6 +261,8 @@ def main() -> None:
     if args.ours_frames_chunk_size < 0:
         p.error(f"--ours-frames-chunk-size: expected frames per chunk >= 1, or 0 for all, got "
                 f"{args.ours_frames_chunk_size}")
+    if args.rounds < 1:
+        p.error(f"--rounds: expected 1 or more, got {args.rounds}")
     if not (Path(args.reference) / "vggt" / "models" / "vggt.py").is_file():
         p.error(f"--reference {args.reference}: no vggt/models/vggt.py there; pass a facebookresearch/vggt checkout")
     if not args.weights.exists():
@@ -265,14 +273,20 @@ def main() -> None:
     chunk = args.ours_frames_chunk_size or "all"
     print(f"# VGGT-1B (camera + depth + point heads) on {args.device}, {torch.get_num_threads()} threads, "
           f"{args.height}x{args.width}, ours' weights {args.ours_weights_dtype}, DPT frames per chunk {chunk}"
-          f"{', compiled' if args.compile else ''}; time: median of {args.repeats} warm runs (cold in brackets); "
+          f"{', compiled' if args.compile else ''}; time: median of {args.repeats} warm runs"
+          f"{f', median over {args.rounds} rounds' if args.rounds > 1 else ''} (first round's cold run in brackets); "
           f"memory: the cold run's peak RSS, GiB")
     print(f"{'dtype':>8} {'S':>4} | {'ref s':>13} {'ours s':>13} {'ratio':>6} | {'ref above':>9} {'ours above':>10} "
           f"{'ratio':>6} | {'ref total':>9} {'ours total':>10} {'ratio':>6} | {'max rel diff':>12}")
     with tempfile.TemporaryDirectory() as tmp:
         for dtype in args.dtype:
             for S in args.frames:
-                r = {impl: run_child(args, impl, S, dtype, Path(tmp) / f"{impl}.safetensors") for impl in impls}
+                rounds = []  # reference and ours alternate, the order flipped each round (ABBA): drift cancels
+                for k in range(args.rounds):
+                    order = impls if k % 2 == 0 else impls[::-1]
+                    rounds.append({impl: run_child(args, impl, S, dtype, Path(tmp) / f"{impl}.safetensors")
+                                   for impl in order})
+                r = rounds[0]
                 if len(r) == 1:
                     (impl, v), = r.items()
                     print(f"{dtype:>8} {S:>4} | {impl}: {v['time_s']:.2f} s (cold {v['cold_s']:.2f}), above "
@@ -281,10 +295,16 @@ def main() -> None:
                     continue
                 a, b = r["ours"], r["reference"]
                 diff = max_rel_diff(Path(tmp) / "ours.safetensors", Path(tmp) / "reference.safetensors")
-                print(f"{dtype:>8} {S:>4} | {b['time_s']:6.2f} ({b['cold_s']:5.1f}) {a['time_s']:6.2f} ({a['cold_s']:5.1f}) "
-                      f"{a['time_s'] / b['time_s']:6.3f} | {b['peak_above'] / gib:9.2f} {a['peak_above'] / gib:10.2f} "
+                ratios = [x["ours"]["time_s"] / x["reference"]["time_s"] for x in rounds]
+                a_s, b_s = (statistics.median(x[impl]["time_s"] for x in rounds) for impl in ("ours", "reference"))
+                print(f"{dtype:>8} {S:>4} | {b_s:6.2f} ({b['cold_s']:5.1f}) {a_s:6.2f} ({a['cold_s']:5.1f}) "
+                      f"{statistics.median(ratios):6.3f} | {b['peak_above'] / gib:9.2f} {a['peak_above'] / gib:10.2f} "
                       f"{a['peak_above'] / b['peak_above']:6.3f} | {b['peak_total'] / gib:9.2f} "
                       f"{a['peak_total'] / gib:10.2f} {a['peak_total'] / b['peak_total']:6.3f} | {diff:12.2e}", flush=True)
+                if args.rounds > 1:
+                    pairs = ", ".join(f"({x['reference']['time_s']:.2f}, {x['ours']['time_s']:.2f})" for x in rounds)
+                    print(f"#   time ratio per round: {' '.join(f'{x:.3f}' for x in ratios)}; seconds per round "
+                          f"(reference, ours): {pairs}", flush=True)
                 if args.profile:
                     for impl in impls:
                         print(f"#   {impl} parts (s): " + json.dumps({k: round(t, 2) for k, t in r[impl]['parts'].items()}))
