@@ -12,7 +12,7 @@ version the parity fixtures name (facebookresearch/vggt as of October 2025, e.g.
 
     git clone https://github.com/facebookresearch/vggt /tmp/vggt-ref && git -C /tmp/vggt-ref checkout 44b3afb
     pip install einops                                  # the reference imports it; vggt-ft does not
-    python benchmarks/backbone_vs_reference.py --reference /tmp/vggt-ref --frames 1 4 8 [--compile]
+    python benchmarks/backbone_vs_reference.py --reference /tmp/vggt-ref --frames 1 4 8 --rounds 2 [--compile]
     python benchmarks/backbone_vs_reference.py --reference /tmp/vggt-ref --device cuda --dtype bfloat16 \
         --frames 1 2 4 8 10 20 50 100 200 --repeats 3       # the paper's Table 9 shapes on a GPU
 
