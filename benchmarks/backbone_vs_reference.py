@@ -287,17 +287,18 @@ def main() -> None:
                     rounds.append({impl: run_child(args, impl, S, dtype, Path(tmp) / f"{impl}.safetensors")
                                    for impl in order})
                 r = rounds[0]
+                median_s = {impl: statistics.median(x[impl]["time_s"] for x in rounds) for impl in impls}
                 if len(r) == 1:
                     (impl, v), = r.items()
-                    print(f"{dtype:>8} {S:>4} | {impl}: {v['time_s']:.2f} s (cold {v['cold_s']:.2f}), above "
+                    print(f"{dtype:>8} {S:>4} | {impl}: {median_s[impl]:.2f} s (cold {v['cold_s']:.2f}), above "
                           f"{v['peak_above'] / gib:.2f}, total {v['peak_total'] / gib:.2f} GiB, parts "
                           + json.dumps({k: round(t, 2) for k, t in (v['parts'] or {}).items()}), flush=True)
                     continue
                 a, b = r["ours"], r["reference"]
                 diff = max_rel_diff(Path(tmp) / "ours.safetensors", Path(tmp) / "reference.safetensors")
                 ratios = [x["ours"]["time_s"] / x["reference"]["time_s"] for x in rounds]
-                a_s, b_s = (statistics.median(x[impl]["time_s"] for x in rounds) for impl in ("ours", "reference"))
-                print(f"{dtype:>8} {S:>4} | {b_s:6.2f} ({b['cold_s']:5.1f}) {a_s:6.2f} ({a['cold_s']:5.1f}) "
+                print(f"{dtype:>8} {S:>4} | {median_s['reference']:6.2f} ({b['cold_s']:5.1f}) "
+                      f"{median_s['ours']:6.2f} ({a['cold_s']:5.1f}) "
                       f"{statistics.median(ratios):6.3f} | {b['peak_above'] / gib:9.2f} {a['peak_above'] / gib:10.2f} "
                       f"{a['peak_above'] / b['peak_above']:6.3f} | {b['peak_total'] / gib:9.2f} "
                       f"{a['peak_total'] / gib:10.2f} {a['peak_total'] / b['peak_total']:6.3f} | {diff:12.2e}", flush=True)
