@@ -60,6 +60,13 @@ def _pt(xy: np.ndarray, scale: float) -> tuple[int, int]:
     return int(round((xy[0] + 0.5) * scale - 0.5)), int(round((xy[1] + 0.5) * scale - 0.5))
 
 
+def _canvas(frame: np.ndarray, scale: float) -> np.ndarray:
+    """A new ``[H * scale, W * scale, 3]`` uint8 image of ``frame`` to draw on: never the caller's array."""
+    if scale != 1.0:
+        return cv2.resize(frame, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)  # a new array
+    return frame.copy()
+
+
 def _visible(visibility, threshold: float) -> np.ndarray:
     """``[T, N]`` bool: as given, or probabilities above ``threshold``."""
     visibility = np.asarray(visibility)
@@ -91,10 +98,7 @@ def draw_tracks(frames: np.ndarray | torch.Tensor, tracks: np.ndarray, visibilit
     colors = [tuple(int(c) for c in rgb) for rgb in track_colors(N)]
     out = []
     for t in range(T):
-        img = frames[t]
-        if scale != 1.0:
-            img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-        img = img.copy()  # drawn on: never the caller's frames
+        img = _canvas(frames[t], scale)
         for n in range(N):
             if not np.isfinite(tracks[t, n]).all():
                 continue
@@ -120,10 +124,7 @@ def compare_tracks(frames: np.ndarray | torch.Tensor, pred: np.ndarray, gt: np.n
     pv = np.ones(gt_visible.shape, bool) if pred_visible is None else _visible(pred_visible, visibility_threshold)
     tiles = []
     for t in np.unique(np.linspace(0, T - 1, min(num_frames, T)).round().astype(int)):
-        img = frames[t]
-        if scale != 1.0:
-            img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
-        img = img.copy()  # drawn on: never the caller's frames
+        img = _canvas(frames[t], scale)
         for n in np.flatnonzero(np.asarray(gt_visible[t]) > 0.5):
             g, p = _pt(gt[t, n], scale), _pt(pred[t, n], scale)
             cv2.line(img, g, p, (160, 160, 160), 1, cv2.LINE_AA)
