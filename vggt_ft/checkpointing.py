@@ -24,13 +24,14 @@ from typing import Any
 import torch
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
+from vggt_ft.errors import InputError
 from vggt_ft.io import atomic_write
 
 SLIM_KEY = "vggt_ft_slim"
 TASK_KEY = "vggt_ft_task"  # {"class": "module.Qualname", "recipe": [config files]}, written by TaskModule
 
 
-class CheckpointError(ValueError):
+class CheckpointError(InputError):
     """A checkpoint file that cannot be used: missing, truncated, not a checkpoint, unsafe, or of another task."""
 
 

@@ -403,10 +403,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"vggt-ft {argv[0]}: error: {err}", file=sys.stderr)
             return 2
         return run_lightning(argv)
+    from vggt_ft.errors import VggtFtError
+
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ValueError, OSError) as err:
+    except (VggtFtError, ValueError, OSError) as err:
         if os.environ.get("VGGT_FT_TRACEBACK"):
             raise
         print(f"vggt-ft {args.command}: error: {err}", file=sys.stderr)

@@ -29,6 +29,7 @@ from lightning.pytorch import LightningDataModule
 from lightning.pytorch.cli import LightningCLI
 
 from vggt_ft.checkpointing import check_task_matches, load_checkpoint_file, resolve_class
+from vggt_ft.errors import VggtFtError
 from vggt_ft.tasks.base import TaskModule
 
 # Imported so that recipes may name their classes briefly (``class_path: GeometryTask``).
@@ -63,15 +64,14 @@ def _raised_by_us(err: BaseException) -> bool:
 
 
 def user_error(err: BaseException) -> BaseException | None:
-    """The error a user should read, if ``err`` is (or wraps) one raised by vggt-ft's own checks: a ``ValueError``
-    / ``OSError`` / ``KeyError`` / refused pickle from our code, or an error type of ours (LPIPS missing, checkpoint
-    mismatch). jsonargparse wraps errors raised while building recipe classes in its own, burying the message.
+    """The error a user should read, if ``err`` is (or wraps) one raised by vggt-ft's own checks: a
+    :class:`~vggt_ft.errors.VggtFtError` wherever it was raised, or a ``ValueError`` / ``OSError`` / ``KeyError`` /
+    refused pickle raised in our code (the older checks, not yet moved to the base class). jsonargparse wraps errors raised while building recipe classes in its own, burying the message.
 
     Only explicit causes and unsuppressed contexts are followed: an error raised ``from None`` hides the
     lower-level one it replaced (e.g. an allow-list's ``KeyError``) on purpose.
     """
     from vggt_ft.data.module import DataError
-    from vggt_ft.tasks.nvs.metrics import LPIPSUnavailableError
 
     seen = set()
     while err is not None and id(err) not in seen:
@@ -80,7 +80,7 @@ def user_error(err: BaseException) -> BaseException | None:
             # Re-raised by a DataLoader worker: torch puts the worker's traceback in the message; keep its last line.
             lines = [line for line in str(err).strip().splitlines() if line.strip()]
             return DataError(lines[-1].split("DataError: ", 1)[-1] if lines else str(err))
-        if isinstance(err, (LPIPSUnavailableError, DataError)) or (
+        if isinstance(err, VggtFtError) or (
                 isinstance(err, (ValueError, OSError, KeyError, pickle.UnpicklingError)) and _raised_by_us(err)):
             return err
         err = err.__cause__ or (None if err.__suppress_context__ else err.__context__)

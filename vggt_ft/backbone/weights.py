@@ -11,10 +11,12 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from vggt_ft.errors import InputError
+
 WEIGHT_FILES = ("model.safetensors", "model.pt", "model.pth")
 
 
-class CheckpointMismatchError(ValueError):
+class CheckpointMismatchError(InputError):
     """A state dict whose keys or shapes do not fit the model."""
 
 

@@ -12,10 +12,12 @@ import lightning as L
 from jsonargparse.typing import PositiveInt
 from torch.utils.data import DataLoader, Dataset, Subset
 
+from vggt_ft.errors import InputError
+
 from .batching import FrameBudgetBatchSampler, ResumableDataLoader
 
 
-class DataError(ValueError):
+class DataError(InputError):
     """A sample that could not be loaded, named by split, dataset and index (the cause names the file)."""
 
 

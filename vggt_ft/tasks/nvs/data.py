@@ -44,6 +44,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from vggt_ft.errors import InputError
 from vggt_ft.images import read_rgb
 from vggt_ft.data.synthetic import SceneConfig, render_scene
 from vggt_ft.data.transforms import resize_crop
@@ -67,7 +68,7 @@ _ORIGINS = ("corner", "centre")
 _SPLITS = ("train", "val", "test")
 
 
-class NVSDataError(ValueError):
+class NVSDataError(InputError):
     """A malformed NVS data file; the message names the file and the field."""
 
 

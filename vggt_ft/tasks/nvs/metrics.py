@@ -26,6 +26,8 @@ from torchmetrics import Metric
 from torchmetrics.functional.image import peak_signal_noise_ratio, structural_similarity_index_measure
 from torchmetrics.utilities import dim_zero_cat
 
+from vggt_ft.errors import VggtFtError
+
 __all__ = [
     "LPIPSUnavailableError",
     "NVSMetrics",
@@ -42,7 +44,7 @@ SSIM_KERNEL_SIZE = 11
 SSIM_SIGMA = 1.5
 
 
-class LPIPSUnavailableError(RuntimeError):
+class LPIPSUnavailableError(VggtFtError, RuntimeError):
     """LPIPS cannot be built here; the message says what to install and which file to place where."""
 
 
