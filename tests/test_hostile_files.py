@@ -1,0 +1,165 @@
+"""Hostile and broken files given to the readers: images whose headers claim huge sizes, dataset files that are not
+UTF-8 or hold values no camera has, names that point outside the scene, prediction files of the wrong shapes.
+
+Part of the hostile-inputs suite with tests/test_hostile_inputs.py (whose helpers run the CLI and check its one-line
+errors): every case is an :class:`~vggt_ft.errors.InputError` naming the file and the field, raised before
+anything is decoded, trained or written. Cases that would allocate gigabytes without the check run in a subprocess
+with a memory limit.
+"""
+
+from __future__ import annotations
+
+import struct
+import subprocess
+import sys
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from test_hostile_inputs import assert_one_line_error, cli
+from vggt_ft.backbone import load_and_preprocess_images
+from vggt_ft.errors import InputError
+from vggt_ft.images import (
+    DEFAULT_MAX_IMAGE_PIXELS,
+    MAX_IMAGE_PIXELS_ENV,
+    declared_size,
+    decode_image,
+    max_image_pixels,
+    read_image_file,
+    read_rgb,
+    set_max_image_pixels,
+)
+
+PY = sys.executable
+
+
+# -- images: the declared size is checked before decoding -----------------------------------------------------
+def _encode(ext: str, image: np.ndarray, params=()) -> bytes:
+    ok, data = cv2.imencode(ext, image, list(params))
+    assert ok
+    return data.tobytes()
+
+
+def _png_chunk(kind: bytes, body: bytes) -> bytes:
+    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+
+def _claiming(fmt: str, width: int, height: int) -> bytes:
+    """A small, whole file of format ``fmt`` whose header declares ``width x height``."""
+    small = np.full((8, 8, 3), 90, np.uint8)
+    if fmt == "png":
+        # Rows of zeros compress to almost nothing: a 16000 x 16000 PNG of this kind is under a megabyte.
+        rows = zlib.compress(b"\0" * (3 * width + 1) * min(height, 64))
+        return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+                + _png_chunk(b"IDAT", rows) + _png_chunk(b"IEND", b""))
+    if fmt == "jpeg":
+        data = bytearray(_encode(".jpg", small))
+        sof = data.find(b"\xff\xc0")
+        data[sof + 5:sof + 9] = struct.pack(">HH", height, width)
+        return bytes(data)
+    if fmt == "bmp":
+        data = bytearray(_encode(".bmp", small))
+        data[18:26] = struct.pack("<ii", width, height)
+        return bytes(data)
+    assert fmt == "webp"  # lossless: 14-bit sizes minus one after the signature byte
+    data = bytearray(_encode(".webp", small, (cv2.IMWRITE_WEBP_QUALITY, 101)))
+    assert data[12:16] == b"VP8L"
+    bits = int.from_bytes(data[21:25], "little") & ~((1 << 28) - 1)
+    data[21:25] = (bits | (width - 1) | ((height - 1) << 14)).to_bytes(4, "little")
+    return bytes(data)
+
+
+ENCODINGS = {"png": (".png", ()), "jpeg": (".jpg", ()), "jpeg-progressive": (".jpg", (cv2.IMWRITE_JPEG_PROGRESSIVE, 1)),
+             "bmp": (".bmp", ()), "webp-lossy": (".webp", (cv2.IMWRITE_WEBP_QUALITY, 80)),
+             "webp-lossless": (".webp", (cv2.IMWRITE_WEBP_QUALITY, 101))}
+
+
+@pytest.mark.parametrize("encoding", ENCODINGS)
+def test_declared_size_is_the_decoded_size(encoding):
+    ext, params = ENCODINGS[encoding]
+    image = np.random.default_rng(0).integers(0, 255, (37, 53, 3), dtype=np.uint8)
+    data = _encode(ext, image, params)
+    assert declared_size(data) == (53, 37) == decode_image(data, "x").shape[1::-1]
+
+
+# Each format's largest claim: 60000 x 60000 is past OpenCV's own limit (a cv2.error traceback before the check);
+# WebP's 14-bit sizes stop at 16384, under it (OpenCV would allocate 0.8 GB, then read_rgb 3.2 GB).
+OVERSIZED = {"png": (60000, 60000), "jpeg": (60000, 60000), "bmp": (60000, 60000), "webp": (16384, 16384),
+             "png-16k": (16000, 16000)}
+
+
+@pytest.mark.parametrize("reader", ["read_rgb", "read_image_file", "load_and_preprocess_images"])
+@pytest.mark.parametrize("fmt", OVERSIZED)
+def test_an_oversized_image_is_refused_before_decoding(fmt, reader, tmp_path):
+    width, height = OVERSIZED[fmt]
+    path = tmp_path / f"huge.{fmt.split('-')[0]}"
+    path.write_bytes(_claiming(fmt.split("-")[0], width, height))
+    assert declared_size(path.read_bytes()) == (width, height)
+    module = "vggt_ft.backbone" if reader == "load_and_preprocess_images" else "vggt_ft.images"
+    # 1.5 GB of address space: the imports fit, a decode of the claimed size does not.
+    script = (f"import resource\nresource.setrlimit(resource.RLIMIT_AS, (3 << 29, 3 << 29))\n"
+              f"from {module} import {reader}\nfrom vggt_ft.errors import InputError\n"
+              f"try:\n    {reader}({str(path)!r})\nexcept InputError as err:\n    print(err)\n    raise SystemExit(3)\n")
+    result = subprocess.run([PY, "-c", script], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert result.returncode == 3, result.stderr[-2000:]
+    message = result.stdout.strip()
+    assert len(message.splitlines()) == 1
+    for needle in (str(path), f"{width}x{height}", str(DEFAULT_MAX_IMAGE_PIXELS), MAX_IMAGE_PIXELS_ENV):
+        assert needle in message, message
+
+
+def test_the_pixel_limit_is_raised_by_the_environment_the_function_and_the_argument(tmp_path, monkeypatch):
+    monkeypatch.delenv(MAX_IMAGE_PIXELS_ENV, raising=False)
+    path = tmp_path / "photo.png"
+    cv2.imwrite(str(path), np.zeros((30, 40, 3), np.uint8))  # 1200 pixels
+    assert max_image_pixels() == DEFAULT_MAX_IMAGE_PIXELS == 100_000_000
+    assert read_rgb(path).shape == (30, 40, 3)
+    with pytest.raises(InputError, match=r"photo\.png: the image declares 40x30 pixels .* limit of 1000 pixels"):
+        read_rgb(path, max_pixels=1000)
+    monkeypatch.setenv(MAX_IMAGE_PIXELS_ENV, "1199")
+    with pytest.raises(InputError, match="limit of 1199 pixels"):
+        read_image_file(path)
+    assert read_image_file(path, max_pixels=1200).shape == (30, 40, 3)  # the argument wins
+    set_max_image_pixels(1200)
+    assert max_image_pixels() == 1200 and read_rgb(path).shape == (30, 40, 3)
+    # Kept in the environment, so worker processes (spawned ones too) read the same limit.
+    assert subprocess.run([PY, "-c", "from vggt_ft.images import max_image_pixels; print(max_image_pixels())"],
+                          capture_output=True, text=True, timeout=60).stdout.strip() == "1200"
+
+
+@pytest.mark.parametrize("value", ["lots", "0", "-5", "1.5", True])
+def test_a_bad_pixel_limit_is_named(value, monkeypatch):
+    if isinstance(value, str):
+        monkeypatch.setenv(MAX_IMAGE_PIXELS_ENV, value)
+        with pytest.raises(InputError, match=f"environment variable {MAX_IMAGE_PIXELS_ENV} must be a positive whole"):
+            max_image_pixels()
+    else:
+        with pytest.raises(InputError, match="must be a positive whole number"):
+            set_max_image_pixels(value)
+
+
+def test_opencvs_own_limit_is_one_line_too(tmp_path):
+    # Raising our limit past OpenCV's (2^30 pixels) meets its check: an error naming the file, not a cv2.error.
+    with pytest.raises(InputError, match=r"huge\.png: OpenCV cannot decode .*CV_IO_MAX_IMAGE_PIXELS"):
+        decode_image(_claiming("png", 60000, 60000), "huge.png", max_pixels=4_000_000_000)
+
+
+def test_a_truncated_image_is_still_named_as_truncated():
+    data = _claiming("jpeg", 60000, 60000)
+    with pytest.raises(InputError, match="truncated JPEG"):
+        decode_image(data[: len(data) // 2], "cut.jpg")
+
+
+def test_infer_refuses_an_oversized_png(tmp_path):
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "a.png"), np.zeros((56, 56, 3), np.uint8))
+    (folder / "b.png").write_bytes(_claiming("png", 60000, 60000))
+    out = tmp_path / "p.npz"
+    result = cli(["infer", str(folder), "--config", "tiny", "--size", "56", "--out", str(out)], cwd=tmp_path)
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert_one_line_error(result.stderr, str(folder / "b.png"), "60000x60000", MAX_IMAGE_PIXELS_ENV)
+    assert not out.exists()
