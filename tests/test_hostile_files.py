@@ -9,6 +9,7 @@ with a memory limit.
 
 from __future__ import annotations
 
+import re
 import struct
 import subprocess
 import sys
@@ -19,8 +20,13 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import REPO
+from test_colmap import S, _model_data, _write_binary, _write_scene, _write_text
 from test_hostile_inputs import assert_one_line_error, cli
+from test_recipes import fast_overrides
 from vggt_ft.backbone import load_and_preprocess_images
+from vggt_ft.data.colmap import ColmapScenes, read_cameras, read_images, read_points3d
+from vggt_ft.data.synthetic import SceneConfig, render_scene
 from vggt_ft.errors import InputError
 from vggt_ft.images import (
     DEFAULT_MAX_IMAGE_PIXELS,
@@ -163,3 +169,109 @@ def test_infer_refuses_an_oversized_png(tmp_path):
     assert result.returncode == 2, result.stderr[-2000:]
     assert_one_line_error(result.stderr, str(folder / "b.png"), "60000x60000", MAX_IMAGE_PIXELS_ENV)
     assert not out.exists()
+
+
+# -- COLMAP -------------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def scene():
+    return render_scene(SceneConfig(num_frames=S, height=84, width=112, num_tracks=0, seed=5))
+
+
+def _colmap(root: Path, scene, binary: bool, edit=None) -> Path:
+    """A COLMAP scene folder (text or binary model) with ``edit(camera, images, points)`` applied to its model."""
+    _write_scene(root, scene, binary, mvs=False)
+    camera, images, points = _model_data(scene)
+    camera, images, points = list(camera), [list(image) for image in images], [list(p) for p in points]
+    if edit is not None:
+        edit(camera, images, points)
+    (_write_binary if binary else _write_text)(root / "sparse", camera, images, points)
+    return root
+
+
+def _param(i, value):
+    def edit(camera, images, points):
+        camera[4] = [*camera[4][:i], value, *camera[4][i + 1:]]
+    return edit
+
+
+def _image(field, value, image=1):
+    def edit(camera, images, points):
+        images[image][field] = value
+    return edit
+
+
+def _point(value):
+    def edit(camera, images, points):
+        points[0][1] = value
+    return edit
+
+
+# (edit, what the error names); the model's camera is PINHOLE fx fy cx cy, its images 1..3.
+BAD_VALUES = {
+    "nan-focal": (_param(0, float("nan")), r"camera 1 \(PINHOLE\): PARAMS\[0\] is nan"),
+    "negative-focal": (_param(1, -80.0), r"camera 1 \(PINHOLE\): focal length fy \(PARAMS\[1\]\) is -80"),
+    "zero-focal": (_param(0, 0.0), r"focal length fx \(PARAMS\[0\]\) is 0"),
+    "inf-principal-point": (_param(2, float("inf")), r"camera 1 \(PINHOLE\): PARAMS\[2\] is inf"),
+    "zero-quaternion": (_image(1, (0.0, 0.0, 0.0, 0.0)), r"image 2 \('frame_1\.png'\): QW QX QY QZ is \[0\.0, 0"),
+    "nan-quaternion": (_image(1, (float("nan"), 0.0, 0.0, 1.0)), r"image 2 .*: QW QX QY QZ is \[nan"),
+    "nan-translation": (_image(2, (0.0, float("nan"), 1.0)), r"image 2 .*: TX TY TZ is \[0\.0, nan"),
+    "parent-name": (_image(4, "../outside.png", image=0), r"image 1 \('\.\./outside\.png'\): NAME has a '\.\.'"),
+    "nested-parent-name": (_image(4, "sub/../../outside.png", image=0), r"image 1 .*: NAME has a '\.\.'"),
+    "nan-point": (_point((0.0, float("nan"), 2.0)), r"points3D\.(txt:1|bin): point 1: X Y Z is \[0\.0, nan"),
+}
+
+
+@pytest.mark.parametrize("binary", [False, True], ids=["text", "binary"])
+@pytest.mark.parametrize("case", BAD_VALUES)
+def test_a_bad_colmap_value_is_refused_when_the_model_is_read(case, binary, scene, tmp_path):
+    edit, pattern = BAD_VALUES[case]
+    root = _colmap(tmp_path / "scene", scene, binary, edit)
+    # The file a name escaping the images folder would reach: it exists, so only the check stops the read.
+    cv2.imwrite(str(tmp_path / "outside.png"), np.zeros((84, 112, 3), np.uint8))
+    with pytest.raises(InputError, match=pattern) as info:
+        dataset = ColmapScenes([root], num_frames=S, use_mvs_depth=False)
+        dataset.models[0].points3d  # noqa: B018 - points are read on first use
+    message = str(info.value)
+    assert str(root / "sparse") in message and len(message.splitlines()) == 1
+    if not binary:
+        assert re.search(r"\.txt:\d+: ", message), message  # text files: the line too
+
+
+def test_an_absolute_image_name_is_refused(scene, tmp_path):
+    outside = tmp_path / "outside.png"
+    cv2.imwrite(str(outside), np.zeros((84, 112, 3), np.uint8))
+    root = _colmap(tmp_path / "scene", scene, binary=False, edit=_image(4, str(outside), image=0))
+    with pytest.raises(InputError, match=r"images\.txt:2: image 1 .*: NAME is an absolute path"):
+        ColmapScenes([root], num_frames=S)
+
+
+@pytest.mark.parametrize("stem, reader, line", [("cameras", read_cameras, 2), ("images", read_images, 4),
+                                                ("points3D", read_points3d, 1)])
+def test_colmap_text_that_is_not_utf8_names_the_file_and_line(stem, reader, line, scene, tmp_path):
+    root = _colmap(tmp_path / "scene", scene, binary=False)
+    path = root / "sparse" / f"{stem}.txt"
+    lines = path.read_bytes().split(b"\n")
+    lines[line - 1] += b" \xe9t\xe9"  # Latin-1, as an old editor might save it
+    path.write_bytes(b"\n".join(lines))
+    with pytest.raises(InputError, match=rf"{stem}\.txt:{line}: not UTF-8 text \(byte 0xe9"):
+        reader(path)
+
+
+def test_a_binary_image_name_that_is_not_utf8_is_named(scene, tmp_path):
+    root = _colmap(tmp_path / "scene", scene, binary=True)
+    path = root / "sparse" / "images.bin"
+    path.write_bytes(path.read_bytes().replace(b"frame_0.png", b"fr\xe9me_0.png"))
+    with pytest.raises(InputError, match=r"images\.bin: image 1's name at byte \d+ is not UTF-8 text"):
+        ColmapScenes([root], num_frames=S)
+
+
+def test_training_on_a_colmap_scene_with_a_nan_focal_length_stops_before_the_first_step(scene, tmp_path):
+    root = _colmap(tmp_path / "scene", scene, binary=False, edit=_param(0, float("nan")))
+    run = tmp_path / "fit"
+    result = cli(["fit", "geometry", str(REPO / "configs" / "data" / "colmap.yaml"), fast_overrides(run),
+                  f"--data.init_args.train.init_args.roots=[{root}]", f"--data.init_args.val.init_args.roots=[{root}]",
+                  "--data.init_args.train.init_args.long_side=56", "--data.init_args.val.init_args.long_side=56"],
+                 cwd=tmp_path)
+    assert result.returncode == 2, result.stderr[-3000:]
+    assert_one_line_error(result.stderr, str(root / "sparse" / "cameras.txt"), "camera 1", "PARAMS[0] is nan")
+    assert not (run / "run" / "checkpoints").exists()

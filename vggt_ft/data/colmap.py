@@ -18,7 +18,12 @@ principal point (images bilinearly, MVS depth nearest-neighbour). With ``fisheye
 are Kannala-Brandt (OPENCV_FISHEYE: ``fx fy cx cy k1 k2 k3 k4``; SIMPLE_RADIAL_FISHEYE ``f cx cy k`` and
 RADIAL_FISHEYE ``f cx cy k1 k2``, COLMAP's ``theta (1 + k1 theta^2 + k2 theta^4)``; SIMPLE_FISHEYE ``f cx cy`` and
 FISHEYE ``fx fy cx cy``, equidistant) are read as they are, without undistortion, as
-:class:`~vggt_ft.cameras.KannalaBrandt` frames. Other models raise ``ValueError`` naming the model.
+:class:`~vggt_ft.cameras.KannalaBrandt` frames. Other models raise ``InputError`` naming the model.
+
+The model is checked as it is read (an :class:`~vggt_ft.errors.InputError` naming the file, the camera, image or
+point id and the field): camera sizes and focal lengths positive and every parameter finite, image quaternions
+finite and not zero, translations and points finite, image names relative paths inside the images folder (no
+``..`` component, not absolute), text files UTF-8.
 
 pycolmap (``pycolmap.Reconstruction``) reads the same files with the same parameter order (``Camera.params_info``)
 and COLMAP's pixel convention (``img_from_cam`` of the optical axis is ``(cx, cy)`` unshifted); tests/test_colmap.py
@@ -27,7 +32,9 @@ compares this reader with it.
 
 from __future__ import annotations
 
+import math
 import os
+import re
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -41,6 +48,7 @@ from torch.utils.data import Dataset
 
 from ..cameras import CAMERA_MODELS as TOOLKIT_CAMERA_MODELS
 from ..cameras import quat_to_mat
+from ..errors import InputError
 from ..images import read_rgb
 from .transforms import (
     camera_views_to_scene,
@@ -66,6 +74,13 @@ CAMERA_MODELS = {
     16: ("EUCM", 6), 17: ("EQUIRECTANGULAR", 2),
 }
 _MODEL_PARAMS = {name: count for name, count in CAMERA_MODELS.values()}
+# Which parameters are focal lengths (pycolmap's Camera.focal_length_idxs): one f first, or fx fy first.
+_ONE_FOCAL = ("SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE",
+              "SIMPLE_DIVISION", "SIMPLE_FISHEYE")
+FOCAL_PARAMS = {name: ((0,) if name in _ONE_FOCAL else () if name == "EQUIRECTANGULAR" else (0, 1))
+                for name in _MODEL_PARAMS}
+# Below this norm a quaternion has no direction to normalise (COLMAP writes unit quaternions).
+_MIN_QUATERNION_NORM = 1e-6
 SUPPORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 # Fisheye models that are Kannala-Brandt with some coefficients fixed at zero: read natively with fisheye="native".
 FISHEYE_MODELS = ("OPENCV_FISHEYE", "SIMPLE_RADIAL_FISHEYE", "RADIAL_FISHEYE", "SIMPLE_FISHEYE", "FISHEYE")
@@ -128,7 +143,7 @@ class _Bytes:
     def read(self, fmt: str, what: str) -> tuple:
         size = struct.calcsize("<" + fmt)
         if self.offset + size > len(self.data):
-            raise ValueError(
+            raise InputError(
                 f"{self.path}: truncated file: needs {size} more bytes for {what} at byte {self.offset}, "
                 f"file has {len(self.data)} bytes"
             )
@@ -143,33 +158,84 @@ class _Bytes:
     def string(self, what: str) -> str:
         end = self.data.find(b"\0", self.offset)
         if end < 0:
-            raise ValueError(f"{self.path}: truncated file: unterminated {what} at byte {self.offset}")
-        text = self.data[self.offset : end].decode("utf-8")
+            raise InputError(f"{self.path}: truncated file: unterminated {what} at byte {self.offset}")
+        try:
+            text = self.data[self.offset : end].decode("utf-8")
+        except UnicodeDecodeError as err:
+            raise InputError(f"{self.path}: {what} at byte {self.offset} is not UTF-8 text (byte "
+                             f"0x{self.data[self.offset + err.start]:02x}); COLMAP writes names as UTF-8") from None
         self.offset = end + 1
         return text
 
     def finish(self) -> None:
         if self.offset != len(self.data):
-            raise ValueError(f"{self.path}: {len(self.data) - self.offset} unexpected trailing bytes")
+            raise InputError(f"{self.path}: {len(self.data) - self.offset} unexpected trailing bytes")
 
 
 def _text_lines(path: Path) -> list[tuple[int, str]]:
     """Numbered lines with comments removed; blank lines are kept (an image's observation line may be empty)."""
-    lines = path.read_text().splitlines()
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data[:err.start].count(b"\n") + 1
+        raise InputError(f"{path}:{line}: not UTF-8 text (byte 0x{data[err.start]:02x} at byte {err.start}); COLMAP "
+                         "writes its text models as UTF-8") from None
+    lines = text.splitlines()
     return [(number, line.strip()) for number, line in enumerate(lines, 1) if not line.lstrip().startswith("#")]
 
 
-def _parse_error(path: Path, number: int, expected: str, line: str) -> ValueError:
-    return ValueError(f"{path}:{number}: expected {expected}, got {line!r}")
+def _parse_error(path: Path, number: int, expected: str, line: str) -> InputError:
+    return InputError(f"{path}:{number}: expected {expected}, got {line!r}")
 
 
-def _check_camera(path: Path, camera_id: int, model: str, params: np.ndarray) -> None:
+def _check_camera(where: str, camera_id: int, model: str, width: int, height: int, params: np.ndarray) -> None:
+    """``where``: the file, and the line of a text file."""
     if model not in _MODEL_PARAMS:
-        raise ValueError(f"{path}: camera {camera_id} has unknown camera model {model!r}")
+        raise InputError(f"{where}: camera {camera_id} has unknown camera model {model!r}")
     if len(params) != _MODEL_PARAMS[model]:
-        raise ValueError(
-            f"{path}: camera {camera_id} ({model}) needs {_MODEL_PARAMS[model]} parameters, got {len(params)}"
+        raise InputError(
+            f"{where}: camera {camera_id} ({model}) needs {_MODEL_PARAMS[model]} parameters, got {len(params)}"
         )
+    if width < 1 or height < 1:
+        raise InputError(f"{where}: camera {camera_id} ({model}): WIDTH x HEIGHT is {width}x{height}, expected a "
+                         "positive size in pixels")
+    bad = np.flatnonzero(~np.isfinite(params))
+    if len(bad):
+        raise InputError(f"{where}: camera {camera_id} ({model}): PARAMS[{bad[0]}] is {params[bad[0]]}, expected "
+                         "finite camera parameters")
+    for i in FOCAL_PARAMS[model]:
+        if params[i] <= 0:
+            name = ("fx", "fy")[i] if len(FOCAL_PARAMS[model]) == 2 else "f"
+            raise InputError(f"{where}: camera {camera_id} ({model}): focal length {name} (PARAMS[{i}]) is "
+                             f"{params[i]}, expected a positive number of pixels")
+
+
+def relative_name_problem(name: str) -> str | None:
+    """Why ``name`` (a file name from a dataset's own files) could point outside the folder it is relative to:
+    absolute, or with a ``..`` component (either slash counts as a separator); ``None`` when it cannot."""
+    if not name:
+        return "is empty"
+    if name.startswith(("/", "\\")) or re.match(r"[A-Za-z]:[/\\]", name):
+        return "is an absolute path"
+    if ".." in re.split(r"[/\\]", name):
+        return "has a '..' component"
+    return None
+
+
+def _check_image(where: str, image: ColmapImage) -> None:
+    """``where``: the file, and the line of a text file."""
+    label = f"image {image.id} ({image.name!r})"
+    problem = relative_name_problem(image.name)
+    if problem:
+        raise InputError(f"{where}: {label}: NAME {problem}; expected a path relative to the scene's images "
+                         "folder, inside it")
+    q = image.qvec
+    if not np.isfinite(q).all() or np.linalg.norm(q) < _MIN_QUATERNION_NORM:
+        raise InputError(f"{where}: {label}: QW QX QY QZ is {q.tolist()}, expected a finite rotation quaternion "
+                         f"(norm at least {_MIN_QUATERNION_NORM:g}; a zero quaternion is no rotation)")
+    if not np.isfinite(image.tvec).all():
+        raise InputError(f"{where}: {label}: TX TY TZ is {image.tvec.tolist()}, expected a finite translation")
 
 
 def read_cameras(path: str | os.PathLike) -> dict[int, ColmapCamera]:
@@ -181,9 +247,10 @@ def read_cameras(path: str | os.PathLike) -> dict[int, ColmapCamera]:
         for _ in range(data.read("Q", "the camera count")[0]):
             camera_id, model_id, width, height = data.read("iiQQ", "a camera header")
             if model_id not in CAMERA_MODELS:
-                raise ValueError(f"{path}: camera {camera_id} has unknown camera model id {model_id}")
+                raise InputError(f"{path}: camera {camera_id} has unknown camera model id {model_id}")
             model, count = CAMERA_MODELS[model_id]
             params = data.array("f8", count, f"camera {camera_id}'s parameters")
+            _check_camera(str(path), camera_id, model, width, height, params)
             cameras[camera_id] = ColmapCamera(camera_id, model, int(width), int(height), params)
         data.finish()
         return cameras
@@ -196,7 +263,7 @@ def read_cameras(path: str | os.PathLike) -> dict[int, ColmapCamera]:
             params = np.array([float(v) for v in fields[4:]], dtype=np.float64)
         except (IndexError, ValueError):
             raise _parse_error(path, number, "CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]", line) from None
-        _check_camera(path, camera_id, model, params)
+        _check_camera(f"{path}:{number}", camera_id, model, width, height, params)
         cameras[camera_id] = ColmapCamera(camera_id, model, width, height, params)
     return cameras
 
@@ -220,6 +287,7 @@ def read_images(path: str | os.PathLike, with_points: bool = True) -> dict[int, 
                 xys, ids = obs["xy"].copy(), obs["id"].copy()
             images[image_id] = ColmapImage(image_id, np.array([qw, qx, qy, qz]), np.array([tx, ty, tz]), camera_id,
                                            name, xys, ids)
+            _check_image(str(path), images[image_id])
         data.finish()
         return images
     lines = _text_lines(path)
@@ -239,6 +307,7 @@ def read_images(path: str | os.PathLike, with_points: bool = True) -> dict[int, 
         obs_number, obs_line = lines[i + 1] if i + 1 < len(lines) else (number + 1, "")
         if not with_points:
             images[image_id] = ColmapImage(image_id, pose[:4], pose[4:], camera_id, name.strip(), no_xys, no_ids)
+            _check_image(f"{path}:{number}", images[image_id])
             i += 2
             continue
         try:
@@ -251,6 +320,7 @@ def read_images(path: str | os.PathLike, with_points: bool = True) -> dict[int, 
         except ValueError:
             raise _parse_error(path, obs_number, "POINTS2D[] as (X, Y, POINT3D_ID)", obs_line) from None
         images[image_id] = ColmapImage(image_id, pose[:4], pose[4:], camera_id, name.strip(), xys, ids)
+        _check_image(f"{path}:{number}", images[image_id])
         i += 2
     return images
 
@@ -265,6 +335,7 @@ def read_points3d(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
         for _ in range(data.read("Q", "the point count")[0]):
             point_id, x, y, z, _r, _g, _b, _error, track = data.read("QdddBBBdQ", "a 3D point")
             data.read(f"{track * 8}s", f"point {point_id}'s track of {track} observations")
+            _check_point(str(path), point_id, (x, y, z))
             ids.append(point_id)
             xyz.append((x, y, z))
         data.finish()
@@ -280,7 +351,13 @@ def read_points3d(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
                     raise ValueError
             except (IndexError, ValueError):
                 raise _parse_error(path, number, "POINT3D_ID X Y Z R G B ERROR TRACK[]", line) from None
+            _check_point(f"{path}:{number}", ids[-1], xyz[-1])
     return np.array(ids, dtype=np.int64), np.array(xyz, dtype=np.float64).reshape(-1, 3)
+
+
+def _check_point(where: str, point_id: int, xyz: tuple) -> None:
+    if not all(map(math.isfinite, xyz)):
+        raise InputError(f"{where}: point {point_id}: X Y Z is {list(xyz)}, expected a finite position")
 
 
 def read_depth_map(path: str | os.PathLike) -> np.ndarray:
@@ -292,10 +369,10 @@ def read_depth_map(path: str | os.PathLike) -> np.ndarray:
         width, height, channels = (int(v) for v in parts[:3])
         body = parts[3]
     except (IndexError, ValueError):
-        raise ValueError(f"{path}: expected a COLMAP array header 'width&height&channels&'") from None
+        raise InputError(f"{path}: expected a COLMAP array header 'width&height&channels&'") from None
     expected = width * height * channels * 4
     if len(body) != expected or min(width, height, channels) <= 0:
-        raise ValueError(
+        raise InputError(
             f"{path}: expected {expected} bytes of float32 data for {width}x{height}x{channels}, got {len(body)}"
         )
     # Column-major (width, height, channels) is row-major (channels, height, width).
@@ -329,7 +406,7 @@ def read_model(sparse_dir: str | os.PathLike) -> ColmapModel:
     images = read_images(images_file)
     for image in images.values():
         if image.camera_id not in cameras:
-            raise ValueError(f"{images_file}: image {image.name!r} uses camera {image.camera_id}, not in the model")
+            raise InputError(f"{images_file}: image {image.name!r} uses camera {image.camera_id}, not in the model")
     return ColmapModel(sparse_dir, cameras, images)
 
 
@@ -356,7 +433,7 @@ def camera_intrinsics(camera: ColmapCamera, source: str | os.PathLike = "cameras
         fx, fy, cx, cy, *dist = p
     else:
         hint = " without fisheye='native', which reads it as Kannala-Brandt" if model in FISHEYE_MODELS else ""
-        raise ValueError(
+        raise InputError(
             f"{source}: camera {camera.id} uses camera model {model}, which is not supported{hint} "
             f"(supported: {', '.join(SUPPORTED_MODELS)}; with fisheye='native' also {', '.join(FISHEYE_MODELS)})"
         )
@@ -376,7 +453,7 @@ def fisheye_camera(camera: ColmapCamera, source: str | os.PathLike = "cameras") 
     elif model == "FISHEYE":
         (fx, fy, cx, cy), k = p, (0, 0, 0, 0)
     else:
-        raise ValueError(f"{source}: camera {camera.id} uses camera model {model}, which is not a Kannala-Brandt "
+        raise InputError(f"{source}: camera {camera.id} uses camera model {model}, which is not a Kannala-Brandt "
                          f"fisheye model (expected one of {', '.join(FISHEYE_MODELS)})")
     K = np.array([[fx, 0.0, cx - 0.5], [0.0, fy, cy - 0.5], [0.0, 0.0, 1.0]], dtype=np.float64)
     return K, np.asarray(k, dtype=np.float64)
@@ -450,9 +527,9 @@ class ColmapScenes(Dataset):
         if isinstance(roots, (str, os.PathLike)):
             roots = [roots]
         if not roots:
-            raise ValueError("ColmapScenes needs at least one scene folder")
+            raise InputError("ColmapScenes needs at least one scene folder")
         if fisheye not in ("refuse", "native"):
-            raise ValueError(f"ColmapScenes fisheye must be 'refuse' or 'native', got {fisheye!r}")
+            raise InputError(f"ColmapScenes fisheye must be 'refuse' or 'native', got {fisheye!r}")
         self.roots = [Path(root) for root in roots]
         self.num_frames, self.out_hw, self.long_side = int(num_frames), out_hw, int(long_side)
         self.seed, self.epoch = int(seed), 0
@@ -462,7 +539,7 @@ class ColmapScenes(Dataset):
         for root in self.roots:
             model = read_model(find_sparse_dir(root))
             if not model.images:
-                raise ValueError(f"{model.path}: the model has no registered images")
+                raise InputError(f"{model.path}: the model has no registered images")
             cameras_file = _model_file(model.path, "cameras")
             for camera_id in {image.camera_id for image in model.images.values()}:
                 self._camera(model.cameras[camera_id], cameras_file)  # reject unsupported models up front
@@ -493,7 +570,7 @@ class ColmapScenes(Dataset):
         camera_model, K, dist = self._camera(camera, _model_file(model.path, "cameras"))
         image = read_rgb(root / "images" / info.name)
         if image.shape[:2] != (camera.height, camera.width):
-            raise ValueError(
+            raise InputError(
                 f"{root / 'images' / info.name}: image is {image.shape[1]}x{image.shape[0]}, but camera "
                 f"{camera.id} in {model.path} is {camera.width}x{camera.height}"
             )
