@@ -24,8 +24,10 @@ from conftest import REPO
 from test_colmap import S, _model_data, _write_binary, _write_scene, _write_text
 from test_hostile_inputs import assert_one_line_error, cli
 from test_recipes import fast_overrides
+from test_scannetpp import SCENE, _write_dataset
 from vggt_ft.backbone import load_and_preprocess_images
 from vggt_ft.data.colmap import ColmapScenes, read_cameras, read_images, read_points3d
+from vggt_ft.data.scannetpp import ScanNetPPDslrScenes
 from vggt_ft.data.synthetic import SceneConfig, render_scene
 from vggt_ft.errors import InputError
 from vggt_ft.images import (
@@ -274,4 +276,112 @@ def test_training_on_a_colmap_scene_with_a_nan_focal_length_stops_before_the_fir
                  cwd=tmp_path)
     assert result.returncode == 2, result.stderr[-3000:]
     assert_one_line_error(result.stderr, str(root / "sparse" / "cameras.txt"), "camera 1", "PARAMS[0] is nan")
+    assert not (run / "run" / "checkpoints").exists()
+
+
+# -- ScanNet++ ----------------------------------------------------------------------------------------------------
+def _scannetpp(tmp_path: Path, edit=None, transforms_edit=None) -> Path:
+    """The release layout of tests/test_scannetpp.py; ``edit(dslr, root)`` changes its files."""
+    root = _write_dataset(tmp_path / "scannetpp", transforms_edit)
+    if edit is not None:
+        edit(root / "data" / SCENE / "dslr", root)
+    return root
+
+
+def _replace(relative: str, old: bytes, new: bytes, count: int = 1):
+    def edit(dslr, root):
+        path = dslr / relative
+        data = path.read_bytes()
+        assert old in data
+        path.write_bytes(data.replace(old, new, count))
+    return edit
+
+
+def _mask_path(value):
+    def edit(transforms):
+        transforms["frames"][0]["mask_path"] = value
+    return edit
+
+
+def _camera_param(i: int, value: str):
+    def edit(dslr, root):
+        path = dslr / "colmap" / "cameras.txt"
+        head, line = path.read_text().splitlines()
+        fields = line.split()
+        fields[4 + i] = value
+        path.write_text(f"{head}\n{' '.join(fields)}\n")
+    return edit
+
+
+def _pose(values: str):
+    def edit(dslr, root):
+        path = dslr / "colmap" / "images.txt"
+        lines = path.read_text().splitlines()
+        fields = lines[1].split()
+        fields[1:8] = values.split()
+        lines[1] = " ".join(fields)
+        path.write_text("\n".join(lines) + "\n")
+    return edit
+
+
+# (edit, transforms_edit, what the error names): each is refused when the scene is first read.
+SCANNETPP_BAD = {
+    "nan-focal": (_camera_param(0, "nan"), None, r"cameras\.txt:2: camera 1 \(OPENCV_FISHEYE\): PARAMS\[0\] is nan"),
+    "negative-focal": (_camera_param(1, "-50"), None, r"cameras\.txt:2: .*focal length fy \(PARAMS\[1\]\) is -50"),
+    "inf-distortion": (_camera_param(5, "inf"), None, r"cameras\.txt:2: .*PARAMS\[5\] is inf"),
+    "zero-quaternion": (_pose("0 0 0 0 1 2 3"), None, r"images\.txt:2: image 1 \('DSC00001\.JPG'\): QW QX QY QZ"),
+    "nan-translation": (_pose("1 0 0 0 1 nan 3"), None, r"images\.txt:2: image 1 .*: TX TY TZ is \[1\.0, nan"),
+    "parent-image-name": (_replace("colmap/images.txt", b" DSC00001.JPG", b" ../DSC00001.JPG"), None,
+                          r"images\.txt:2: image 1 .*: NAME has a '\.\.'"),
+    "parent-mask-path": (None, _mask_path("../../../../outside.png"),
+                         r"transforms\.json: frame DSC00001\.JPG: mask_path '\.\./\.\./.*' has a '\.\.'"),
+    "absolute-mask-path": (None, _mask_path("/etc/hostname"), r"mask_path '/etc/hostname' is an absolute path"),
+    "mask-path-not-a-string": (None, _mask_path(7), r"frame DSC00001\.JPG: mask_path 7 is not a string"),
+    "transforms-not-utf8": (_replace("nerfstudio/transforms.json", b'"camera_model"', b'"camera_m\xe9del"'), None,
+                            r"transforms\.json:\d+: not UTF-8 text \(byte 0xe9"),
+}
+
+
+@pytest.mark.parametrize("case", SCANNETPP_BAD)
+def test_a_bad_scannetpp_file_is_refused_when_the_scene_is_read(case, tmp_path):
+    edit, transforms_edit, pattern = SCANNETPP_BAD[case]
+    root = _scannetpp(tmp_path, edit, transforms_edit)
+    # What a mask_path escaping the masks folder would reach: it exists, so only the check stops the read.
+    cv2.imwrite(str(tmp_path / "outside.png"), np.full((84, 126), 255, np.uint8))
+    dataset = ScanNetPPDslrScenes(root, load_depth=False)
+    with pytest.raises(InputError, match=pattern) as info:
+        dataset.load_scene(0)
+    assert str(root / "data" / SCENE / "dslr") in str(info.value) and len(str(info.value).splitlines()) == 1
+
+
+@pytest.mark.parametrize("split_line, pattern", [
+    (b"0a1b\xe92c3d\n", r"nvs_sem_train\.txt:2: not UTF-8 text \(byte 0xe9"),
+    (b"../../outside\n", r"nvs_sem_train\.txt:2: scene id '\.\./\.\./outside' has a '\.\.' component"),
+    (b"/tmp\n", r"nvs_sem_train\.txt:2: scene id '/tmp' is an absolute path"),
+    (b"a/b\n", r"nvs_sem_train\.txt:2: scene id 'a/b' has a '/'"),
+], ids=["not-utf8", "parent", "absolute", "nested"])
+def test_a_bad_scannetpp_split_file_names_the_line(split_line, pattern, tmp_path):
+    root = _scannetpp(tmp_path)
+    split = root / "splits" / "nvs_sem_train.txt"
+    split.write_bytes(f"{SCENE}\n".encode() + split_line)
+    with pytest.raises(InputError, match=pattern):
+        ScanNetPPDslrScenes(root)
+
+
+def test_scannetpp_scene_ids_given_directly_are_checked_too(tmp_path):
+    root = _scannetpp(tmp_path)
+    with pytest.raises(InputError, match=r"scenes: scene id '\.\.' has a '\.\.' component"):
+        ScanNetPPDslrScenes(root, scenes=[SCENE, ".."])
+
+
+def test_training_on_a_scannetpp_split_that_is_not_utf8_stops_before_the_first_step(tmp_path):
+    root = _scannetpp(tmp_path)
+    split = root / "splits" / "nvs_sem_train.txt"
+    split.write_bytes(b"\xff\xfe" + SCENE.encode("utf-16-le"))  # saved as UTF-16 by an editor
+    run = tmp_path / "fit"
+    result = cli(["fit", "fisheye", str(REPO / "configs" / "data" / "scannetpp.yaml"), fast_overrides(run),
+                  f"--data.init_args.train.init_args.root={root}", f"--data.init_args.val.init_args.root={root}",
+                  "--data.init_args.val.init_args.split=nvs_sem_train"], cwd=tmp_path)
+    assert result.returncode == 2, result.stderr[-3000:]
+    assert_one_line_error(result.stderr, f"{split}:1: not UTF-8 text")
     assert not (run / "run" / "checkpoints").exists()

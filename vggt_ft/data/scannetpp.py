@@ -35,6 +35,11 @@ Facts from the toolbox and its renderer, and how they are used here:
 - The masks' convention: the toolbox's resizing and undistortion keep 255 as valid and 0 as invalid, and its NVS
   evaluation (``eval/nvs.py``) uses ``mask > 0`` when ``has_mask`` is true; so do we. Frames marked ``is_bad``
   are skipped (a frame without the field counts as good).
+
+Checked as they are read (an :class:`~vggt_ft.errors.InputError` naming the file and field): the split file and
+transforms.json are UTF-8; scene ids are plain folder names and ``mask_path`` a name inside the masks folder
+(neither absolute nor with a ``..`` component); colmap/ as :mod:`vggt_ft.data.colmap` checks it (finite, positive
+intrinsics, finite non-zero quaternions, image names inside the images folder).
 """
 
 from __future__ import annotations
@@ -52,8 +57,10 @@ import torch
 from torch.utils.data import Dataset
 
 from ..cameras import CAMERA_MODELS
+from ..errors import InputError
 from ..images import read_image_file, read_rgb
-from .colmap import ColmapCamera, ColmapImage, fisheye_camera, image_extrinsics, read_cameras, read_images
+from .colmap import (ColmapCamera, ColmapImage, fisheye_camera, image_extrinsics, read_cameras, read_images,
+                     relative_name_problem)
 from .transforms import camera_views_to_scene, reference_target_hw, sample_frames, scene_item
 
 __all__ = ["NERFSTUDIO_FROM_COLMAP_WORLD", "ScanNetPPDslrScenes", "check_transforms", "nerfstudio_transform",
@@ -71,10 +78,33 @@ def read_split(path: str | os.PathLike) -> list[str]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"ScanNet++ split file not found: {path}")
-    scenes = [line.strip() for line in path.read_text().splitlines() if line.strip()]
+    text = _utf8(path, "ScanNet++ writes its split files as UTF-8")
+    scenes = []
+    for number, line in enumerate(text.splitlines(), 1):
+        if line.strip():
+            scenes.append(_scene_id(line.strip(), f"{path}:{number}"))
     if not scenes:
-        raise ValueError(f"{path}: the split file lists no scenes")
+        raise InputError(f"{path}: the split file lists no scenes")
     return scenes
+
+
+def _utf8(path: Path, why: str) -> str:
+    data = path.read_bytes()
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data[:err.start].count(b"\n") + 1
+        raise InputError(f"{path}:{line}: not UTF-8 text (byte 0x{data[err.start]:02x} at byte {err.start}); "
+                         f"{why}") from None
+
+
+def _scene_id(scene: str, where: str) -> str:
+    """A scene id names one folder of ``<root>/data``: a path there would read another folder's files."""
+    problem = relative_name_problem(scene) or ("has a '/'" if "/" in scene or "\\" in scene else None)
+    if problem or scene == ".":
+        raise InputError(f"{where}: scene id {scene!r} {problem or 'is the data folder itself'}; expected a scene "
+                         "folder name of <root>/data (such as 0a5c013435)")
+    return scene
 
 
 def nerfstudio_transform(extrinsics: np.ndarray) -> np.ndarray:
@@ -89,28 +119,28 @@ def check_transforms(scene: str, transforms: dict, images: dict[str, ColmapImage
     """Require transforms.json to describe the cameras of colmap/ (``images`` by file name): every frame's
     ``transform_matrix`` equal to :func:`nerfstudio_transform` of its COLMAP pose (largest entry difference at most
     ``tolerance``, metres for the translation), and ``fl_x fl_y cx cy k1..k4 w h`` equal to ``camera``'s.
-    ValueError naming the scene, the frame and the difference otherwise."""
+    InputError naming the scene, the frame and the difference otherwise."""
     if camera.model != "OPENCV_FISHEYE":
-        raise ValueError(f"ScanNet++ scene {scene}: colmap/cameras.txt camera {camera.id} is {camera.model}, expected "
+        raise InputError(f"ScanNet++ scene {scene}: colmap/cameras.txt camera {camera.id} is {camera.model}, expected "
                          "OPENCV_FISHEYE (the DSLR's model)")
     params = dict(zip(("fl_x", "fl_y", "cx", "cy", "k1", "k2", "k3", "k4"), camera.params))
     params.update(w=camera.width, h=camera.height)
     for key, expected in params.items():
         value = transforms.get(key)
         if not isinstance(value, (int, float)) or not math.isclose(value, expected, rel_tol=1e-6, abs_tol=1e-9):
-            raise ValueError(f"ScanNet++ scene {scene}: {source}: {key} is {value!r}, but colmap/cameras.txt "
+            raise InputError(f"ScanNet++ scene {scene}: {source}: {key} is {value!r}, but colmap/cameras.txt "
                              f"camera {camera.id} ({camera.model}) has {expected!r}")
     for frame in _frames(transforms, source, test_frames=True):
         name = frame["file_path"]
         if name not in images:
-            raise ValueError(f"ScanNet++ scene {scene}: {source}: frame {name} is not in colmap/images.txt")
+            raise InputError(f"ScanNet++ scene {scene}: {source}: frame {name} is not in colmap/images.txt")
         matrix = np.asarray(frame.get("transform_matrix"), dtype=np.float64)
         if matrix.shape != (4, 4) or not np.isfinite(matrix).all():
-            raise ValueError(f"ScanNet++ scene {scene}: {source}: frame {name}: transform_matrix must be a finite "
+            raise InputError(f"ScanNet++ scene {scene}: {source}: frame {name}: transform_matrix must be a finite "
                              f"4x4 matrix, got shape {list(matrix.shape)}")
         error = np.abs(matrix - nerfstudio_transform(image_extrinsics(images[name]))).max()
         if error > tolerance:
-            raise ValueError(
+            raise InputError(
                 f"ScanNet++ scene {scene}: frame {name}: {source} transform_matrix disagrees with colmap/images.txt "
                 f"by {error:.3g} (tolerance {tolerance:g}) after the toolbox's conversion (world x/y swapped and z "
                 "negated, camera y/z flipped); set check_transforms=False to use images.txt regardless"
@@ -123,10 +153,10 @@ def _frames(transforms: dict, source, test_frames: bool) -> list[dict]:
     for key in keys:
         listed = transforms.get(key, [])
         if not isinstance(listed, list):
-            raise ValueError(f"{source}: {key} must be a list of frames, got {type(listed).__name__}")
+            raise InputError(f"{source}: {key} must be a list of frames, got {type(listed).__name__}")
         for frame in listed:
             if not isinstance(frame, dict) or not isinstance(frame.get("file_path"), str):
-                raise ValueError(f"{source}: every entry of {key} needs a file_path, got {frame!r:.200}")
+                raise InputError(f"{source}: every entry of {key} needs a file_path, got {frame!r:.200}")
             frames.append(frame)
     return frames
 
@@ -202,20 +232,21 @@ class ScanNetPPDslrScenes(Dataset):
         self.root = Path(root)
         if scenes is None:
             if split is None:
-                raise ValueError("ScanNetPPDslrScenes needs a split or a list of scenes")
+                raise InputError("ScanNetPPDslrScenes needs a split or a list of scenes")
             scenes = read_split(self.root / "splits" / f"{split}.txt")
-        elif isinstance(scenes, str):
-            scenes = [scenes]
+        else:
+            scenes = [_scene_id(str(scene), "ScanNetPPDslrScenes scenes")
+                      for scene in ([scenes] if isinstance(scenes, str) else scenes)]
         self.scene_ids = [str(scene) for scene in scenes]
         if not self.scene_ids:
-            raise ValueError("ScanNetPPDslrScenes needs at least one scene")
+            raise InputError("ScanNetPPDslrScenes needs at least one scene")
         for scene in self.scene_ids:
             if not (self.root / "data" / scene / "dslr").is_dir():
                 raise FileNotFoundError(f"ScanNet++ scene {scene}: no DSLR folder {self.root / 'data' / scene}/dslr")
         if out_hw is not None and (len(out_hw) != 2 or any(int(v) <= 0 or int(v) % PATCH for v in out_hw)):
-            raise ValueError(f"out_hw must be two positive multiples of {PATCH}, got {list(out_hw)}")
+            raise InputError(f"out_hw must be two positive multiples of {PATCH}, got {list(out_hw)}")
         if long_side <= 0 or long_side % PATCH:
-            raise ValueError(f"long_side must be a positive multiple of {PATCH}, got {long_side}")
+            raise InputError(f"long_side must be a positive multiple of {PATCH}, got {long_side}")
         self.render_root = Path(render_root) if render_root is not None else self.root / "data"
         self.num_frames, self.out_hw, self.long_side = int(num_frames), out_hw, int(long_side)
         self.seed, self.epoch = int(seed), 0
@@ -245,24 +276,24 @@ class ScanNetPPDslrScenes(Dataset):
         images = {}
         for image in read_images(images_file, with_points=False).values():
             if image.camera_id not in cameras:
-                raise ValueError(f"{images_file}: image {image.name!r} uses camera {image.camera_id}, not in "
+                raise InputError(f"{images_file}: image {image.name!r} uses camera {image.camera_id}, not in "
                                  f"{cameras_file}")
             fisheye_camera(cameras[image.camera_id], cameras_file)  # only Kannala-Brandt models: else an error
             # transforms.json names frames by file name (the toolbox drops any folder of the COLMAP name).
             images[image.name.split("/")[-1]] = image
         transforms_file = dslr / "nerfstudio" / "transforms.json"
         try:
-            transforms = json.loads(transforms_file.read_text())
+            transforms = json.loads(_utf8(transforms_file, "JSON files are UTF-8"))
         except FileNotFoundError:
             raise FileNotFoundError(f"ScanNet++ scene {scene_id}: missing {transforms_file}") from None
         except json.JSONDecodeError as error:
-            raise ValueError(f"{transforms_file}: not valid JSON ({error})") from None
+            raise InputError(f"{transforms_file}: not valid JSON ({error})") from None
         if not isinstance(transforms, dict):
-            raise ValueError(f"{transforms_file}: expected a JSON object, got {type(transforms).__name__}")
+            raise InputError(f"{transforms_file}: expected a JSON object, got {type(transforms).__name__}")
         if self.check_transforms:
             camera_ids = {image.camera_id for image in images.values()}
             if len(camera_ids) != 1:
-                raise ValueError(f"ScanNet++ scene {scene_id}: {images_file} uses {len(camera_ids)} cameras, "
+                raise InputError(f"ScanNet++ scene {scene_id}: {images_file} uses {len(camera_ids)} cameras, "
                                  "transforms.json describes one")
             check_transforms(scene_id, transforms, images, cameras[camera_ids.pop()], self.pose_tolerance,
                              transforms_file)
@@ -273,13 +304,18 @@ class ScanNetPPDslrScenes(Dataset):
             if self.skip_bad and frame.get("is_bad", False):
                 continue
             if name not in images:
-                raise ValueError(f"ScanNet++ scene {scene_id}: {transforms_file}: frame {name} is not in {images_file}")
+                raise InputError(f"ScanNet++ scene {scene_id}: {transforms_file}: frame {name} is not in {images_file}")
             image = images[name]
             # The toolbox names masks after the photo when mask_path is absent (common/utils/nerfstudio.py).
             mask = frame.get("mask_path", name.replace(".JPG", ".png")) if has_mask else None
+            problem = "is not a string" if mask is not None and not isinstance(mask, str) else (
+                mask is not None and relative_name_problem(mask))
+            if problem:
+                raise InputError(f"{transforms_file}: frame {name}: mask_path {mask!r:.200} {problem}; expected a "
+                                 "file name in dslr/resized_anon_masks")
             frames.append(_Frame(name, image_extrinsics(image), cameras[image.camera_id], mask))
         if not frames:
-            raise ValueError(f"ScanNet++ scene {scene_id}: {transforms_file} lists no usable frames "
+            raise InputError(f"ScanNet++ scene {scene_id}: {transforms_file} lists no usable frames "
                              f"(is_bad frames {'skipped' if self.skip_bad else 'kept'})")
         frames.sort(key=lambda f: f.name)
         self._scenes[index] = _Scene(scene_id, dslr, frames)
@@ -296,7 +332,7 @@ class ScanNetPPDslrScenes(Dataset):
         image = read_rgb(image_path)
         size = (frame.camera.height, frame.camera.width)
         if image.shape[:2] != size:
-            raise ValueError(f"{image_path}: image is {image.shape[1]}x{image.shape[0]}, but camera "
+            raise InputError(f"{image_path}: image is {image.shape[1]}x{image.shape[0]}, but camera "
                              f"{frame.camera.id} in colmap/cameras.txt is {size[1]}x{size[0]}")
         view = {
             "image": torch.from_numpy(image).permute(2, 0, 1),
@@ -309,7 +345,7 @@ class ScanNetPPDslrScenes(Dataset):
             mask_path = scene.dslr / "resized_anon_masks" / frame.mask
             mask = read_image_file(mask_path, cv2.IMREAD_GRAYSCALE)
             if mask.shape != size:
-                raise ValueError(f"{mask_path}: mask is {mask.shape[1]}x{mask.shape[0]}, image {image_path} is "
+                raise InputError(f"{mask_path}: mask is {mask.shape[1]}x{mask.shape[0]}, image {image_path} is "
                                  f"{size[1]}x{size[0]}")
             view["mask"] = torch.from_numpy(mask > 0)
         if self.load_depth:
@@ -319,10 +355,10 @@ class ScanNetPPDslrScenes(Dataset):
                                         "toolbox's common/render.py, render_dslr: true, or set load_depth=False)")
             raw = read_image_file(depth_path, cv2.IMREAD_UNCHANGED)
             if raw.dtype != np.uint16 or raw.ndim != 2:
-                raise ValueError(f"{depth_path}: expected a single-channel 16-bit PNG of millimetres, got "
+                raise InputError(f"{depth_path}: expected a single-channel 16-bit PNG of millimetres, got "
                                  f"{raw.dtype} {list(raw.shape)}")
             if raw.shape != size:
-                raise ValueError(f"{depth_path}: depth is {raw.shape[1]}x{raw.shape[0]}, image {image_path} is "
+                raise InputError(f"{depth_path}: depth is {raw.shape[1]}x{raw.shape[0]}, image {image_path} is "
                                  f"{size[1]}x{size[0]}")
             view["depth"] = torch.from_numpy(raw.astype(np.float64) / 1000.0)
             depth_k = K.copy()
