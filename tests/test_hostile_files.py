@@ -25,7 +25,7 @@ from test_colmap import S, _model_data, _write_binary, _write_scene, _write_text
 from test_hostile_inputs import assert_one_line_error, cli
 from test_recipes import fast_overrides
 from test_scannetpp import SCENE, _write_dataset
-from vggt_ft.backbone import load_and_preprocess_images
+from vggt_ft.backbone import VGGTConfig, load_and_preprocess_images
 from vggt_ft.data.colmap import ColmapScenes, read_cameras, read_images, read_points3d
 from vggt_ft.data.scannetpp import ScanNetPPDslrScenes
 from vggt_ft.data.synthetic import SceneConfig, render_scene
@@ -385,3 +385,42 @@ def test_training_on_a_scannetpp_split_that_is_not_utf8_stops_before_the_first_s
     assert result.returncode == 2, result.stderr[-3000:]
     assert_one_line_error(result.stderr, f"{split}:1: not UTF-8 text")
     assert not (run / "run" / "checkpoints").exists()
+
+
+# -- backbone config files ----------------------------------------------------------------------------------------
+BAD_CONFIGS = {
+    "not-utf8.yaml": (b"depth: 2\n# r\xe9glages\n", r"not-utf8\.yaml:2: not UTF-8 text \(byte 0xe9"),
+    "not-utf8.json": (b'{"depth": 2, "x": "\xff"}', r"not-utf8\.json:1: not UTF-8 text \(byte 0xff"),
+    "syntax.yaml": (b"depth: 2\nembed_dim: [64\nnum_heads: 2\n", r"syntax\.yaml:3: not valid YAML: "),
+    "syntax.json": (b'{"depth": 2,\n "embed_dim": }', r"syntax\.json:2: not valid JSON: Expecting value"),
+    "zero-heads.yaml": (b"num_heads: 0\n", r"zero-heads\.yaml: invalid VGGT config: num_heads must be positive"),
+    "zero-block.yaml": (b"aa_block_size: 0\n", r"invalid VGGT config: aa_block_size must be positive, got 0"),
+    "camera-heads.yaml": (b"camera_head: {num_heads: 0}\n", r"camera_head\.num_heads must be positive"),
+    "negative-features.yaml": (b"dense_head: {features: -8}\n", r"dense_head\.features must be positive, got -8"),
+    "nan-ratio.yaml": (b"mlp_ratio: .nan\n", r"nan-ratio\.yaml\.mlp_ratio: expected float, got nan"),
+    "number-keys.yaml": (b"1: 2\ndepthh: 3\n", r"number-keys\.yaml: unknown field\(s\) \['depthh', 1\]"),
+}
+
+
+@pytest.mark.parametrize("name", BAD_CONFIGS)
+def test_a_bad_backbone_config_file_is_one_line_naming_it(name, tmp_path):
+    content, pattern = BAD_CONFIGS[name]
+    path = tmp_path / name
+    path.write_bytes(content)
+    with pytest.raises(InputError, match=pattern) as info:
+        VGGTConfig.from_file(path)
+    assert len(str(info.value).splitlines()) == 1
+
+
+def test_infer_with_a_broken_config_file_is_one_line(tmp_path):
+    folder = tmp_path / "photos"
+    folder.mkdir()
+    cv2.imwrite(str(folder / "a.png"), np.zeros((56, 56, 3), np.uint8))
+    config = tmp_path / "mine.yaml"
+    config.write_bytes(b"depth: 2\nembed_dim: [64\nnum_heads: 2\n")
+    out = tmp_path / "p.npz"
+    result = cli(["infer", str(folder), "--config", str(config), "--size", "56", "--out", str(out)], cwd=tmp_path)
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert_one_line_error(result.stderr, f"{config}:3: not valid YAML")
+    assert len([line for line in result.stderr.splitlines() if line.strip()]) == 2  # the random-weights note too
+    assert not out.exists()

@@ -2,13 +2,16 @@
 
 The field names are those of the reference config schema (``shared/reference/README.md``): a config file
 written by the reference tooling loads here as it is, and every field it lacks takes the VGGT-1B value.
-Unknown fields are errors, so a typo in a recipe never silently falls back to a default.
+Unknown fields are errors, so a typo in a recipe never silently falls back to a default. A file that is not UTF-8,
+not valid JSON / YAML or holds an impossible value (a size or head count below one, a non-finite float) is an
+:class:`~vggt_ft.errors.InputError` of one line naming the file (and the line or field).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -16,6 +19,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
+
+from vggt_ft.errors import InputError, first_line
 
 # Package data (vggt_ft/configs links to the top-level configs/ in a checkout): found from any folder.
 PRESETS_DIR = Path(__file__).resolve().parents[1] / "configs" / "backbone"
@@ -95,7 +100,7 @@ class VGGTConfig:
     # construction
     @classmethod
     def from_dict(cls, data: dict[str, Any], *, source: str = "config") -> "VGGTConfig":
-        """Build from a (possibly nested) dict; unknown keys and wrong types raise ``ValueError``."""
+        """Build from a (possibly nested) dict; unknown keys and wrong types raise ``InputError`` (a ``ValueError``)."""
         return _from_dict(cls, data, source)
 
     @classmethod
@@ -104,13 +109,24 @@ class VGGTConfig:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"VGGT config file not found: {path}")
-        text = path.read_text()
+        raw = path.read_bytes()
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError as err:
+            line = raw[:err.start].count(b"\n") + 1
+            raise InputError(f"{path}:{line}: not UTF-8 text (byte 0x{raw[err.start]:02x} at byte {err.start}); "
+                             "config files are UTF-8") from None
         try:
             data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
-        except (json.JSONDecodeError, yaml.YAMLError) as err:
-            raise ValueError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'}: {err}") from err
+        except json.JSONDecodeError as err:
+            raise InputError(f"{path}:{err.lineno}: not valid JSON: {err.msg} (column {err.colno})") from None
+        except yaml.YAMLError as err:
+            mark = getattr(err, "problem_mark", None)
+            where = f"{path}:{mark.line + 1}" if mark is not None else str(path)
+            problem = getattr(err, "problem", None) or first_line(err)
+            raise InputError(f"{where}: not valid YAML: {problem}") from None
         if not isinstance(data, dict):
-            raise ValueError(f"{path}: expected a mapping of config fields, got {type(data).__name__}")
+            raise InputError(f"{path}: expected a mapping of config fields, got {type(data).__name__}")
         return cls.from_dict(data, source=str(path))
 
     @classmethod
@@ -118,7 +134,7 @@ class VGGTConfig:
         """A preset from ``configs/backbone/<name>.yaml`` (e.g. ``vggt-1b``, ``tiny``)."""
         path = PRESETS_DIR / f"{name}.yaml"
         if not path.is_file():
-            raise ValueError(f"unknown backbone preset {name!r}; available: {', '.join(available_presets())}")
+            raise InputError(f"unknown backbone preset {name!r}; available: {', '.join(available_presets())}")
         return cls.from_file(path)
 
     @classmethod
@@ -147,9 +163,24 @@ class VGGTConfig:
     def validate(self) -> None:
         def need(cond: bool, msg: str) -> None:
             if not cond:
-                raise ValueError(f"invalid VGGT config: {msg}")
+                raise InputError(f"invalid VGGT config: {msg}")
 
-        need(self.patch_size > 0, f"patch_size must be positive, got {self.patch_size}")
+        # Sizes, depths and head counts below one would divide by zero here or make negative tensor shapes later.
+        for where, section in (("", self), ("patch_embed.", self.patch_embed), ("camera_head.", self.camera_head),
+                               ("dense_head.", self.dense_head), ("track_head.", self.track_head)):
+            for f in dataclasses.fields(section):
+                value = getattr(section, f.name)
+                if f.name in _MAY_BE_ZERO or isinstance(value, bool):
+                    continue
+                values = value if isinstance(value, list) and f.name != "intermediate_layer_idx" else [value]
+                if all(isinstance(v, int) for v in values):
+                    need(all(v > 0 for v in values), f"{where}{f.name} must be positive, got {value}")
+                elif isinstance(value, float):
+                    need(math.isfinite(value), f"{where}{f.name} must be finite, got {value}")
+        need(self.num_register_tokens >= 0 and self.patch_embed.num_register_tokens >= 0,
+             "num_register_tokens must be >= 0")
+        need(self.mlp_ratio > 0 and self.patch_embed.mlp_ratio > 0 and self.camera_head.mlp_ratio > 0,
+             "mlp_ratio must be positive")
         need(self.img_size % self.patch_size == 0, f"img_size {self.img_size} is not a multiple of patch_size {self.patch_size}")
         need(self.embed_dim % self.num_heads == 0, f"embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}")
         need(self.depth > 0 and self.depth % self.aa_block_size == 0,
@@ -178,20 +209,27 @@ class VGGTConfig:
         need((3 * th.features + 4) % 4 == 0, f"track_head.features={th.features} gives an odd sin-cos split")
 
 
+# Int fields where 0 is a valid setting (no register tokens, no camera trunk blocks).
+_MAY_BE_ZERO = ("num_register_tokens", "trunk_depth", "intermediate_layer_idx")
+
+
 def available_presets() -> list[str]:
     return sorted(p.stem for p in PRESETS_DIR.glob("*.yaml"))
 
 
 def _from_dict(cls: type, data: dict[str, Any], where: str):
     if not isinstance(data, dict):
-        raise ValueError(f"{where}: expected a mapping for {cls.__name__}, got {type(data).__name__}")
+        raise InputError(f"{where}: expected a mapping for {cls.__name__}, got {type(data).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
+    unknown = sorted(set(data) - set(fields), key=repr)  # YAML keys may be numbers too
     if unknown:
-        raise ValueError(f"{where}: unknown field(s) {unknown} for {cls.__name__}; known: {sorted(fields)}")
+        raise InputError(f"{where}: unknown field(s) {unknown} for {cls.__name__}; known: {sorted(fields)}")
     hints = typing.get_type_hints(cls)
     kwargs = {name: _coerce(hints[name], value, f"{where}.{name}") for name, value in data.items()}
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except InputError as err:  # VGGTConfig.validate, which does not know the file
+        raise InputError(f"{where}: {err}") from None
 
 
 def _coerce(tp: Any, value: Any, where: str) -> Any:
@@ -201,11 +239,11 @@ def _coerce(tp: Any, value: Any, where: str) -> Any:
         return _from_dict(tp, value, where)
     if origin is Literal:
         if value not in typing.get_args(tp):
-            raise ValueError(f"{where}: expected one of {list(typing.get_args(tp))}, got {value!r}")
+            raise InputError(f"{where}: expected one of {list(typing.get_args(tp))}, got {value!r}")
         return value
     if origin is list:
         if not isinstance(value, (list, tuple)):
-            raise ValueError(f"{where}: expected a list, got {value!r}")
+            raise InputError(f"{where}: expected a list, got {value!r}")
         (item,) = typing.get_args(tp)
         return [_coerce(item, v, f"{where}[{i}]") for i, v in enumerate(value)]
     if origin in (typing.Union, types.UnionType):
@@ -215,10 +253,10 @@ def _coerce(tp: Any, value: Any, where: str) -> Any:
     elif tp is int:
         ok = isinstance(value, int) and not isinstance(value, bool)
     elif tp is float:
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
         value = float(value) if ok else value
     else:
         ok = isinstance(value, tp)
     if not ok:
-        raise ValueError(f"{where}: expected {getattr(tp, '__name__', tp)}, got {value!r}")
+        raise InputError(f"{where}: expected {getattr(tp, '__name__', tp)}, got {value!r}")
     return value
