@@ -132,14 +132,34 @@ def check_state_dict_fits(state_dict: dict, module: torch.nn.Module, source: str
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
-    """``torch.save`` through a temporary file in the target folder and an atomic rename (no partial files)."""
+    """``torch.save`` through a temporary file in the target folder and an atomic rename (no partial files).
+
+    A write that fails in the operating system (a full disk, a file size limit, permissions) raises
+    :class:`~vggt_ft.errors.OutputError` naming ``path`` and the cause; the file already at ``path`` is kept.
+    """
+    from vggt_ft.errors import OutputError, VggtFtError, first_line
+
     def write(tmp: str) -> None:
         with open(tmp, "wb") as f:
             torch.save(obj, f)
             f.flush()
             os.fsync(f.fileno())
 
-    atomic_write(path, write)
+    try:
+        atomic_write(path, write)
+    except (OSError, RuntimeError) as err:
+        if isinstance(err, VggtFtError):
+            raise
+        # torch.save's writer turns the file's OSError into "RuntimeError: ... unexpected pos", keeping the
+        # OSError only as the context.
+        cause: BaseException | None = err
+        while cause is not None and not isinstance(cause, OSError):
+            cause = cause.__cause__ or cause.__context__
+        if cause is None:
+            raise
+        kept = f"; the previous {Path(path).name} is kept" if Path(path).is_file() else ""
+        raise OutputError(f"{path}: could not write the checkpoint: {cause.strerror or first_line(cause)}{kept}"
+                          ) from err
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -150,11 +170,14 @@ class AtomicCheckpointIO(TorchCheckpointIO):
     """
 
     def save_checkpoint(self, checkpoint: dict, path, storage_options: Any | None = None) -> None:
+        """Write ``checkpoint`` to ``path`` atomically (:func:`atomic_torch_save`: a full disk raises
+        :class:`~vggt_ft.errors.OutputError` naming the file and keeps the previous one)."""
         if storage_options is not None:
             raise TypeError("AtomicCheckpointIO takes no storage_options")
         if "://" in str(path) and not str(path).startswith("file://"):
             return super().save_checkpoint(checkpoint, path, storage_options)
-        atomic_torch_save(checkpoint, path)
+        # A file:// URL is a local path: written as given it would land under a folder named "file:".
+        atomic_torch_save(checkpoint, str(path).removeprefix("file://"))
 
     def load_checkpoint(self, path, map_location: Any | None = None, weights_only: bool | None = None) -> dict:
         if "://" in str(path) and not str(path).startswith("file://"):
