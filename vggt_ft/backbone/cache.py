@@ -23,10 +23,19 @@ safetensors' memory map. DDP ranks share the folder: each writes the entries of 
 of the data); a name is a content hash, so two ranks writing one name write the same bytes and ``os.replace``
 keeps one. A run killed mid-epoch keeps every entry written so far, so a resumed run recomputes nothing it did.
 
+Integrity: an entry's header holds its key and a checksum (xxh3-128, or BLAKE2b-128 where ``xxhash`` is not
+installed) over the key, the stored dtypes and each tensor's name, dtype, shape and bytes. An entry whose bytes
+changed after it was written (another entry's data under its header, a flipped bit) is treated as a truncated or
+unreadable one is: said once, recomputed and rewritten, never used. The checksum guards against damage, not against
+someone who rewrites it as well: a cache folder is trusted as far as whoever writes to it.
+
 Storage dtype: ``float32`` (exact: outputs equal the uncached ones bit for bit), ``float16`` or ``bfloat16`` (half
 the bytes; ``benchmarks/feature_cache.py`` prints the error). Values are rounded to the storage dtype also on a
 miss, so every epoch sees the same features whether they came from disk or not. ``max_bytes`` bounds the folder
-(split evenly among DDP ranks): past it nothing new is written (said once) and misses are computed each time.
+(split evenly among DDP ranks): past it nothing new is written (said once) and misses are computed each time. A
+full disk (or a file size limit) while writing an entry is said once, naming the file and the reason, and training
+goes on the same way, writing nothing more; ``vggt-ft cache warm``, whose whole job is to write them, fails with
+that message instead (:attr:`FeatureCache.must_write`). Either way no partial entry is left.
 
 Tools (``vggt-ft cache``): ``info DIR`` lists the namespaces (:func:`cache_info`: what each was keyed on, entries,
 bytes), ``clean DIR`` removes whole namespaces and killed writes' temporaries (:func:`clean_cache`; only files of
@@ -35,8 +44,10 @@ this layout are ever deleted), ``warm RECIPE ...`` fills a recipe's cache before
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
+import os
 import re
 import sys
 import warnings
@@ -49,10 +60,12 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
+from vggt_ft.errors import OutputError, first_line
 from vggt_ft.io import (parse_temporary, remove_stale_temporaries, save_safetensors_atomic, temporary_is_stale,
                          write_text_atomic)
 
-FORMAT_VERSION = 1
+# 2: entries hold a checksum of their data (format-1 entries, without one, are in other namespaces: they miss).
+FORMAT_VERSION = 2
 STORAGE_DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
 _SUFFIX = ".safetensors"
 
@@ -117,6 +130,73 @@ def compute_context(device: torch.device) -> dict:
     return context
 
 
+def _checksums() -> dict[str, Callable]:
+    """The data checksums an entry may name, the one new entries get first."""
+    # xxh3 first: it is many times faster than BLAKE2b (benchmarks/feature_cache.py --checksum prints both), and an
+    # entry of VGGT-1B's layers is hashed on every read.
+    found: dict[str, Callable] = {}
+    try:
+        import xxhash  # wandb requires it; absent, entries get BLAKE2b and xxh3 ones are recomputed
+    except ImportError:
+        pass
+    else:
+        found["xxh3_128"] = xxhash.xxh3_128
+    found["blake2b_128"] = lambda: hashlib.blake2b(digest_size=16)
+    return found
+
+
+CHECKSUMS = _checksums()
+
+
+def entry_checksum(key: str, dtypes: str, tensors: dict[str, Tensor], algorithm: str | None = None) -> str:
+    """``"<algorithm>:<hex digest>"`` of an entry: its key, its ``dtypes`` metadata and each tensor (sorted by
+    name) as stored, name, dtype, shape and bytes; ``algorithm`` (one of :data:`CHECKSUMS`) defaults to the first."""
+    algorithm = algorithm or next(iter(CHECKSUMS))
+    digest = CHECKSUMS[algorithm]()
+    digest.update(f"{key}|{dtypes}|".encode())
+    for name in sorted(tensors):
+        digest.update(name.encode() + b"|" + _describe(tensors[name]))
+        digest.update(_tensor_bytes(tensors[name]))
+    return f"{algorithm}:{digest.hexdigest()}"
+
+
+def _verify(key: str, meta: dict, tensors: dict[str, Tensor]) -> None:
+    """Raise ``ValueError`` unless ``tensors`` (as read) match the checksum in the entry's header."""
+    recorded = meta.get("checksum")
+    if not isinstance(recorded, str) or ":" not in recorded:
+        raise ValueError("its header holds no checksum of its data")
+    algorithm = recorded.split(":", 1)[0]
+    if algorithm not in CHECKSUMS:
+        raise ValueError(f"its checksum is {algorithm}, which this install cannot compute (known: "
+                         f"{', '.join(CHECKSUMS)})")
+    if entry_checksum(key, meta.get("dtypes", ""), tensors, algorithm) != recorded:
+        raise ValueError(f"its data do not match the {algorithm} checksum in its header (changed after it was "
+                         "written)")
+
+
+# A write failing with one of these will fail for every later entry too: the cache stops writing.
+_DISK_FULL = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+
+
+def _os_error(err: BaseException) -> OSError | None:
+    """The operating system's error behind a failed write, else ``None``: ``err`` itself, or the one safetensors'
+    Rust writer reports only as text (``"... I/O error: No space left on device (os error 28)"``)."""
+    if isinstance(err, OSError):
+        return err
+    from safetensors import SafetensorError
+
+    found = re.search(r"\(os error (\d+)\)", str(err)) if isinstance(err, SafetensorError) else None
+    if found is None:
+        return None
+    code = int(found.group(1))
+    return OSError(code, os.strerror(code))
+
+
+def _reason(err: OSError) -> str:
+    name = errno.errorcode.get(err.errno) if err.errno is not None else None
+    return (err.strerror or first_line(err)) + (f" ({name})" if name else "")
+
+
 def _world() -> tuple[int, int]:
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         return torch.distributed.get_world_size(), torch.distributed.get_rank()
@@ -131,6 +211,10 @@ class FeatureCache:
         directory: the cache folder (created).
         dtype: storage dtype, ``float32``, ``float16`` or ``bfloat16``.
         max_bytes: bound on the folder's size in bytes, shared evenly by DDP ranks (``None``: none).
+
+    ``must_write``: ``False`` (training): a full disk while writing is warned about once and the cache writes no
+    more; ``True`` (set by :func:`warm`): it raises :class:`~vggt_ft.errors.OutputError`. Other write failures
+    (permissions, I/O errors) raise it either way.
     """
 
     def __init__(self, directory: str | Path, dtype: str = "float32", max_bytes: int | None = None) -> None:
@@ -147,6 +231,8 @@ class FeatureCache:
         self._budget: int | None = None  # this rank's bytes left to write, set at the first write
         self._full_said = False
         self._bad_said = False
+        self._disk_full = False
+        self.must_write = False
         self.hits = self.misses = self.written = self.bytes_written = 0
         self.epoch_hits = self.epoch_misses = 0
 
@@ -170,10 +256,14 @@ class FeatureCache:
         digest = hashlib.sha256(text.encode()).hexdigest()
         if digest not in self._namespaces:
             folder = self.directory / digest[:16]
-            folder.mkdir(parents=True, exist_ok=True)
-            remove_stale_temporaries(folder)  # left by a writer killed mid-entry
-            if not (folder / "info.json").is_file():
-                write_text_atomic(folder / "info.json", text + "\n")
+            info = folder / "info.json"
+            try:
+                folder.mkdir(parents=True, exist_ok=True)
+                remove_stale_temporaries(folder)  # left by a writer killed mid-entry
+                if not info.is_file() and not self._disk_full:
+                    write_text_atomic(info, text + "\n")
+            except OSError as err:
+                self._write_failed(info, err)
             self._namespaces[digest] = folder
         return digest, self._namespaces[digest]
 
@@ -193,16 +283,24 @@ class FeatureCache:
                 if meta.get("key") != key or sorted(f.keys()) != sorted(names):
                     raise ValueError(f"holds key {meta.get('key')} with {sorted(f.keys())}, expected {key} with "
                                      f"{sorted(names)}")
-                dtypes = json.loads(meta["dtypes"])
-                return {n: f.get_tensor(n).to(getattr(torch, dtypes[n])) for n in names}
+                stored = {n: f.get_tensor(n) for n in names}
+            _verify(key, meta, stored)
+            dtypes = json.loads(meta["dtypes"])
+            wanted = {n: getattr(torch, str(dtypes[n]), None) for n in names}
+            odd = sorted(n for n, d in wanted.items() if not isinstance(d, torch.dtype))
+            if odd:
+                raise ValueError(f"its dtypes metadata names no torch dtype for {odd}")
+            return {n: stored[n].to(wanted[n]) for n in names}
         except Exception as err:  # noqa: BLE001 - a damaged entry is recomputed and rewritten
             if not self._bad_said:
-                warnings.warn(f"feature cache: {path} is unreadable ({type(err).__name__}: {err}); recomputing it "
-                              "(said once)", stacklevel=3)
+                warnings.warn(f"feature cache: {path} is unreadable or damaged ({type(err).__name__}: {err}); "
+                              "recomputing and rewriting it (said once)", stacklevel=3)
                 self._bad_said = True
             return None
 
     def _room_for(self, nbytes: int) -> bool:
+        if self._disk_full:
+            return False
         if self.max_bytes is None:
             return True
         if self._budget is None:
@@ -221,13 +319,36 @@ class FeatureCache:
         nbytes = sum(t.numel() * t.element_size() for t in tensors.values())
         if not self._room_for(nbytes):
             return
-        meta = {"key": key, "format": str(FORMAT_VERSION), "dtypes": json.dumps(dtypes)}
-        save_safetensors_atomic(path, {n: t.cpu() for n, t in tensors.items()}, metadata=meta)
+        tensors = {n: t.detach().cpu().contiguous() for n, t in tensors.items()}
+        dtypes_text = json.dumps(dtypes)
+        meta = {"key": key, "format": str(FORMAT_VERSION), "dtypes": dtypes_text,
+                "checksum": entry_checksum(key, dtypes_text, tensors)}
+        try:
+            save_safetensors_atomic(path, tensors, metadata=meta)  # atomic_write removes its temporary on error
+        except Exception as err:  # noqa: BLE001 - safetensors reports the OS error as its own type
+            self._write_failed(path, err)
+            return
         size = path.stat().st_size
         self.written += 1
         self.bytes_written += size
         if self._budget is not None:
             self._budget -= size
+
+    def _write_failed(self, path: Path, err: BaseException) -> None:
+        """A write of ``path`` failed with ``err``: a full disk stops the cache's writes (said once) or, with
+        :attr:`must_write`, raises; any other OS error raises; anything else is not the disk's and propagates."""
+        cause = _os_error(err)
+        if cause is None:
+            raise err
+        full = cause.errno in _DISK_FULL
+        if full and not self.must_write:
+            self._disk_full = True
+            warnings.warn(f"feature cache: could not write {path}: {_reason(cause)}; no more entries are written "
+                          f"to {self.directory} in this run and samples not cached yet are computed every time "
+                          "(said once)", stacklevel=4)
+            return
+        hint = f"; free space under {self.directory} or set a smaller backbone.cache.max_bytes" if full else ""
+        raise OutputError(f"feature cache: could not write {path}: {_reason(cause)}{hint}") from err
 
     def _store(self, name: str, value: Tensor) -> Tensor:
         """``value`` rounded to the storage dtype (floating outputs only), checked to still be finite."""
@@ -419,15 +540,33 @@ def _scan_namespace(folder: Path) -> CachedNamespace:
         ns.problem = f"no {_INFO} (its writer was killed before writing it)"
         return ns
     try:
-        text = info.read_text()
-        ns.info = json.loads(text)
+        text = _read_info(info)
+        parsed = json.loads(text)
     except (OSError, UnicodeDecodeError, ValueError) as err:
         ns.problem = f"{_INFO} is unreadable ({type(err).__name__}: {err})"
         return ns
+    except RecursionError:  # json's C parser recurses once per level: [[[[...]]]] 100000 deep ends here
+        ns.problem = f"{_INFO} is unreadable (nested too deeply to parse; FeatureCache writes a flat object)"
+        return ns
+    if not isinstance(parsed, dict):
+        ns.problem = f"{_INFO} is unreadable (a JSON {type(parsed).__name__}, expected an object)"
+        return ns
+    ns.info = parsed
     # FeatureCache.namespace names the folder by the SHA-256 of info.json's text (without its final newline).
     if hashlib.sha256(text.removesuffix("\n").encode()).hexdigest()[:16] != folder.name:
         ns.problem = f"{_INFO} does not hash to the folder's name (edited by hand?)"
     return ns
+
+
+_INFO_MAX_BYTES = 1 << 20  # FeatureCache writes a few KB; a larger file is not its and is not read into memory
+
+
+def _read_info(path: Path) -> str:
+    with path.open("rb") as f:
+        data = f.read(_INFO_MAX_BYTES + 1)
+    if len(data) > _INFO_MAX_BYTES:
+        raise ValueError(f"larger than {_INFO_MAX_BYTES:,} bytes; FeatureCache writes a few KB")
+    return data.decode("utf-8")
 
 
 def _holds_namespaces(folder: Path) -> bool:
@@ -483,7 +622,11 @@ def _size(nbytes: int) -> str:
 
 def describe_namespace(info: dict) -> str:
     """A namespace's info.json in one line: what is cached, the storage dtype, the frozen weights' digests, the
-    architecture, and what computed it."""
+    architecture, and what computed it. A field of another type than FeatureCache writes reads as missing ("?")."""
+    def mapping(value) -> dict:
+        return value if isinstance(value, dict) else {}
+
+    info = mapping(info)
     kind, layers = info.get("kind"), info.get("layers")
     if kind == "tokens":
         what = f"aggregated layers {layers}"
@@ -491,15 +634,16 @@ def describe_namespace(info: dict) -> str:
         what = "dense track features (frozen DPT output)" + (f" and layers {layers}" if layers else "")
     else:
         what = f"kind {kind!r}, layers {layers}"
-    config = info.get("config") or {}
+    config = mapping(info.get("config"))
     arch = ", ".join(f"{k} {config[k]}" for k in ("depth", "embed_dim", "num_heads", "patch_size") if k in config)
-    compute = info.get("compute") or {}
-    where = compute.get("device_name") or compute.get("device", "?")
+    compute = mapping(info.get("compute"))
+    where = str(compute.get("device_name") or compute.get("device", "?"))
     if compute.get("cpu_capability"):
         where += f" ({compute['cpu_capability']})"
     if "tf32" in compute:
         where += f", tf32 {compute['tf32']}"
-    weights = " ".join(str(w)[:12] for w in info.get("weights") or [])
+    weights = info.get("weights")
+    weights = " ".join(str(w)[:12] for w in weights) if isinstance(weights, list) else ""
     return (f"{what}, {info.get('storage_dtype', '?')}; weights sha256 {weights or '?'}; config: {arch or '?'}; "
             f"computed on {where}, autocast {compute.get('autocast') or 'off'}, matmul precision "
             f"{compute.get('float32_matmul_precision', '?')}, torch {compute.get('torch', '?')}; "
@@ -645,24 +789,30 @@ def warm(cache: FeatureCache, passes: Sequence[tuple[str, Iterable, int | None]]
     """Fill ``cache`` before training: ``step(batch, stage)`` (the task's forward on a batch, which reads or
     computes its backbone outputs through ``cache``) on the first ``count`` batches of each ``(stage, batches,
     count)`` pass (``None``: all), with a progress bar on stderr. Returns a line per pass: lookups computed (and how many were
-    written, in bytes), read back."""
+    written, in bytes), read back. An entry that cannot be written (a full disk) raises
+    :class:`~vggt_ft.errors.OutputError` naming it (:attr:`FeatureCache.must_write`)."""
     import itertools
 
     from tqdm.auto import tqdm
 
     lines = []
-    for stage, batches, count in passes:
-        hits, misses, written, nbytes = cache.hits, cache.misses, cache.written, cache.bytes_written
-        done = 0
-        with tqdm(total=count, desc=f"warming the feature cache ({stage})", unit="batch", file=sys.stderr) as bar:
-            for batch in itertools.islice(batches, count):
-                step(batch, stage)
-                done += 1
-                bar.update(1)
-                bar.set_postfix(computed=cache.misses - misses, cached=cache.hits - hits, refresh=False)
-        lines.append(f"{stage}: {done} batches, {cache.misses - misses} samples computed "
-                     f"({cache.written - written} entries written, {_size(cache.bytes_written - nbytes)}), "
-                     f"{cache.hits - hits} already cached")
+    must_write, cache.must_write = cache.must_write, True
+    try:
+        for stage, batches, count in passes:
+            hits, misses, written, nbytes = cache.hits, cache.misses, cache.written, cache.bytes_written
+            done = 0
+            with tqdm(total=count, desc=f"warming the feature cache ({stage})", unit="batch",
+                      file=sys.stderr) as bar:
+                for batch in itertools.islice(batches, count):
+                    step(batch, stage)
+                    done += 1
+                    bar.update(1)
+                    bar.set_postfix(computed=cache.misses - misses, cached=cache.hits - hits, refresh=False)
+            lines.append(f"{stage}: {done} batches, {cache.misses - misses} samples computed "
+                         f"({cache.written - written} entries written, {_size(cache.bytes_written - nbytes)}), "
+                         f"{cache.hits - hits} already cached")
+    finally:
+        cache.must_write = must_write
     if any(count != 0 for _, _, count in passes) and not cache.hits + cache.misses:
         raise ValueError("the task never read its backbone through the feature cache: nothing was warmed")
     return lines
