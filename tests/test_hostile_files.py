@@ -25,6 +25,7 @@ from test_colmap import S, _model_data, _write_binary, _write_scene, _write_text
 from test_hostile_inputs import assert_one_line_error, cli
 from test_recipes import fast_overrides
 from test_scannetpp import SCENE, _write_dataset
+from test_scene_outputs import _scene as _prediction_arrays
 from vggt_ft.backbone import VGGTConfig, load_and_preprocess_images
 from vggt_ft.data.colmap import ColmapScenes, read_cameras, read_images, read_points3d
 from vggt_ft.data.scannetpp import ScanNetPPDslrScenes
@@ -40,6 +41,8 @@ from vggt_ft.images import (
     read_rgb,
     set_max_image_pixels,
 )
+from vggt_ft.io import save_npz_atomic
+from vggt_ft.viewer import load_scene
 
 PY = sys.executable
 
@@ -110,7 +113,8 @@ def test_an_oversized_image_is_refused_before_decoding(fmt, reader, tmp_path):
     # 1.5 GB of address space: the imports fit, a decode of the claimed size does not.
     script = (f"import resource\nresource.setrlimit(resource.RLIMIT_AS, (3 << 29, 3 << 29))\n"
               f"from {module} import {reader}\nfrom vggt_ft.errors import InputError\n"
-              f"try:\n    {reader}({str(path)!r})\nexcept InputError as err:\n    print(err)\n    raise SystemExit(3)\n")
+              f"try:\n    {reader}({str(path)!r})\nexcept InputError as err:\n"
+              "    print(err)\n    raise SystemExit(3)\n")
     result = subprocess.run([PY, "-c", script], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert result.returncode == 3, result.stderr[-2000:]
     message = result.stdout.strip()
@@ -424,3 +428,58 @@ def test_infer_with_a_broken_config_file_is_one_line(tmp_path):
     assert_one_line_error(result.stderr, f"{config}:3: not valid YAML")
     assert len([line for line in result.stderr.splitlines() if line.strip()]) == 2  # the random-weights note too
     assert not out.exists()
+
+
+# -- prediction files for `vggt-ft view` --------------------------------------------------------------------------
+def _set(key, value, points_from="depth"):
+    def edit(arrays):
+        arrays[key] = value(arrays[key]) if callable(value) else value
+    return edit, points_from
+
+
+# (edit, points_from, what the error names); the file is a 2-frame 12 x 16 prediction of `vggt-ft infer`.
+BAD_PREDICTIONS = {
+    "1d-world-points": (*_set("world_points", np.ones(12, np.float32), "point_map"),
+                        r"world_points must be \[S, H, W, 3\], got \[12\]"),
+    "world-points-no-xyz": (*_set("world_points", lambda a: a[..., :2]),
+                            r"world_points must be \[S, H, W, 3\], got \[2, 12, 16, 2\]"),
+    "empty-world-points": (*_set("world_points", np.ones((0, 12, 16, 3), np.float32)),
+                           r"world_points \[S, H, W, 3\] is empty \(\[0, 12, 16, 3\]\)"),
+    "text-world-points": (*_set("world_points", np.full((2, 12, 16, 3), "x")),
+                          r"world_points has dtype <U1, expected real numbers \[S, H, W, 3\]"),
+    "conf-shape": (*_set("world_points_conf", np.ones((2, 12), np.float32), "point_map"),
+                   r"world_points_conf must be \[S, H, W\] \(or \[S, H, W, 1\]\) = \[2, 12, 16\], got \[2, 12\]"),
+    "depth-conf-shape": (*_set("depth_conf", np.ones((2, 16, 12), np.float32)),
+                         r"depth_conf must be .* = \[2, 12, 16\], got \[2, 16, 12\]"),
+    "depth-shape": (*_set("depth", np.ones((2, 12, 15), np.float32)), r"depth must be .*, got \[2, 12, 15\]"),
+    "nan-extrinsics": (*_set("extrinsics", lambda a: np.where(np.eye(3, 4, dtype=bool), np.nan, a)),
+                       r"extrinsics \[S, 3, 4\] has non-finite values"),
+    "inf-intrinsics": (*_set("intrinsics", lambda a: a + np.inf), r"intrinsics \[S, 3, 3\] has non-finite"),
+    "complex-intrinsics": (*_set("intrinsics", lambda a: a.astype(np.complex64)),
+                           r"intrinsics has dtype complex64, expected real numbers"),
+    "images-shape": (*_set("images", lambda a: a[:, :, :6]), r"images must be \[S, 3, H, W\].*, got \[2, 3, 6, 16\]"),
+    "colors-dtype": (*_set("colors", np.zeros((2, 12, 16, 3), np.float32)),
+                     r"colors has dtype float32, expected uint8 \[S, H, W, 3\]"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_PREDICTIONS)
+def test_a_bad_prediction_file_names_the_key_and_the_shapes(case, tmp_path):
+    edit, points_from, pattern = BAD_PREDICTIONS[case]
+    arrays = {k: v.numpy() for k, v in _prediction_arrays().items()}
+    arrays.setdefault("colors", None)
+    edit(arrays)
+    arrays = {k: v for k, v in arrays.items() if v is not None}
+    path = tmp_path / "scene.npz"
+    save_npz_atomic(path, arrays)
+    with pytest.raises(InputError, match=pattern) as info:
+        load_scene(path, points_from=points_from)
+    assert str(info.value).startswith(f"{path}: ") and len(str(info.value).splitlines()) == 1
+
+
+def test_view_of_a_1d_world_points_file_is_one_line(tmp_path):
+    path = tmp_path / "flat.npz"
+    save_npz_atomic(path, {"world_points": np.ones(12, np.float32), "world_points_conf": np.ones(4, np.float32)})
+    result = cli(["view", str(path), "--port", "8765"], cwd=tmp_path, timeout=120)
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert_one_line_error(result.stderr, str(path), "world_points must be [S, H, W, 3], got [12]")

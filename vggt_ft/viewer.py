@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vggt_ft.errors import InputError
 from vggt_ft.scene_outputs import (camera_centres, depth_points, drop_channel, frustum_colors, images_to_uint8,
                                    subsample)
 
@@ -53,12 +54,12 @@ def find_scenes(path: str | Path) -> list[Path]:
     path = Path(path)
     if path.is_file():
         if path.suffix != ".npz":
-            raise ValueError(f"{path}: not an .npz (give an .npz of `vggt-ft infer` or a predictions folder)")
+            raise InputError(f"{path}: not an .npz (give an .npz of `vggt-ft infer` or a predictions folder)")
         return [path]
     if path.is_dir():
         scenes = sorted(path.glob("*.npz"))
         if not scenes:
-            raise ValueError(f"{path}: no .npz files in this folder (`vggt-ft predict` writes them into "
+            raise InputError(f"{path}: no .npz files in this folder (`vggt-ft predict` writes them into "
                              "<run folder>/predictions)")
         return scenes
     raise FileNotFoundError(f"{path}: no such file or folder")
@@ -67,38 +68,60 @@ def find_scenes(path: str | Path) -> list[Path]:
 def _need(data, path: Path, *keys: str) -> None:
     missing = [k for k in keys if k not in data]
     if missing:
-        raise ValueError(f"{path}: has no {', '.join(missing)} (it has {', '.join(sorted(data))}); is it a "
+        raise InputError(f"{path}: has no {', '.join(missing)} (it has {', '.join(sorted(data))}); is it a "
                          "`vggt-ft infer` / `vggt-ft predict` output?")
 
 
-def _shape(path: Path, key: str, value: np.ndarray, expected: tuple, layout: str) -> None:
-    if value.shape != expected:
-        raise ValueError(f"{path}: {key} must be {layout} = {list(expected)}, got {list(value.shape)}")
+def _array(path: Path, data: dict, key: str, expected: tuple, layout: str, *, kind: str = "number",
+           finite: bool = False, squeeze: bool = False) -> np.ndarray:
+    """``data[key]`` checked before use: ``expected`` sizes (``None``: any size of at least one), ``kind``
+    ``"number"`` (real numbers or bools) or ``"bool"``, every value finite if ``finite``; ``squeeze`` drops a
+    trailing channel of one first. An InputError naming the file, the key, the shape found and the one expected."""
+    value = data[key]
+    if squeeze:
+        value = drop_channel(value)
+    ok_type = value.dtype == np.bool_ if kind == "bool" else (
+        np.issubdtype(value.dtype, np.number) or value.dtype == np.bool_) and not np.iscomplexobj(value)
+    if not ok_type:
+        wanted = "bool" if kind == "bool" else "real numbers"
+        raise InputError(f"{path}: {key} has dtype {value.dtype}, expected {wanted} {layout}")
+    if value.ndim != len(expected) or any(e is not None and e != n for e, n in zip(expected, value.shape)):
+        known = "" if None in expected else f" = {list(expected)}"
+        raise InputError(f"{path}: {key} must be {layout}{known}, got {list(value.shape)}")
+    if 0 in value.shape:
+        raise InputError(f"{path}: {key} {layout} is empty ({list(value.shape)}), expected sizes of at least 1")
+    if finite and not np.isfinite(value).all():
+        raise InputError(f"{path}: {key} {layout} has non-finite values (NaN or infinity), expected finite ones")
+    return value
 
 
 def load_scene(path: str | Path, points_from: str = "depth") -> ViewScene:
     """Read one prediction ``.npz`` (``vggt-ft infer``, or the geometry / fisheye / dynamic writers) into a
-    :class:`ViewScene`; ``points_from`` ``"depth"`` falls back to the point map where the file has no depth."""
+    :class:`ViewScene`; ``points_from`` ``"depth"`` falls back to the point map where the file has no depth.
+
+    Every array is checked before use (shape against the others, real numbers, cameras finite): an
+    :class:`~vggt_ft.errors.InputError` naming the file, the key, the shape found and the layout expected."""
     if points_from not in POINTS_FROM:
-        raise ValueError(f"points_from must be one of {POINTS_FROM}, got {points_from!r}")
+        raise InputError(f"points_from must be one of {POINTS_FROM}, got {points_from!r}")
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as npz:
             data = {k: npz[k] for k in npz.files}
-    except (OSError, ValueError) as err:
-        raise ValueError(f"{path}: cannot be read as an .npz: {err}") from None
+    except (OSError, ValueError, EOFError) as err:
+        raise InputError(f"{path}: cannot be read as an .npz: {err}") from None
     has_cameras = "extrinsics" in data and "intrinsics" in data
     if "world_points" in data:
-        S, H, W = data["world_points"].shape[:3]
+        S, H, W = _array(path, data, "world_points", (None, None, None, 3), "[S, H, W, 3]").shape[:3]
     elif "depth" in data:
-        S, H, W = drop_channel(data["depth"]).shape
+        S, H, W = _array(path, data, "depth", (None, None, None), "[S, H, W] (or [S, H, W, 1])", squeeze=True).shape
     elif "ray_depth" in data:
-        S, H, W = data["ray_depth"].shape
+        S, H, W = _array(path, data, "ray_depth", (None, None, None), "[S, H, W]").shape
     else:
-        raise ValueError(f"{path}: has no world_points, depth or ray_depth (it has {', '.join(sorted(data))})")
+        raise InputError(f"{path}: has no world_points, depth or ray_depth (it has {', '.join(sorted(data))})")
+    frames = (S, H, W)
     if has_cameras:
-        _shape(path, "extrinsics", data["extrinsics"], (S, 3, 4), "[S, 3, 4]")
-        _shape(path, "intrinsics", data["intrinsics"], (S, 3, 3), "[S, 3, 3]")
+        _array(path, data, "extrinsics", (S, 3, 4), "[S, 3, 4]", finite=True)
+        _array(path, data, "intrinsics", (S, 3, 3), "[S, 3, 3]", finite=True)
     extrinsics = data["extrinsics"].astype(np.float64) if has_cameras else None
 
     use_depth = points_from == "depth" and has_cameras and ("depth" in data or "ray_depth" in data)
@@ -108,34 +131,43 @@ def load_scene(path: str | Path, points_from: str = "depth") -> ViewScene:
         from vggt_ft.cameras import KannalaBrandt
 
         _need(data, path, "distortion", "ray_depth_conf")
-        rng = data["ray_depth"].astype(np.float64)
-        _shape(path, "ray_depth", rng, (S, H, W), "[S, H, W]")
+        rng = _array(path, data, "ray_depth", frames, "[S, H, W]").astype(np.float64)
+        distortion = _array(path, data, "distortion", (S, 4), "[S, 4]", finite=True)
         lens = KannalaBrandt.from_matrix(torch.from_numpy(data["intrinsics"]).double(),
-                                         torch.from_numpy(data["distortion"]).double())
+                                         torch.from_numpy(distortion).double())
         rays, has_ray = (x.numpy() for x in lens.rays(H, W))
         R, t = extrinsics[:, :, :3], extrinsics[:, :, 3]
         points = np.einsum("sji,shwj->shwi", R, rng[..., None] * rays - t[:, None, None, :])  # R^T (p - t)
-        conf = data["ray_depth_conf"]
-        valid = has_ray & (rng > 0) & data.get("ray_valid", np.ones((S, H, W), bool))
+        conf = _array(path, data, "ray_depth_conf", frames, "[S, H, W] (or [S, H, W, 1])", squeeze=True)
+        ray_valid = (_array(path, data, "ray_valid", frames, "[S, H, W]", kind="bool") if "ray_valid" in data
+                     else np.ones(frames, bool))
+        valid = has_ray & (rng > 0) & ray_valid
     elif use_depth:
         _need(data, path, "depth_conf")
-        depth = drop_channel(data["depth"])
-        _shape(path, "depth", depth, (S, H, W), "[S, H, W] (or [S, H, W, 1])")
+        depth = _array(path, data, "depth", frames, "[S, H, W] (or [S, H, W, 1])", squeeze=True)
         points = depth_points(depth, data["extrinsics"], data["intrinsics"])
-        conf, valid = data["depth_conf"], depth > 0
+        conf = _array(path, data, "depth_conf", frames, "[S, H, W] (or [S, H, W, 1])", squeeze=True)
+        valid = depth > 0
     else:
         _need(data, path, "world_points", "world_points_conf")
-        points, conf, valid = data["world_points"], data["world_points_conf"], np.ones((S, H, W), bool)
-    conf = drop_channel(np.asarray(conf, np.float32))
-    _shape(path, "confidence", conf, (S, H, W), "[S, H, W]")
+        points = _array(path, data, "world_points", (*frames, 3), "[S, H, W, 3]")
+        conf = _array(path, data, "world_points_conf", frames, "[S, H, W] (or [S, H, W, 1])", squeeze=True)
+        valid = np.ones(frames, bool)
+    conf = np.asarray(conf, np.float32)
 
     if "colors" in data:
-        colors = images_to_uint8(np.asarray(data["colors"], np.uint8))
+        colors = _array(path, data, "colors", (*frames, 3), "[S, H, W, 3] uint8")
+        if colors.dtype != np.uint8:
+            raise InputError(f"{path}: colors has dtype {colors.dtype}, expected uint8 [S, H, W, 3]")
     elif "images" in data:
-        colors = images_to_uint8(data["images"])
+        images = data["images"]
+        if images.dtype == np.uint8:
+            colors = _array(path, data, "images", (*frames, 3), "[S, H, W, 3] uint8 (or [S, 3, H, W] in [0, 1])")
+        else:
+            colors = images_to_uint8(_array(path, data, "images", (S, 3, H, W),
+                                            "[S, 3, H, W] in [0, 1] (or [S, H, W, 3] uint8)"))
     else:
         colors = np.full((S, H, W, 3), 200, np.uint8)
-    _shape(path, "colors / images", colors, (S, H, W, 3), "[S, H, W, 3] (images [S, 3, H, W])")
     valid = valid & np.isfinite(points).all(-1) & np.isfinite(conf)
     return ViewScene(name=path.stem, points=np.asarray(points, np.float32), conf=conf, valid=valid, colors=colors,
                      extrinsics=extrinsics, intrinsics=data["intrinsics"].astype(np.float64) if has_cameras else None,
@@ -168,13 +200,13 @@ class Viewer:
         import viser
 
         if not paths:
-            raise ValueError("no scenes to show")
+            raise InputError("no scenes to show")
         if not 0 <= conf_percentile < 100:
-            raise ValueError(f"--conf-percentile must be in [0, 100), got {conf_percentile}")
+            raise InputError(f"--conf-percentile must be in [0, 100), got {conf_percentile}")
         if max_points < 1:
-            raise ValueError(f"--max-points must be >= 1, got {max_points}")
+            raise InputError(f"--max-points must be >= 1, got {max_points}")
         if points_from not in POINTS_FROM:
-            raise ValueError(f"points_from must be one of {POINTS_FROM}, got {points_from!r}")
+            raise InputError(f"points_from must be one of {POINTS_FROM}, got {points_from!r}")
         self.paths, self.max_points, self.points_from = list(paths), int(max_points), points_from
         first = load_scene(self.paths[0], points_from)  # a bad file fails before the server opens
         self.scene: ViewScene | None = None
