@@ -69,8 +69,8 @@ def test_npz_arrays_and_files_in_the_run_folder(tmp_path):
     run = tmp_path / "run"
     _write(writer, prediction, run)
     out = run / "predictions"
-    expected = {"kitchen.npz", "kitchen.mp4", "_a_b_c.npz", "_a_b_c.mp4"} | {
-        f"{scene}/points_{t:04d}.ply" for scene in ("kitchen", "_a_b_c") for t in range(3)}
+    expected = {"kitchen.npz", "kitchen.mp4", "%2E%2E%2Fa%20b%2Fc.npz", "%2E%2E%2Fa%20b%2Fc.mp4"} | {
+        f"{scene}/points_{t:04d}.ply" for scene in ("kitchen", "%2E%2E%2Fa%20b%2Fc") for t in range(3)}
     assert {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()} == expected
     assert [p.relative_to(out).as_posix() for p in writer.written][:5] == [
         "kitchen.npz", "kitchen/points_0000.ply", "kitchen/points_0001.ply", "kitchen/points_0002.ply",
@@ -83,7 +83,7 @@ def test_npz_arrays_and_files_in_the_run_folder(tmp_path):
               "world_points": (S, h, w, 3), "world_points_conf": (S, h, w), "dynamic_prob": (S, h, w),
               "dynamic_mask": (S, h, w), "colors": (S, h, w, 3)}
     dtypes = {"dynamic_mask": np.bool_, "colors": np.uint8}
-    for name, scene in (("kitchen", one), ("_a_b_c", two)):
+    for name, scene in (("kitchen", one), ("%2E%2E%2Fa%20b%2Fc", two)):
         data = np.load(out / f"{name}.npz")
         assert set(data.files) == set(NPZ_KEYS) | {"dynamic_mask", "colors"} == set(shapes)
         for key, shape in shapes.items():
@@ -95,7 +95,7 @@ def test_npz_arrays_and_files_in_the_run_folder(tmp_path):
         np.testing.assert_array_equal(data["colors"], colours)
         prob = scene["dynamic_prob"].numpy()
         np.testing.assert_array_equal(data["dynamic_mask"], np.nan_to_num(prob) > 0.5)
-    mask = np.load(out / "_a_b_c.npz")["dynamic_mask"]
+    mask = np.load(out / "%2E%2E%2Fa%20b%2Fc.npz")["dynamic_mask"]
     assert mask[0, 0, :3].tolist() == [False, False, True]  # strictly above; NaN is not dynamic
 
 

@@ -258,8 +258,8 @@ def test_npz_arrays_and_files_in_the_run_folder(tmp_path):
     run = tmp_path / "run"
     _write(writer, prediction, run)
     out = run / "predictions"
-    expected = {"kitchen.npz", "kitchen.ply", "_a_b_c.npz", "_a_b_c.ply"} | {
-        f"{scene}/rectified_{s:04d}.png" for scene in ("kitchen", "_a_b_c") for s in range(3)}
+    expected = {"kitchen.npz", "kitchen.ply", "%2E%2E%2Fa%20b%2Fc.npz", "%2E%2E%2Fa%20b%2Fc.ply"} | {
+        f"{scene}/rectified_{s:04d}.png" for scene in ("kitchen", "%2E%2E%2Fa%20b%2Fc") for s in range(3)}
     assert {str(p.relative_to(out)) for p in out.rglob("*") if p.is_file()} == expected
     assert [p.relative_to(out).as_posix() for p in writer.written][:2] == ["kitchen.npz", "kitchen.ply"]
     assert not _temporaries(tmp_path)

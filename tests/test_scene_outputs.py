@@ -76,9 +76,9 @@ def test_geometry_writer_files_in_the_run_folder(tmp_path):
     writer = GeometryPredictionWriter()  # output_dir None: <run folder>/predictions
     _write(writer, prediction, tmp_path / "run")
     out = tmp_path / "run" / "predictions"
-    expected = {f"{n}{suffix}" for n in ("kitchen", "_a_b_c") for suffix in (".npz", ".ply", "_cameras.ply", ".glb")}
-    expected |= {f"{n}/{kind}_{s:04d}.png" for n in ("kitchen", "_a_b_c") for kind in ("depth", "depth_conf")
-                 for s in range(S)}
+    names = ("kitchen", "%2E%2E%2Fa%20b%2Fc")  # "../a b/c" escaped: no separator, no dot
+    expected = {f"{n}{suffix}" for n in names for suffix in (".npz", ".ply", "_cameras.ply", ".glb")}
+    expected |= {f"{n}/{kind}_{s:04d}.png" for n in names for kind in ("depth", "depth_conf") for s in range(S)}
     assert {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()} == expected
     assert [p.relative_to(out).as_posix() for p in writer.written][:4] == [
         "kitchen.npz", "kitchen.ply", "kitchen_cameras.ply", "kitchen.glb"]

@@ -22,7 +22,10 @@ with these programs):
 
 from __future__ import annotations
 
+import hashlib
+import os
 import re
+import string
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,10 +35,10 @@ import torch
 
 from vggt_ft.io import atomic_write, save_npz_atomic, save_ply_atomic, write_png
 
-__all__ = ["SceneOutputs", "ScenePredictionWriter", "safe_name", "as_numpy", "images_to_uint8", "drop_channel",
-           "check_percentile", "check_max_points", "confident_mask", "subsample", "depth_points", "camera_centres",
-           "scene_range", "colorize_scene", "write_maps", "frustum_size", "frustum_colors", "frustum_mesh",
-           "save_cameras_ply_atomic", "save_glb_atomic"]
+__all__ = ["MAX_NAME_LENGTH", "OutputNames", "SCENE_STEMS", "SceneOutputs", "ScenePredictionWriter", "safe_name",
+           "scene_names", "as_numpy", "images_to_uint8", "drop_channel", "check_percentile", "check_max_points",
+           "confident_mask", "subsample", "depth_points", "camera_centres", "scene_range", "colorize_scene",
+           "write_maps", "frustum_size", "frustum_colors", "frustum_mesh", "save_cameras_ply_atomic", "save_glb_atomic"]
 
 # Frusta are this fraction of the scene's size (the median distance of its points to the cameras' mean centre):
 # visible beside the points without hiding them.
@@ -43,16 +46,98 @@ FRUSTUM_FRACTION = 0.1
 MAP_PERCENTILES = (2.0, 98.0)
 # OpenCV camera axes -> glTF's (y up, looking along -z): a half turn about x.
 OPENCV_TO_GLTF = np.diag([1.0, -1.0, -1.0])
+# Kept as they are in file names; every other character is escaped (safe_name).
+_NAME_KEPT = frozenset(string.ascii_letters + string.digits + "_-")
+# Longer escaped names are cut (safe_name): the longest file beside the name ("_cameras.ply") and atomic_write's
+# temporary (the file name plus host (<= 64), pid and a tag, about 130 characters more) stay under 255 bytes.
+MAX_NAME_LENGTH = 100
+# What the scene writers (and `vggt-ft infer`) append to a scene's file name before a suffix: <name>.npz,
+# <name>_cameras.ply (OutputNames).
+SCENE_STEMS = ("", "_cameras")
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Names
+def safe_name(name) -> str:
+    """A scene name as a file and folder name, one to one: letters, digits, ``_`` and ``-`` stay, every other
+    character (``.``, ``/``, ``%``, spaces, non-ASCII) becomes ``%XX`` per UTF-8 byte (``day1/cam0`` ->
+    ``day1%2Fcam0``, ``take.1`` -> ``take%2E1``; ``urllib.parse.unquote`` reads it back). So the result has no
+    separator and no dot (never ``.``, ``..`` or hidden, and a writer's suffix is all that follows it), and two
+    different names never give the same file name. The empty name is ``%``. A name longer than
+    :data:`MAX_NAME_LENGTH` once escaped is cut and ends in ``~`` and 16 hex digits of its SHA-256 (``~`` is
+    escaped everywhere else, so a cut name never equals an uncut one)."""
+    text = str(name)
+    if not text:
+        return "%"
+    # surrogatepass: a file name that is not UTF-8 arrives with lone surrogates (os.fsdecode); keep it distinct.
+    escaped = "".join(c if c in _NAME_KEPT else "".join(f"%{b:02X}" for b in c.encode("utf-8", "surrogatepass"))
+                      for c in text)
+    if len(escaped) <= MAX_NAME_LENGTH:
+        return escaped
+    digest = hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()[:16]
+    head = re.sub(r"%[0-9A-F]?$", "", escaped[:MAX_NAME_LENGTH - len(digest) - 1])  # no escape cut in two
+    return f"{head}~{digest}"
+
+
+def scene_names(paths) -> list[str]:
+    """Names for scenes read from ``paths`` (folders or files), relative to the folder that holds them all, files
+    without their last suffix: ``a/cam0, a/cam1`` -> ``cam0, cam1``; ``day1/cam0, day2/cam0`` -> ``day1/cam0,
+    day2/cam0``; one path -> its own name (``.`` -> the current folder's)."""
+    absolute = [Path(os.path.abspath(p)) for p in paths]
+    if not absolute:
+        return []
+    root = Path(os.path.commonpath([p.parent for p in absolute]))
+    names = []
+    for path in absolute:
+        relative = path.relative_to(root)
+        if path.is_file() and path.suffix:
+            relative = relative.with_name(path.stem)
+        names.append(relative.as_posix())
+    return names
+
+
+class OutputNames:
+    """The file names a prediction writer gave its scenes in one run, so that none overwrites another's.
+
+    :meth:`claim` turns scene names into :func:`safe_name` file names and refuses one whose files another scene of
+    this run already has: the same name twice, names that differ only in case (one file on macOS and Windows), or a
+    name that is another's plus one of ``stems`` (``a_cameras`` and ``a``'s ``a_cameras.ply``).
+
+    Args:
+        stems: what the writer appends to a scene's file name before a suffix (``""``: ``<name>.npz``;
+            ``"_cameras"``: ``<name>_cameras.ply``).
+    """
+
+    def __init__(self, stems: Iterable[str] = ("",)) -> None:
+        self.stems = tuple(stems)
+        self.owners: dict[str, str] = {}  # a claimed file stem, case-folded -> the scene's name
+
+    def claim(self, names: Iterable, folder: str | Path | None = None) -> list[str]:
+        """The file names of ``names`` (in order), all checked before any is returned: an
+        :class:`~vggt_ft.errors.OutputError` naming both scenes if one would reuse another's files (in ``folder``,
+        named in the message)."""
+        from vggt_ft.errors import OutputError
+
+        files, claims = [], {}
+        for name in names:
+            file = safe_name(name)
+            for stem in self.stems:
+                key = (file + stem).casefold()
+                other = claims.get(key, self.owners.get(key))
+                if other is not None:
+                    where = file + stem if folder is None else Path(folder) / (file + stem)
+                    raise OutputError(
+                        f"{where}.*: scenes {str(other)!r} and {str(name)!r} of this run would write the same files "
+                        "(file names compared ignoring case, as macOS and Windows do); give the scenes different "
+                        "names (their input folders or files)")
+                claims[key] = name
+            files.append(file)
+        self.owners.update(claims)
+        return files
 
 
 # ---------------------------------------------------------------------------------------------------------
 # Arrays
-def safe_name(name) -> str:
-    """A scene name as a file and folder name: characters other than ``A-Za-z0-9._-`` become ``_``, no leading or
-    trailing dots (no ``..``, no hidden files); ``"scene"`` if nothing is left."""
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", str(name)).strip(".") or "scene"
-
-
 def as_numpy(x) -> np.ndarray:
     """float32 (or bool) numpy array from a tensor of any device and dtype, or from an array."""
     if isinstance(x, torch.Tensor):
@@ -329,12 +414,23 @@ class SceneOutputs:
 # Prediction writers
 class ScenePredictionWriter:
     """The part the prediction writers share: ``write_on_batch_end`` splits ``predict_step``'s batch (a dict of
-    ``[B, ...]`` arrays and ``names``) into scenes and hands each to ``write_scene(folder, safe name, scene)``,
-    which returns the paths it wrote (``written`` lists them all, in order). Mixed in before Lightning's
-    ``BasePredictionWriter``; ``output_dir=None`` is ``<run folder>/predictions``."""
+    ``[B, ...]`` arrays and ``names``) into scenes and hands each to ``write_scene(folder, file name, scene)``, which
+    returns the paths it wrote (``written`` lists them all, in order). File names are :func:`safe_name`'s, claimed
+    in :class:`OutputNames` before a batch is written: two scenes of one run that would write the same files are an
+    :class:`~vggt_ft.errors.OutputError` naming both. Mixed in before Lightning's ``BasePredictionWriter``;
+    ``output_dir=None`` is ``<run folder>/predictions``."""
 
     output_dir: str | None
     written: list[Path]
+    STEMS = SCENE_STEMS
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.output_names = OutputNames(self.STEMS)
+
+    def on_predict_start(self, trainer, pl_module) -> None:
+        self.output_names = OutputNames(self.STEMS)  # a new run may write its scenes again
+        super().on_predict_start(trainer, pl_module)
 
     def write_scene(self, folder: str | Path, name: str, scene: dict) -> list[Path]:
         raise NotImplementedError
@@ -347,6 +443,6 @@ class ScenePredictionWriter:
         folder = predictions_dir(self.output_dir, trainer)
         names = prediction["names"]
         names = [names] if isinstance(names, str) else list(names)
-        for b, name in enumerate(names):
+        for b, file in enumerate(self.output_names.claim(names, folder)):
             scene = {k: v[b] for k, v in prediction.items() if k != "names"}
-            self.written.extend(self.write_scene(folder, safe_name(name), scene))
+            self.written.extend(self.write_scene(folder, file, scene))

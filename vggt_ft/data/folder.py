@@ -10,6 +10,7 @@ import torch
 from torch.utils.data import Dataset
 
 from vggt_ft.backbone.images import _MODES, _preprocess, load_and_preprocess_images
+from vggt_ft.scene_outputs import SCENE_STEMS, OutputNames, scene_names
 
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
 
@@ -36,7 +37,11 @@ def read_video_frames(path: Path, stride: int = 1, max_frames: int | None = None
 
 
 class ImageFolders(Dataset):
-    """One scene per folder or video: ``{"images": [S, 3, H, W] in [0, 1], "name": folder or file stem}``.
+    """One scene per folder or video: ``{"images": [S, 3, H, W] in [0, 1], "name"}``, the name its path relative
+    to the folder holding all of them, a video's without its suffix (:func:`~vggt_ft.scene_outputs.scene_names`:
+    ``a/cam0, a/cam1`` -> ``cam0, cam1``; ``day1/cam0, day2/cam0`` keep their ``day1/``, ``day2/``), so two
+    inputs of the same name still get different outputs. Inputs that would still write the same files (one folder
+    given twice, names that differ only in case) are an :class:`~vggt_ft.errors.OutputError` naming both.
 
     Args:
         folders: folders of images (sorted by file name; frame 0 is the first) or video files (``VIDEO_EXTENSIONS``,
@@ -60,6 +65,8 @@ class ImageFolders(Dataset):
             raise ValueError(f"video_stride and max_frames must be >= 1, got {video_stride} and {max_frames}")
         self.mode, self.size = mode, int(size)
         self.video_stride, self.max_frames = int(video_stride), max_frames
+        self.names = scene_names(self.folders)
+        OutputNames(SCENE_STEMS).claim(self.names)  # refused now, not after the first scenes are written
 
     def __len__(self) -> int:
         return len(self.folders)
@@ -70,6 +77,6 @@ class ImageFolders(Dataset):
             frames = [_preprocess(f, self.mode, self.size)
                       for f in read_video_frames(path, self.video_stride, self.max_frames)]
             images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).clamp_(0.0, 1.0).contiguous()
-            return {"images": images, "name": path.stem}
+            return {"images": images, "name": self.names[index]}
         images = load_and_preprocess_images(path, mode=self.mode, target_size=self.size)
-        return {"images": images, "name": path.name}
+        return {"images": images, "name": self.names[index]}

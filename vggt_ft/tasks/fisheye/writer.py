@@ -102,8 +102,10 @@ class FisheyePredictionWriter(ScenePredictionWriter, BasePredictionWriter):
         max_ply_points: cap on the points per scene (``None``: no cap).
         ply_source: ``"range"`` or ``"point_map"``, see above.
 
-    Scene names become file names with characters other than ``A-Za-z0-9._-`` replaced by ``_``. ``written``
-    lists the files written, in order.
+    Scene names become file names through :func:`~vggt_ft.scene_outputs.safe_name` (one to one, no separator or
+    dot); two scenes of one run that would write the same files are an :class:`~vggt_ft.errors.OutputError`
+    naming both (:class:`~vggt_ft.scene_outputs.ScenePredictionWriter`). ``written`` lists the files written, in
+    order.
     """
 
     def __init__(self, output_dir: str | None = None, ply: bool = True, rectify: bool = True,

@@ -146,8 +146,10 @@ class GeometryPredictionWriter(ScenePredictionWriter, BasePredictionWriter):
     - ``<name>/depth_<s:04d>.png``, ``<name>/depth_conf_<s:04d>.png`` (``maps``): depth and confidence, turbo over
       the scene's 2nd-98th percentile.
 
-    Scene names become file names with characters other than ``A-Za-z0-9._-`` replaced by ``_``. ``written``
-    lists the files written, in order.
+    Scene names become file names through :func:`~vggt_ft.scene_outputs.safe_name` (one to one, no separator or
+    dot); two scenes of one run that would write the same files are an :class:`~vggt_ft.errors.OutputError`
+    naming both (:class:`~vggt_ft.scene_outputs.ScenePredictionWriter`). ``written`` lists the files written, in
+    order.
     """
 
     def __init__(self, output_dir: str | None = None, ply: bool = True, cameras: bool = True, glb: bool = True,

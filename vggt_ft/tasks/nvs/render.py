@@ -32,6 +32,7 @@ from torch.utils.data import Dataset
 from vggt_ft.images import IMAGE_EXTENSIONS
 from vggt_ft.data.transforms import resize_crop
 from vggt_ft.io import predictions_dir, write_mp4, write_png
+from vggt_ft.scene_outputs import OutputNames, scene_names
 
 from .data import NVSDataError, load_rgb
 from .rays import SCALE_MODES, normalize_cameras
@@ -88,7 +89,7 @@ class NVSPredictImages(Dataset):
             centre-cropped.
         principal_point_origin: ``"corner"`` (default: ``cx = w / 2`` is the centre, as the dataset JSONs) or
             ``"centre"`` (vggt-ft's convention) for the JSON's ``cx, cy``.
-        name: the scene's name (output folder); default the folder's name.
+        name: the scene's name (output folder); default the folder's name (``.``: the current folder's).
         scale_mode: how given context cameras set the scale (:data:`~vggt_ft.tasks.nvs.rays.SCALE_MODES`): the
             ``scale_mode`` of the dataset the model was trained on.
     """
@@ -111,7 +112,7 @@ class NVSPredictImages(Dataset):
         self.orbit = (int(orbit_frames), float(orbit_distance), float(orbit_degrees))
         self.fov_deg = float(fov_deg)
         self.pixel_shift = 0.5 if principal_point_origin == "corner" else 0.0
-        self.name = name or (Path(images).name if isinstance(images, (str, Path)) else "scene")
+        self.name = name or (scene_names([images])[0] if isinstance(images, (str, Path)) else "scene")
         orbit_cameras(*self.orbit)  # checks the orbit's arguments now, not at the first batch
         pinhole_intrinsics(*hw, self.fov_deg)
 
@@ -203,11 +204,21 @@ class NVSVideoWriter(BasePredictionWriter):
         output_dir: where ``<name>/frame_*.png`` and ``<name>.mp4`` go (``None``: ``<run folder>/predictions``).
         fps: video frame rate.
         video: also write the MP4 (else PNGs only).
+
+    ``<name>`` is the scene's name as :func:`~vggt_ft.scene_outputs.safe_name` writes it; two scenes of one run
+    that would write the same files are an :class:`~vggt_ft.errors.OutputError` naming both
+    (:class:`~vggt_ft.scene_outputs.OutputNames`), before either's batch is written. ``written`` lists the files
+    written, in order.
     """
 
     def __init__(self, output_dir: str | None = None, fps: float = 24.0, video: bool = True) -> None:
         super().__init__(write_interval="batch")
         self.output_dir, self.fps, self.video = output_dir, float(fps), bool(video)
+        self.written: list[Path] = []
+        self.output_names = OutputNames()
+
+    def on_predict_start(self, trainer, pl_module) -> None:
+        self.output_names = OutputNames()  # a new run may write its scenes again
 
     def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx,
                            dataloader_idx=0) -> None:
@@ -216,8 +227,8 @@ class NVSVideoWriter(BasePredictionWriter):
         if isinstance(names, str):
             names = [names]
         out = predictions_dir(self.output_dir, trainer)
-        for b, name in enumerate(names):
-            name = str(name).replace("/", "_")
+        for b, name in enumerate(self.output_names.claim(names, out)):
             written = write_frames(images[b], out / name, out / f"{name}.mp4" if self.video else None, self.fps)
+            self.written.extend(written)
             print(f"vggt-ft predict: wrote {len(images[b])} frames of {name} to {out / name}"
                   + (f" and {written[-1]}" if self.video else ""))
