@@ -11,7 +11,6 @@ Pixels follow the toolkit's convention (``(x, y)``, pixel centres at integers); 
 from __future__ import annotations
 
 import os
-import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -22,17 +21,22 @@ import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
 from torch.utils.data import Dataset
 
+from vggt_ft.errors import InputError, first_line
 from vggt_ft.images import read_image_file
 from vggt_ft.io import predictions_dir, save_npz_atomic, write_mp4
 from vggt_ft.loggers import to_uint8
+from vggt_ft.scene_outputs import OutputNames, scene_names
 
-__all__ = ["TrackWriter", "VideoQueries", "compare_tracks", "draw_tracks", "grid_queries", "read_queries",
-           "read_video", "track_colors", "write_mp4"]
+__all__ = ["MAX_QUERIES", "TrackWriter", "VideoQueries", "check_queries_in_frame", "compare_tracks", "draw_tracks",
+           "grid_queries", "read_queries", "read_video", "track_colors", "write_mp4"]
 
 _IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 _GT, _PRED = (40, 220, 40), (235, 40, 40)  # RGB
 # Visible above this where no threshold is given (even odds); TrackingTask passes its own, what its metrics count.
 OVERLAY_VISIBILITY_THRESHOLD = 0.5
+# Queries per video, by default: a 100 x 100 grid. The tracker's memory grows with them (its correlation volumes are
+# per query and frame), and a file of a million rows would ask for tens of GB.
+MAX_QUERIES = 10_000
 
 
 # ----------------------------------------------------------------------------------------------------- drawing
@@ -173,40 +177,91 @@ def grid_queries(grid_size: int, image_hw: tuple[int, int], frame: int = 0) -> t
     return torch.stack([t, xs, ys], dim=-1).reshape(-1, 3)
 
 
-def read_queries(path: str | os.PathLike) -> np.ndarray:
+def read_queries(path: str | os.PathLike, max_queries: int = MAX_QUERIES) -> np.ndarray:
     """``[N, 3]`` float64 query rows ``(t, x, y)`` from a file: ``t`` a frame index (0 = the first frame read),
     ``x, y`` pixels of the original video (pixel centres at integers).
 
-    ``.npy``: an ``[N, 3]`` array. ``.txt`` / ``.csv`` (or any other suffix): one ``t x y`` row per line,
-    separated by spaces, tabs or commas; blank lines and lines starting with ``#`` are skipped, and a first line
-    ``t,x,y`` (a CSV header) is allowed.
+    ``.npy``: a numeric ``[N, 3]`` array (never unpickled). ``.txt`` / ``.csv`` (or any other suffix): UTF-8 text,
+    one ``t x y`` row per line, separated by spaces, tabs or commas; blank lines and lines starting with ``#`` are
+    skipped, and a first line ``t,x,y`` (a CSV header) is allowed. More than ``max_queries`` rows is an
+    :class:`~vggt_ft.errors.InputError`, raised without reading the rest.
     """
+    return _read_queries(path, max_queries)[0]
+
+
+def _read_queries(path: str | os.PathLike, max_queries: int) -> tuple[np.ndarray, list[int] | None]:
+    """:func:`read_queries`' rows and, for a text file, each row's line number (for messages)."""
     path = Path(path)
+    limit = _check_max_queries(max_queries)
+    lines = None
     if not path.is_file():
         raise FileNotFoundError(f"queries file not found: {path} (expected .npy [N, 3] or text rows 't x y')")
     if path.suffix.lower() == ".npy":
-        rows = np.load(path, allow_pickle=False)
+        try:
+            # Memory-mapped: the shape is checked against the limit before the rows are read.
+            rows = np.load(path, mmap_mode="r", allow_pickle=False)
+        except (ValueError, OSError, EOFError) as err:
+            raise InputError(f"{path}: not a numeric .npy array of queries [N, 3] (t, x, y): {first_line(err)}") \
+                from None
+        if rows.dtype.kind not in "biuf":
+            raise InputError(f"{path}: expected a numeric .npy array of queries [N, 3] (t, x, y), got dtype "
+                             f"{rows.dtype}")
+        if rows.ndim != 2 or rows.shape[1] != 3 or len(rows) == 0:
+            raise InputError(f"{path}: expected queries [N >= 1, 3] as (t, x, y), got shape {rows.shape}")
+        if len(rows) > limit:
+            raise InputError(f"{path}: {len(rows)} queries, more than max_queries = {limit} per video")
     else:
-        parsed = []
-        for number, line in enumerate(path.read_text().splitlines(), start=1):
-            fields = line.replace(",", " ").split()
-            if not fields or fields[0].startswith("#") or (not parsed and fields == ["t", "x", "y"]):
-                continue
-            try:
-                values = [float(v) for v in fields]
-            except ValueError:
-                values = []
-            if len(values) != 3:
-                raise ValueError(f"{path}:{number}: expected a row 't x y' (frame index, x and y pixels), got "
-                                 f"{line.strip()!r}")
-            parsed.append(values)
+        parsed, lines = [], []
+        with open(path, "rb") as f:
+            for number, raw in enumerate(f, start=1):
+                try:
+                    line = raw.decode("utf-8")
+                except UnicodeDecodeError:
+                    raise InputError(f"{path}:{number}: not UTF-8 text (expected 't x y' rows, or a .npy [N, 3])") \
+                        from None
+                fields = line.replace(",", " ").split()
+                if not fields or fields[0].startswith("#") or (not parsed and fields == ["t", "x", "y"]):
+                    continue
+                try:
+                    values = [float(v) for v in fields]
+                except ValueError:
+                    values = []
+                if len(values) != 3:
+                    raise InputError(f"{path}:{number}: expected a row 't x y' (frame index, x and y pixels), got "
+                                     f"{line.strip()[:80]!r}")
+                if len(parsed) == limit:
+                    raise InputError(f"{path}:{number}: more than max_queries = {limit} queries per video")
+                parsed.append(values)
+                lines.append(number)
         rows = np.asarray(parsed, dtype=np.float64).reshape(-1, 3)
     rows = np.asarray(rows, dtype=np.float64)
     if rows.ndim != 2 or rows.shape[1] != 3 or len(rows) == 0:
-        raise ValueError(f"{path}: expected queries [N >= 1, 3] as (t, x, y), got shape {rows.shape}")
+        raise InputError(f"{path}: expected queries [N >= 1, 3] as (t, x, y), got shape {rows.shape}")
     if not np.isfinite(rows).all() or (rows[:, 0] != np.round(rows[:, 0])).any():
-        raise ValueError(f"{path}: query rows must be finite and t a whole frame index")
-    return rows
+        raise InputError(f"{path}: query rows must be finite and t a whole frame index")
+    return rows, lines
+
+
+def _check_max_queries(value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise InputError(f"max_queries must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def check_queries_in_frame(rows: np.ndarray, image_hw: tuple[int, int], path, video,
+                           lines: Sequence[int] | None = None) -> None:
+    """An :class:`~vggt_ft.errors.InputError` for the first query row outside a ``video`` frame of ``image_hw``
+    pixels, naming the queries file ``path``, the row (its line ``lines[i]`` in a text file, else its index) and
+    the valid range: pixel centres at integers, so ``x`` in ``[-0.5, W - 0.5]`` and ``y`` in ``[-0.5, H - 0.5]``."""
+    H, W = image_hw
+    x, y = rows[:, 1], rows[:, 2]
+    bad = np.flatnonzero((x < -0.5) | (x > W - 0.5) | (y < -0.5) | (y > H - 0.5))
+    if bad.size:
+        i = int(bad[0])
+        where = f"{path}:{lines[i]}: query" if lines is not None else f"{path}: query row {i}"
+        t, qx, qy = rows[i]
+        raise InputError(f"{where} (t={int(t)}, x={qx:g}, y={qy:g}) is outside {video}'s {W} x {H} frames: x must "
+                         f"be in [-0.5, {W - 0.5:g}] and y in [-0.5, {H - 0.5:g}] (pixels, centres at integers)")
 
 
 class VideoQueries(Dataset):
@@ -222,19 +277,35 @@ class VideoQueries(Dataset):
         resize: ``(H, W)`` to resize the frames to (``None``: as read); the tracker's model resolution is
             applied inside the task, so this only bounds memory.
         max_frames: read at most this many frames.
+        max_queries: the most queries per video (a file's rows or ``grid_size ** 2``), default
+            :data:`MAX_QUERIES`: the tracker's memory grows with them (raise it if yours allows).
+
+    ``name`` is the path relative to the folder holding all ``paths``, a file's without its suffix
+    (:func:`~vggt_ft.scene_outputs.scene_names`); paths that would still write the same files (one video given
+    twice) are an :class:`~vggt_ft.errors.OutputError` naming both. Query rows outside the frames (pixel centres at
+    integers: ``x`` in ``[-0.5, W - 0.5]``, ``y`` in ``[-0.5, H - 0.5]``) or past the last frame are an
+    :class:`~vggt_ft.errors.InputError` when the video is read, before its outputs are written.
     """
 
     def __init__(self, paths: str | Sequence[str], grid_size: int = 10, resize: Sequence[int] | None = None,
-                 max_frames: int | None = None, query_frame: int = 0, queries: str | None = None) -> None:
+                 max_frames: int | None = None, query_frame: int = 0, queries: str | None = None,
+                 max_queries: int = MAX_QUERIES) -> None:
         self.paths = [Path(paths)] if isinstance(paths, (str, os.PathLike)) else [Path(p) for p in paths]
         if not self.paths:
-            raise ValueError("paths: expected at least one video file or frames folder")
+            raise InputError("paths: expected at least one video file or frames folder")
         if grid_size < 1:
-            raise ValueError(f"grid_size must be >= 1, got {grid_size}")
+            raise InputError(f"grid_size must be >= 1, got {grid_size}")
+        self.max_queries = _check_max_queries(max_queries)
+        if queries is None and grid_size ** 2 > self.max_queries:
+            raise InputError(f"grid_size {grid_size} makes {grid_size ** 2} queries per video, more than max_queries "
+                             f"= {self.max_queries}")
         self.grid_size, self.max_frames, self.query_frame = int(grid_size), max_frames, int(query_frame)
         self.resize = None if resize is None else (int(resize[0]), int(resize[1]))
         self.queries_path = None if queries is None else Path(queries)
-        self.query_rows = None if queries is None else read_queries(queries)
+        self.query_rows, self.query_lines = (None, None) if queries is None else _read_queries(queries,
+                                                                                               self.max_queries)
+        self.names = scene_names(self.paths)
+        OutputNames().claim(self.names)  # refused now, not after the first videos are written
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -256,20 +327,17 @@ class VideoQueries(Dataset):
         else:
             bad = np.flatnonzero((self.query_rows[:, 0] < 0) | (self.query_rows[:, 0] >= len(frames)))
             if bad.size:
-                raise ValueError(f"{self.queries_path}: query {bad[0]} is on frame {int(self.query_rows[bad[0], 0])}, "
+                raise InputError(f"{self.queries_path}: query {bad[0]} is on frame {int(self.query_rows[bad[0], 0])}, "
                                  f"outside {path}'s {len(frames)} frames")
+            check_queries_in_frame(self.query_rows, size, self.queries_path, path, self.query_lines)
             scale = np.array([frames.shape[2] / size[1], frames.shape[1] / size[0]])
             # Pixel centres at integers: a resize by s maps x to (x + 0.5) s - 0.5.
             xy = (self.query_rows[:, 1:] + 0.5) * scale - 0.5
             queries = torch.from_numpy(np.concatenate([self.query_rows[:, :1], xy], axis=1)).float()
-        return {"video": video, "queries": queries, "video_size": torch.tensor(size), "name": path.stem}
+        return {"video": video, "queries": queries, "video_size": torch.tensor(size), "name": self.names[index]}
 
 
 # ----------------------------------------------------------------------------------------------------- outputs
-
-
-def _safe_name(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", str(name)) or "video"
 
 
 class TrackWriter(BasePredictionWriter):
@@ -277,7 +345,10 @@ class TrackWriter(BasePredictionWriter):
     ``visibility [T, N]`` probabilities, ``queries [N, 3]`` (t, x, y), plus ``gt_tracks`` / ``gt_visibility`` when
     the batch has ground truth; with a ``video_size`` ``[2]`` (H, W) in the batch, as :class:`VideoQueries`
     gives, tracks and queries are in pixels of that original video and ``video_size`` is saved)
-    and ``<out_dir>/<name>.mp4`` (the tracks drawn on the frames).
+    and ``<out_dir>/<name>.mp4`` (the tracks drawn on the frames). ``<name>`` is the video's name as
+    :func:`~vggt_ft.scene_outputs.safe_name` writes it; two videos of one run that would write the same files are
+    an :class:`~vggt_ft.errors.OutputError` naming both (:class:`~vggt_ft.scene_outputs.OutputNames`), before
+    either's batch is written.
 
     Args:
         out_dir: output folder.
@@ -297,14 +368,18 @@ class TrackWriter(BasePredictionWriter):
         self.fps, self.write_video, self.scale, self.trail = float(fps), bool(write_video), scale, int(trail)
         self.visibility_threshold = visibility_threshold
         self.written: list[Path] = []
+        self.output_names = OutputNames()
+
+    def on_predict_start(self, trainer, pl_module) -> None:
+        self.output_names = OutputNames()  # a new run may write its videos again
 
     def write_on_batch_end(self, trainer, pl_module, prediction: dict, batch_indices, batch: dict, batch_idx: int,
                            dataloader_idx: int = 0) -> None:
         # Every rank writes the videos of its own batches (the predict loader splits them across ranks).
         names = batch.get("name") or [f"video_{batch_idx:05d}_{b}" for b in range(len(prediction["tracks"]))]
         names = [names] if isinstance(names, str) else list(names)
-        for b, name in enumerate(names):
-            stem = predictions_dir(self.out_dir, trainer) / _safe_name(name)
+        folder = predictions_dir(self.out_dir, trainer)
+        for b, file in enumerate(self.output_names.claim(names, folder)):
             arrays = {"tracks": prediction["tracks"][b], "visibility": prediction["visibility"][b],
                       "queries": batch["queries"][b]}
             frame_tracks = arrays["tracks"]  # pixels of the frames the tracker saw: the overlay's
@@ -322,8 +397,7 @@ class TrackWriter(BasePredictionWriter):
                 arrays.update(gt_tracks=batch["tracks"][b], gt_visibility=batch["visibility"][b])
             arrays = {k: v.detach().float().cpu().numpy() if v.dtype != torch.bool else v.cpu().numpy()
                       for k, v in arrays.items()}
-            save_npz_atomic(stem.with_suffix(".npz"), arrays)
-            self.written.append(stem.with_suffix(".npz"))
+            self.written.append(save_npz_atomic(folder / f"{file}.npz", arrays))
             if self.write_video:
                 H = batch["video"].shape[-2]
                 scale = self.scale if self.scale is not None else max(1.0, float(np.ceil(256 / H)))
@@ -333,4 +407,4 @@ class TrackWriter(BasePredictionWriter):
                 frames = draw_tracks(batch["video"][b], frame_tracks.detach().float().cpu().numpy(),
                                      arrays["visibility"], trail=self.trail, scale=scale,
                                      visibility_threshold=threshold)
-                self.written.append(write_mp4(stem.with_suffix(".mp4"), frames, self.fps))
+                self.written.append(write_mp4(folder / f"{file}.mp4", frames, self.fps))
