@@ -15,7 +15,16 @@ difference between the two runs' per-step losses (0 means the cached run trained
 float32 entries are exact), and, for float16 and bfloat16 storage, the largest absolute error of the cached
 outputs against the computed ones (also relative to their largest magnitude).
 
+``--checksum`` also prices the check of each entry's data checksum on reads: from the filled float32 cache, epochs
+(2+, all read back) and reads of every entry (``FeatureCache._read``) with the check and with it skipped, in
+alternating order in the same process, their medians and the ratio checked / unchecked; and the throughput of each
+checksum algorithm over the entries' bytes. On a 2-core EPYC (``--checksum --flops --scenes 2``, one thread, xxh3):
+epochs from the cache 0.99x (tracking) and 1.03x (geometry), i.e. within noise; a lone entry read 3.8 vs 0.17 ms
+(24.5 MiB tracking entry: an unchecked read only maps the file, the check reads every byte, which training does
+next anyway) and 0.55 vs 0.29 ms (2.2 MiB geometry entry); xxh3 hashed at 8-16 GB/s, BLAKE2b at 0.3-0.4 GB/s.
+
     OMP_NUM_THREADS=1 python benchmarks/feature_cache.py                    # CPU defaults: a few minutes
+    OMP_NUM_THREADS=1 python benchmarks/feature_cache.py --checksum --flops  # the checksum's cost too, no FLOPs
     python benchmarks/feature_cache.py --device cuda --config vggt-1b --weights facebook/VGGT-1B \
         --tracker release --size 384 512 --frames 24 --tracks 256 --scenes 16 --geometry-size 518
 
@@ -204,6 +213,61 @@ def run(args, workload: str, root: Path) -> None:
     print(f"  max |loss cached - loss uncached| over {len(cached_l)} steps: {diff:.3g}")
     for dtype, (err, rel) in storage_errors(args, workload, samples, root / f"{workload}-half").items():
         print(f"  {dtype:8s} storage: max abs error {err:.3g} ({rel:.2g} of the largest |value|)")
+    if args.checksum:
+        checksum_cost(args, workload, samples, cache_dir)
+
+
+def checksum_cost(args, workload: str, samples: list[dict], cache_dir: Path) -> None:
+    """Epochs and entry reads from the filled cache ``cache_dir`` with the checksum check and without it."""
+    from unittest import mock
+
+    from safetensors import safe_open
+
+    import vggt_ft.backbone.cache as cache_module
+
+    def unchecked(*args) -> None:
+        return None
+
+    files = sorted(cache_dir.glob("*/*.safetensors"))
+    entries = []
+    for path in files:
+        with safe_open(str(path), framework="pt") as f:
+            entries.append((path, f.metadata()["key"], list(f.keys())))
+    reader = cache_module.FeatureCache(cache_dir)
+    epochs: dict[bool, list[float]] = {True: [], False: []}
+    reads: dict[bool, list[float]] = {True: [], False: []}
+    for round_ in range(args.checksum_rounds):
+        for check in (True, False) if round_ % 2 == 0 else (False, True):
+            with mock.patch.object(cache_module, "_verify", cache_module._verify if check else unchecked):
+                times, _ = train(args, workload, samples, str(cache_dir))  # every epoch reads every entry back
+                epochs[check] += times[1:]
+                for _ in range(args.read_repeats):
+                    start = time.perf_counter()
+                    for path, key, names in entries:
+                        if reader._read(path, key, names) is None:
+                            raise RuntimeError(f"{path} did not read back")
+                    reads[check].append(time.perf_counter() - start)
+    epoch_c, epoch_u = statistics.median(epochs[True]), statistics.median(epochs[False])
+    read_c, read_u = (statistics.median(reads[c]) / len(entries) for c in (True, False))
+    mib = sum(p.stat().st_size for p in files) / len(files) / 2**20
+    print(f"  checksum ({next(iter(cache_module.CHECKSUMS))}), medians of {args.checksum_rounds} rounds "
+          "in alternating order:")
+    print(f"    epoch from the cache   checked {epoch_c:8.3f} s    unchecked {epoch_u:8.3f} s    "
+          f"ratio {epoch_c / epoch_u:.3f}")
+    print(f"    entry read ({mib:.2f} MiB)  checked {read_c * 1e3:8.3f} ms   unchecked {read_u * 1e3:8.3f} ms   "
+          f"ratio {read_c / read_u:.3f}")
+    path, key, names = entries[0]
+    with safe_open(str(path), framework="pt") as f:
+        tensors = {n: f.get_tensor(n) for n in names}
+        dtypes = f.metadata()["dtypes"]
+    nbytes = sum(t.numel() * t.element_size() for t in tensors.values())
+    speeds = []
+    for algorithm in cache_module.CHECKSUMS:
+        start = time.perf_counter()
+        for _ in range(args.read_repeats):
+            cache_module.entry_checksum(key, dtypes, tensors, algorithm)
+        speeds.append(f"{algorithm} {nbytes * args.read_repeats / (time.perf_counter() - start) / 1e9:.2f} GB/s")
+    print(f"    checksum throughput: {', '.join(speeds)}")
 
 
 def flop_shares(frames: int, tracks: list[int]) -> None:
@@ -257,12 +321,18 @@ def main() -> None:
     parser.add_argument("--geometry-frames", type=int, default=4)
     parser.add_argument("--geometry-size", type=int, default=112, help="geometry frame side, a multiple of 14")
     parser.add_argument("--error-samples", type=int, default=2, help="samples for the float16 / bfloat16 errors")
+    parser.add_argument("--checksum", action="store_true",
+                        help="also time epochs and entry reads with the entries' checksum check and without it")
+    parser.add_argument("--checksum-rounds", type=int, default=4, help="alternating rounds of --checksum (>= 2)")
+    parser.add_argument("--read-repeats", type=int, default=5, help="reads of every entry per --checksum round")
     parser.add_argument("--cache-root", default=None, help="where the caches go (default: a temporary folder)")
     parser.add_argument("--flops", type=int, nargs="*", default=[768, 256, 64], metavar="TRACKS",
                         help="also print the paper-scale FLOP shares for these track counts (none: skip)")
     args = parser.parse_args()
     if args.epochs < 2:
         parser.error("--epochs must be >= 2: epoch 1 fills the cache, epochs 2+ are the ones compared")
+    if args.checksum and args.checksum_rounds < 2:
+        parser.error("--checksum-rounds must be >= 2: one round of each order")
     if args.flops:
         flop_shares(24, args.flops)
     root = Path(args.cache_root or tempfile.mkdtemp(prefix="vggt-ft-cache-bench-"))
