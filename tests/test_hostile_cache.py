@@ -178,6 +178,18 @@ def test_a_full_disk_while_warming_is_an_error_naming_the_entry(tmp_path, images
     assert entries(tmp_path / "cache") == [] and temporaries(tmp_path / "cache") == []
 
 
+def test_a_full_disk_at_a_namespaces_info_json_stops_the_writes_too(tmp_path, images, monkeypatch):
+    def no_space(path, text):
+        raise OSError(errno.ENOSPC, ENOSPC_TEXT, str(path))
+
+    plain, cached = pair(tmp_path)
+    monkeypatch.setattr(cache_module, "write_text_atomic", no_space)
+    with pytest.warns(UserWarning, match=rf"could not write .*info\.json: {ENOSPC_TEXT} \(ENOSPC\)"):
+        out = cached(images)
+    assert torch.equal(out["depth"], plain(images)["depth"])
+    assert entries(tmp_path / "cache") == [] and cached.feature_cache.written == 0
+
+
 def test_other_write_failures_are_errors_naming_the_file(tmp_path, images, monkeypatch):
     import safetensors.torch
 
