@@ -512,3 +512,185 @@ def test_skipped_non_finite_steps_log_nan_not_an_older_value(tmp_path):
     finite = [float(v) for v in losses if np.isfinite(float(v))]
     assert len(finite) == len(losses) - 2 and len(set(finite)) == len(finite), f"a finite value repeated: {losses}"
     assert any(r.get("train/nonfinite_steps") == "2.0" for r in rows)
+
+
+# -- a checkpoint carries values, never authority ------------------------------------------------------------------
+def _tampered(good: Path, path: Path, edit) -> Path:
+    ckpt = torch.load(good, weights_only=True)
+    edit(ckpt)
+    torch.save(ckpt, path)
+    return path
+
+
+@pytest.mark.parametrize("form,victim_kind", [("dotdot", "folder"), ("absolute", "file"), ("symlink", "folder")])
+def test_resume_never_removes_anything_outside_the_run_folder(form, victim_kind, tmp_path, capsys, monkeypatch):
+    """A restored ModelCheckpoint state names a path outside its folder: Lightning would remove it (recursively)
+    at the next save, checking only the path's text."""
+    monkeypatch.chdir(tmp_path)
+    good = tiny_fit(tmp_path, "geometry", "first")
+    victim = tmp_path / "victim"
+    if victim_kind == "folder":
+        victim.mkdir()
+        (victim / "data.txt").write_text("precious")
+    else:
+        victim.write_text("precious")
+    run = tmp_path / "second"
+    checkpoints = run / "run" / "checkpoints"
+    checkpoints.mkdir(parents=True)
+    target = {"dotdot": f"{checkpoints}/../../../victim", "absolute": str(victim),
+              "symlink": str(checkpoints / "link.ckpt")}[form]
+    if form == "symlink":
+        (checkpoints / "link.ckpt").symlink_to(victim, target_is_directory=victim.is_dir())
+
+    def edit(ckpt):
+        for state in ckpt["callbacks"].values():
+            state.pop("dirpath", None)
+            state.update(last_model_path=target, kth_best_model_path=target, best_model_path=target,
+                         best_k_models={target: torch.tensor(0.0)})
+
+    evil = _tampered(good, tmp_path / "evil.ckpt", edit)
+    with pytest.warns(UserWarning, match="victim|link.ckpt"):
+        assert main(["fit", "geometry", fast_overrides(run, steps=4), f"--ckpt_path={evil}"]) == 0
+    assert (victim / "data.txt" if victim_kind == "folder" else victim).read_text() == "precious"
+    assert (checkpoints / "last.ckpt").is_file(), "the resumed run saved no checkpoint (the case tested nothing)"
+
+
+CODE_CASES = {
+    # where the checkpoint names the class -> the module it names
+    "task-record": ("vggt_ft_task.class", "payload.GeometryTask"),
+    "class-path": ("hyper_parameters._class_path", "payload.GeometryTask"),
+    "nested-class-path": ("hyper_parameters.backbone.class_path", "payload.VGGTBackbone"),
+    "installed-module": ("hyper_parameters._class_path", "this.GeometryTask"),  # `import this` prints a poem
+    "nested-installed-module": ("hyper_parameters.loss.class_path", "this.GeometryLoss"),
+}
+
+
+@pytest.mark.parametrize("command", ["export", "validate"])
+@pytest.mark.parametrize("case", sorted(CODE_CASES))
+def test_a_checkpoint_never_chooses_a_module_to_import(case, command, checkpoints, tmp_path):
+    where, class_path = CODE_CASES[case]
+    marker = tmp_path / "pwned"
+    (tmp_path / "payload.py").write_text(f"import pathlib\npathlib.Path({str(marker)!r}).write_text('ran')\n"
+                                         "from vggt_ft.tasks.geometry import GeometryTask, GeometryLoss\n"
+                                         "from vggt_ft.backbone import VGGTBackbone\n")
+
+    def edit(ckpt):
+        *parents, leaf = where.split(".")
+        node = ckpt
+        for key in parents:
+            node = node[key]
+        node[leaf] = class_path
+
+    evil = _tampered(checkpoints["geometry"], tmp_path / "evil.ckpt", edit)
+    args = (["export", str(evil), "--out", str(tmp_path / "m.safetensors")] if command == "export" else
+            ["validate", "geometry", fast_overrides(tmp_path), f"--ckpt_path={evil}"])
+    result = cli(args, cwd=tmp_path)  # the checkpoint's folder is the working directory: payload.py is importable
+    assert not marker.exists(), f"the checkpoint's {class_path} was imported"
+    assert "Beautiful is better than ugly" not in result.stdout, "the checkpoint's `this` module was imported"
+    if case == "task-record":
+        # Only our record names the payload; the kept config names the real task, so the short name matches.
+        assert result.returncode == 0, result.stderr[-2000:]
+        return
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert_one_line_error(result.stderr, str(evil), class_path.split(".")[0], "never chooses code")
+
+
+def test_a_checkpoint_never_chooses_folders_or_weights_files(checkpoints, tmp_path, capsys, monkeypatch):
+    """Its backbone's cache folder and weights file are the training machine's: the command's are used."""
+    monkeypatch.chdir(tmp_path)
+    elsewhere = tmp_path / "their-machine" / "cache"
+
+    def edit(ckpt):
+        backbone = ckpt["hyper_parameters"]["backbone"]["init_args"]
+        backbone.update(trainable="frozen", cache={"dir": str(elsewhere)},
+                        weights=str(tmp_path / "their-machine" / "model.safetensors"))
+
+    evil = _tampered(checkpoints["geometry"], tmp_path / "moved.ckpt", edit)
+    assert exit_code(["validate", "geometry", fast_overrides(tmp_path), f"--ckpt_path={evil}"]) == 0, \
+        capsys.readouterr().err[-2000:]
+    assert not (tmp_path / "their-machine").exists(), "the checkpoint's cache folder was created"
+
+
+def test_a_checkpoint_with_an_argument_this_version_lacks_is_one_line(checkpoints, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+
+    def edit(ckpt):
+        ckpt["hyper_parameters"]["backbone"]["init_args"]["from_the_future"] = 1
+
+    evil = _tampered(checkpoints["geometry"], tmp_path / "future.ckpt", edit)
+    assert exit_code(["validate", "geometry", fast_overrides(tmp_path), f"--ckpt_path={evil}"]) == 2
+    assert_one_line_error(capsys.readouterr().err, str(evil), "from_the_future", "VGGTBackbone")
+    assert main(["export", str(evil), "--out", str(tmp_path / "m.safetensors")]) == 2
+    assert_one_line_error(capsys.readouterr().err, str(evil), "from_the_future")
+
+
+def test_export_of_a_backbone_that_is_not_a_vggt_backbone_is_one_line(checkpoints, tmp_path, capsys):
+    def edit(ckpt):
+        ckpt["hyper_parameters"]["backbone"] = {"class_path": "torch.nn.Linear",
+                                                "init_args": {"in_features": 2, "out_features": 2}}
+
+    evil = _tampered(checkpoints["geometry"], tmp_path / "linear.ckpt", edit)
+    assert main(["export", str(evil), "--out", str(tmp_path / "m.safetensors")]) == 2
+    assert_one_line_error(capsys.readouterr().err, str(evil), "backbone")
+    assert not (tmp_path / "m.safetensors").exists()
+
+
+# -- outputs never clobber inputs ----------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def frozen_checkpoint(tmp_path_factory):
+    """A checkpoint of a frozen backbone trained from a weights file ``model.safetensors`` beside it (slim: the
+    frozen tensors stay in that file)."""
+    root = tmp_path_factory.mktemp("frozen")
+    weights = root / "model.safetensors"
+    torch.manual_seed(0)
+    save_file(VGGT("tiny").state_dict(), str(weights))
+    cwd = os.getcwd()
+    os.chdir(root)
+    try:
+        run = root / "fit"
+        assert main(["fit", "geometry", fast_overrides(run), f"--model.init_args.backbone.init_args.weights={weights}",
+                     "--model.init_args.backbone.init_args.trainable=frozen"]) == 0
+    finally:
+        os.chdir(cwd)
+    ckpt = run / "run" / "checkpoints" / "last.ckpt"
+    assert "vggt_ft_slim" in torch.load(ckpt, weights_only=True), "not a slim checkpoint: the case tests nothing"
+    return ckpt, weights
+
+
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_export_never_writes_over_its_inputs(overwrite, frozen_checkpoint, capsys, monkeypatch):
+    ckpt, weights = frozen_checkpoint
+    monkeypatch.chdir(weights.parent)
+    before = weights.read_bytes()
+    # The README's own command, run in the folder of the weights the checkpoint was trained from.
+    assert main(["export", str(ckpt), "--out", "model.safetensors", *(["--overwrite"] if overwrite else [])]) == 2
+    assert_one_line_error(capsys.readouterr().err, "model.safetensors", "input")
+    assert weights.read_bytes() == before
+
+
+def test_export_overwrites_an_existing_file_only_when_told(frozen_checkpoint, tmp_path, capsys):
+    ckpt, _ = frozen_checkpoint
+    out = tmp_path / "vggt.safetensors"
+    out.write_bytes(b"someone's file")
+    assert main(["export", str(ckpt), "--out", str(out)]) == 2
+    assert_one_line_error(capsys.readouterr().err, str(out), "--overwrite")
+    assert out.read_bytes() == b"someone's file"
+    assert main(["export", str(ckpt), "--out", str(out), "--overwrite"]) == 0
+    assert out.stat().st_size > 1000
+
+
+@pytest.mark.parametrize("layout", ["npz-beside-its-folder", "folder-holding-the-inputs"])
+def test_infer_never_writes_into_an_input_folder(layout, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    inputs = ["ph"] if layout == "npz-beside-its-folder" else ["scenes/a", "scenes/b"]
+    for folder in inputs:
+        (tmp_path / folder).mkdir(parents=True)
+        for i in range(2):
+            cv2.imwrite(str(tmp_path / folder / f"{i}.png"), np.full((28, 28, 3), 40 * i, np.uint8))
+    out = "ph.npz" if layout == "npz-beside-its-folder" else "scenes"
+    assert main(["infer", *inputs, "--out", out, "--config", "tiny", "--size", "28"]) == 2
+    err = capsys.readouterr().err
+    assert_one_line_error(err, "input folder", str((tmp_path / inputs[0]).resolve()))
+    assert "random weights" not in err, "the model was built before the outputs were checked"
+    for folder in inputs:
+        assert sorted(p.name for p in (tmp_path / folder).iterdir()) == ["0.png", "1.png"]

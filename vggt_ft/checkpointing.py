@@ -17,6 +17,7 @@ import contextvars
 import os
 import pickle
 import re
+import warnings
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -93,7 +94,9 @@ def check_task_matches(checkpoint: dict, task_cls: type, source: str) -> None:
     mine = task_class_path(task_cls)
     if recorded == mine:
         return
-    resolved = resolve_class(recorded)
+    from vggt_ft.checkpoint_trust import registered_task
+
+    resolved = registered_task(recorded)  # among imported tasks only: a checkpoint never chooses a module to import
     if resolved is None and recorded.rsplit(".", 1)[-1] == task_cls.__name__:
         return  # a short class_path (``GeometryTask``) naming this task
     if resolved is not None and issubclass(resolved, task_cls):
@@ -105,7 +108,10 @@ def check_task_matches(checkpoint: dict, task_cls: type, source: str) -> None:
 
 
 def resolve_class(class_path: Any) -> type | None:
-    """The class a dotted ``class_path`` names, or ``None`` (not dotted, not importable, not a class)."""
+    """The class a dotted ``class_path`` names, or ``None`` (not dotted, not importable, not a class).
+
+    It imports the module: only for class paths of the user's own recipe or command, never for one a checkpoint
+    names (:mod:`vggt_ft.checkpoint_trust` reads those)."""
     import importlib
 
     if not isinstance(class_path, str) or "." not in class_path:
@@ -178,6 +184,18 @@ class AtomicCheckpointIO(TorchCheckpointIO):
             return super().save_checkpoint(checkpoint, path, storage_options)
         # A file:// URL is a local path: written as given it would land under a folder named "file:".
         atomic_torch_save(checkpoint, str(path).removeprefix("file://"))
+
+    def remove_checkpoint(self, path) -> None:
+        """Remove a superseded checkpoint file, never a folder: Lightning's removes recursively, and the path may
+        come from a restored callback state (which :func:`~vggt_ft.checkpoint_trust.confine_callback_paths`
+        also confines to the callback's folder)."""
+        if "://" in str(path) and not str(path).startswith("file://"):
+            return super().remove_checkpoint(path)
+        local = str(path).removeprefix("file://")
+        if os.path.islink(local) or os.path.isfile(local):
+            os.unlink(local)
+        elif os.path.exists(local):
+            warnings.warn(f"kept {local}: a superseded checkpoint is a file, and this is not one")
 
     def load_checkpoint(self, path, map_location: Any | None = None, weights_only: bool | None = None) -> dict:
         if "://" in str(path) and not str(path).startswith("file://"):

@@ -80,7 +80,9 @@ def infer_scenes(inputs: list[str], out: str) -> list[tuple[Path, str, object]]:
     path = Path(out)
     if path.suffix == ".npz":
         check_out_file(out, ".npz")
-        return [(path.parent, path.stem, inputs[0] if len(inputs) == 1 else inputs)]
+        scenes = [(path.parent, path.stem, inputs[0] if len(inputs) == 1 else inputs)]
+        check_outputs_outside_inputs(scenes, inputs, out)
+        return scenes
     if path.suffix:
         raise ValueError(f"--out must be a file ending in .npz (one scene) or a folder (a scene per input folder), "
                          f"got {out}")
@@ -93,7 +95,24 @@ def infer_scenes(inputs: list[str], out: str) -> list[tuple[Path, str, object]]:
     if twice:
         raise ValueError(f"input folders with the same name would overwrite each other's outputs: {', '.join(twice)}")
     check_writable_dir(path, "--out folder")
-    return [(path, name, folder) for name, folder in zip(names, inputs)]
+    scenes = [(path, name, folder) for name, folder in zip(names, inputs)]
+    check_outputs_outside_inputs(scenes, inputs, out)
+    return scenes
+
+
+def check_outputs_outside_inputs(scenes: list[tuple[Path, str, object]], inputs: list[str], out: str) -> None:
+    """No output of ``vggt-ft infer`` (a scene's files, or the folder of its depth / confidence PNGs) lands inside
+    an input folder: a later run would read those PNGs as photos."""
+    from vggt_ft.errors import OutputError
+
+    folders = [Path(p).resolve() for p in inputs if Path(p).is_dir()]
+    for folder, name, _ in scenes:
+        # Every file goes to folder/<name>.* and the PNGs to folder/<name>/.
+        for target in (folder.resolve() / f"{name}.npz", folder.resolve() / name):
+            for source in folders:
+                if target == source or source in target.parents:
+                    raise OutputError(f"--out {out} would write {target} inside the input folder {source}; choose an "
+                                      "--out outside the inputs")
 
 
 def write_inference(folder: Path, name: str, images: torch.Tensor, out: dict, outputs,
@@ -222,6 +241,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("export", help="write a fine-tuning checkpoint as a plain VGGT state dict (.safetensors)")
     p.add_argument("checkpoint", help="a Lightning checkpoint written by vggt-ft fit")
     p.add_argument("--out", required=True, help="output .safetensors (task-only heads go to <out stem>.task.safetensors)")
+    p.add_argument("--weights", default=None,
+                   help="the backbone's weights file (default: the one the checkpoint was trained from; a checkpoint "
+                        "that leaves out frozen tensors checks it by SHA-256)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace existing output files (never an input: the checkpoint or a weights file)")
     p.set_defaults(func=export)
     add_cache_parser(sub)
     return parser
@@ -371,15 +395,19 @@ def _positive_int_or_none(text: str) -> int | None:
 def export(args: argparse.Namespace) -> int:
     from tqdm.auto import tqdm
 
-    from vggt_ft.export import export_task, load_task
+    from vggt_ft.export import check_outputs, export_paths, export_task, load_task, recorded_inputs
 
     check_out_file(args.out, ".safetensors")
+    # The inputs known before loading (the checkpoint, --weights); export_task checks the rest before it writes.
+    inputs = [Path(p) for p in (args.checkpoint, args.weights) if p]
+    check_outputs(list(export_paths(args.out).values()), inputs + recorded_inputs(args.checkpoint),
+                  overwrite=args.overwrite)
     # Reading a VGGT-1B checkpoint and writing 5 GB take minutes: a bar over the two steps says which one runs.
     with tqdm(total=2, desc=f"reading {Path(args.checkpoint).name}", unit="step", file=sys.stderr) as bar:
-        task = load_task(args.checkpoint)
+        task = load_task(args.checkpoint, weights=args.weights)
         bar.update(1)
         bar.set_description(f"writing {Path(args.out).name}")
-        written = export_task(task, args.out, source=str(args.checkpoint))
+        written = export_task(task, args.out, source=str(args.checkpoint), overwrite=args.overwrite)
         bar.update(1)
     for kind, path in written.items():
         print(f"{kind:8s} {path}")

@@ -12,66 +12,143 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from pathlib import Path
 
-from vggt_ft.backbone.weights import read_state_dict
-from vggt_ft.checkpointing import CheckpointError, load_checkpoint_file, loading_source, resolve_class
+from jsonargparse import ArgumentError
+
+from vggt_ft.backbone.weights import WEIGHT_FILES, read_state_dict
+from vggt_ft.checkpoint_trust import checkpoint_model_config, refuse_new_imports
+from vggt_ft.checkpointing import (SLIM_KEY, CheckpointError, check_state_dict_fits, load_checkpoint_file, loading_source,
+                                   task_class_path)
+from vggt_ft.errors import OutputError
 from vggt_ft.io import save_safetensors_atomic, write_text_atomic
 
 
-def load_task(checkpoint: str | Path, map_location: str = "cpu"):
+def load_task(checkpoint: str | Path, map_location: str = "cpu", weights: str | None = None):
     """The task module a ``vggt-ft fit`` checkpoint was written by, rebuilt from the recipe config inside it.
 
-    Both reads are ``weights_only=True``: a checkpoint is data, never code.
+    The file is read with ``weights_only=True`` and its config as data (:mod:`vggt_ft.checkpoint_trust`): its task
+    must be one this installation has, no module is imported while it is built, and its machine's cache folder is
+    not used. ``weights``: the backbone's weights file (default: the one the checkpoint was trained from; a
+    checkpoint that leaves out frozen tensors checks it by SHA-256).
     """
-    from vggt_ft.lightning_cli import import_tasks
+    from jsonargparse import ArgumentParser as JsonArgumentParser
+
     from vggt_ft.tasks.base import TaskModule
 
     checkpoint = Path(checkpoint)
-    # Memory-mapped: this only peeks at the config, so a full fine-tuning checkpoint is not read twice.
-    hparams = load_checkpoint_file(checkpoint, mmap=True).get("hyper_parameters") or {}
+    # Memory-mapped: the tensors are read once, when the state dict is loaded into the task.
+    state = load_checkpoint_file(checkpoint, mmap=True, map_location=map_location)
+    hparams = state.get("hyper_parameters")
     if not isinstance(hparams, dict) or "_class_path" not in hparams:
-        raise ValueError(f"{checkpoint} holds no recipe config (it was not written by `vggt-ft fit`): load it with "
-                         "YourTask.load_from_checkpoint(path, backbone=...) and call vggt_ft.export.export_task")
-    import_tasks()
-    # The recipe's own task class: TaskModule.load_from_checkpoint would build the bare base class, which has
-    # none of a task's own modules (NVS's ray embedding and RGB head) and refuses their tensors.
-    cls = resolve_class(hparams["_class_path"])
+        raise CheckpointError(f"{checkpoint} holds no recipe config (it was not written by `vggt-ft fit`): load it "
+                              "with YourTask.load_from_checkpoint(path, backbone=...) and call "
+                              "vggt_ft.export.export_task")
+    cls, config = checkpoint_model_config(state, str(checkpoint))
     if cls is None or not issubclass(cls, TaskModule):
-        raise CheckpointError(f"{checkpoint} was written by the task {hparams['_class_path']!r}, which is not a "
-                              "vggt-ft task of this installation")
+        raise CheckpointError(f"{checkpoint} was written by {hparams['_class_path']!r}, not a vggt-ft task")
+    backbone = config.get("backbone")
+    if isinstance(backbone, dict) and isinstance(backbone.get("init_args"), dict):
+        # The weights file is the one thing of the training machine export needs (the frozen tensors a slim
+        # checkpoint leaves out come from it, checked by SHA-256): the command's, else the recorded one.
+        recorded = ((hparams.get("backbone") or {}).get("init_args") or {}).get("weights")
+        chosen = weights if weights is not None else recorded
+        if chosen is not None:
+            backbone["init_args"]["weights"] = chosen
+    # Lightning's instantiate_module, split so that the parser (built from the task's signature: our code, which
+    # imports what jsonargparse needs) exists before the checkpoint's values are read with no import allowed.
+    parser = JsonArgumentParser(exit_on_error=False)
+    parser.add_subclass_arguments(cls, "module", fail_untyped=False)
     token = loading_source.set(str(checkpoint))
     try:
-        return cls.load_from_checkpoint(checkpoint, map_location=map_location, weights_only=True)
-    except RuntimeError as err:
-        if "state_dict" not in str(err):
-            raise
-        lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()]
-        raise CheckpointError(f"{checkpoint} does not fit its task: " + "; ".join(lines[:3])[:1500]) from None
+        with refuse_new_imports(str(checkpoint)):
+            parsed = parser.parse_object({"module": {"class_path": task_class_path(cls), "dict_kwargs": config}})
+            task = parser.instantiate_classes(parsed).module
+        task.on_load_checkpoint(state)
+        check_state_dict_fits(state["state_dict"], task, str(checkpoint))
+        task.load_state_dict(state["state_dict"], strict=True)
+    except ArgumentError as err:
+        raise CheckpointError(f"{checkpoint}: the recipe config it keeps does not build its task "
+                              f"{cls.__qualname__}: {' '.join(str(err).split())[:600]}") from None
     finally:
         loading_source.reset(token)
+    return task
 
 
-def export_checkpoint(checkpoint: str | Path, out: str | Path) -> dict[str, Path]:
+def export_checkpoint(checkpoint: str | Path, out: str | Path, overwrite: bool = False,
+                      weights: str | None = None) -> dict[str, Path]:
     """Write the VGGT of a ``vggt-ft fit`` checkpoint to ``out`` (.safetensors); returns the files by kind."""
-    return export_task(load_task(checkpoint), out, source=str(checkpoint))
+    return export_task(load_task(checkpoint, weights=weights), out, source=str(checkpoint), overwrite=overwrite)
 
 
-def export_task(task, out: str | Path, source: str = "") -> dict[str, Path]:
-    """Write ``task``'s VGGT to ``out`` (.safetensors), task-only heads and the config beside it."""
+def recorded_inputs(checkpoint: str | Path) -> list[Path]:
+    """The files a checkpoint says it was trained from (backbone and tracker weights) that exist here, for
+    refusing an ``--out`` over one of them before the checkpoint is loaded."""
+    state = load_checkpoint_file(checkpoint, mmap=True)
+    hparams = state.get("hyper_parameters") if isinstance(state.get("hyper_parameters"), dict) else {}
+    backbone = hparams.get("backbone") if isinstance(hparams.get("backbone"), dict) else {}
+    init_args = backbone.get("init_args") if isinstance(backbone.get("init_args"), dict) else {}
+    slim = state.get(SLIM_KEY) if isinstance(state.get(SLIM_KEY), dict) else {}
+    named = [init_args.get("weights"), hparams.get("tracker_weights"), slim.get("path")]
+    found = []
+    for value in named:
+        if isinstance(value, str) and value and os.path.exists(value):
+            found.append(Path(value))
+            if os.path.isdir(value):
+                found += [Path(value) / name for name in WEIGHT_FILES]
+    return found
+
+
+def export_paths(out: str | Path) -> dict[str, Path]:
+    """The files ``vggt-ft export --out OUT`` may write, by kind."""
+    out = Path(out)
+    return {"vggt": out, "config": out.with_name(out.stem + ".config.json"),
+            "task": out.with_name(out.stem + ".task.safetensors")}
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_outputs(outputs: list[Path], inputs: list[Path], overwrite: bool = False) -> None:
+    """Refuse an output that is one of the run's inputs (whatever ``overwrite`` says), or that exists already
+    (unless ``overwrite``), before anything is written."""
+    for path in outputs:
+        for source in inputs:
+            if os.path.exists(path) and _same_file(path, source):
+                raise OutputError(f"refused to write {path}: it is an input of this export ({source}); choose "
+                                  "another --out")
+    for path in outputs:
+        if path.exists() and not overwrite:
+            raise OutputError(f"refused to overwrite {path}, which exists; choose another --out, or pass --overwrite")
+        if path.is_dir():
+            raise OutputError(f"refused to write {path}: it is a folder")
+
+
+def export_task(task, out: str | Path, source: str = "", overwrite: bool = False) -> dict[str, Path]:
+    """Write ``task``'s VGGT to ``out`` (.safetensors), task-only heads and the config beside it.
+
+    Never writes over an input (``source``, the backbone's weights file, a tracker's weights file), and over an
+    existing file only with ``overwrite``; checked before anything is written."""
     out = Path(out)
     if out.suffix != ".safetensors":
         raise ValueError(f"--out must end in .safetensors, got {out}")
     backbone = task.backbone
+    inputs = [Path(p) for p in (source, backbone.weights_path, getattr(task, "tracker_weights", None)) if p]
+    task_tensors = task.task_state_dict()
+    paths = export_paths(out)
+    check_outputs([paths["vggt"], paths["config"], *([paths["task"]] if task_tensors else [])], inputs, overwrite)
     tensors = backbone.reference_state_dict()
     if backbone.weights_path is not None:
         tensors = {**read_state_dict(backbone.weights_path), **tensors}
     metadata = {"format": "pt", "source_checkpoint": source, "base_weights": str(backbone.weights or "")}
     written = {"vggt": save_safetensors_atomic(out, tensors, metadata)}
-    written["config"] = write_text_atomic(out.with_name(out.stem + ".config.json"),
-                                          json.dumps(dataclasses.asdict(backbone.config), indent=2))
-    task_tensors = task.task_state_dict()
+    written["config"] = write_text_atomic(paths["config"], json.dumps(dataclasses.asdict(backbone.config), indent=2))
     if task_tensors:
-        written["task"] = save_safetensors_atomic(out.with_name(out.stem + ".task.safetensors"), task_tensors,
+        written["task"] = save_safetensors_atomic(paths["task"], task_tensors,
                                                   {"format": "pt", "task": type(task).__qualname__})
     return written

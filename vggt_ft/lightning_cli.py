@@ -26,9 +26,12 @@ from pathlib import Path
 from typing import Any
 
 from lightning.pytorch import LightningDataModule
+from jsonargparse import ArgumentError
 from lightning.pytorch.cli import LightningCLI
 
-from vggt_ft.checkpointing import check_task_matches, load_checkpoint_file, resolve_class
+from vggt_ft.checkpoint_trust import checkpoint_model_config, refuse_new_imports, registered_task
+from vggt_ft.checkpointing import (CheckpointError, check_task_matches, load_checkpoint_file, resolve_class,
+                                   task_class_path)
 from vggt_ft.errors import VggtFtError
 from vggt_ft.tasks.base import TaskModule
 
@@ -255,30 +258,44 @@ class VGGTLightningCLI(LightningCLI):
         """Lightning's: the model config is updated from the hyper-parameters a ``--ckpt_path`` checkpoint holds (so
         the task is rebuilt as it was trained). Here the file is checked first (readable, safe, of this recipe's
         task: otherwise Lightning would swap in the checkpoint's task and run it on this recipe's data) and read
-        once, memory-mapped. The task's ``evaluation_hparams`` (how it is evaluated, not what was trained: e.g.
-        tracking's TAP-Vid protocol) are left out of that update: they are this command's, so ``vggt-ft test ...
-        configs/paper/tapvid-table8.yaml --ckpt_path ...`` evaluates in the preset's protocol."""
+        once, memory-mapped, and its config is data (:mod:`vggt_ft.checkpoint_trust`): its classes are ones already
+        loaded, nothing is imported while it is parsed, and what is the machine's (weights file, cache folder) or the
+        command's (the task's ``evaluation_hparams``: how it is evaluated, not what was trained, e.g. tracking's
+        TAP-Vid protocol) is left out of the update, so ``vggt-ft test ... configs/paper/tapvid-table8.yaml
+        --ckpt_path ...`` evaluates in the preset's protocol, with the recipe's weights and cache."""
         subcommand = self.config.get("subcommand")
         if not subcommand:
             return
         config = self.config[subcommand]
-        if str(config.get("ckpt_path")) == "best" and subcommand != "fit":
+        ckpt_path = config.get("ckpt_path")
+        if str(ckpt_path) == "best" and subcommand != "fit":
             raise ValueError(f"--ckpt_path best means the best checkpoint of a fit in this same process; for "
                              f"`vggt-ft {subcommand}` give its file (e.g. <run>/checkpoints/best-*.ckpt) or `last`")
-        checkpoint = check_ckpt_path(config.get("ckpt_path"), _get(config.get("model"), "class_path"))
-        hparams = dict((checkpoint or {}).get("hyper_parameters") or {})
-        hparams.pop("_instantiator", None)
-        for name in getattr(resolve_class(hparams.get("_class_path")), "evaluation_hparams", ()):
-            hparams.pop(name, None)
-        if not hparams:
+        checkpoint = check_ckpt_path(ckpt_path, _get(config.get("model"), "class_path"))
+        if checkpoint is None:
             return
-        if "_class_path" in hparams:
-            hparams = {"class_path": hparams.pop("_class_path"), "dict_kwargs": hparams}
+        recorded = (checkpoint.get("hyper_parameters") or {}).get("_class_path") \
+            if isinstance(checkpoint.get("hyper_parameters"), dict) else None
+        drop = getattr(registered_task(recorded), "evaluation_hparams", ())
+        task, hparams = checkpoint_model_config(checkpoint, str(ckpt_path), drop=drop)
+        if not hparams and task is None:
+            return
+        if task is not None:
+            hparams = {"class_path": task_class_path(task), "dict_kwargs": hparams}
+        parsers = [self.parser, *self.parser._subcommands_action._name_parser_map.values()] \
+            if getattr(self.parser, "_subcommands_action", None) else [self.parser]
+        exits = [p.exit_on_error for p in parsers]
         try:
-            self.config = self.parser.parse_object({subcommand: {"model": hparams}}, self.config)
-        except SystemExit:
-            sys.stderr.write(f"vggt-ft: the recipe config kept in {config.get('ckpt_path')} does not parse\n")
-            raise
+            for p in parsers:
+                p.exit_on_error = False  # a config that does not fit is the checkpoint's error, said in one line
+            with refuse_new_imports(str(ckpt_path)):
+                self.config = self.parser.parse_object({subcommand: {"model": hparams}}, self.config)
+        except ArgumentError as err:
+            raise CheckpointError(f"{ckpt_path}: the recipe config it keeps does not fit this recipe or this vggt-ft "
+                                  f"version: {' '.join(str(err).split())[:600]}") from None
+        finally:
+            for p, value in zip(parsers, exits):
+                p.exit_on_error = value
 
     def instantiate_classes(self) -> None:
         super().instantiate_classes()

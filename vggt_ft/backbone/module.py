@@ -51,6 +51,10 @@ class VGGTBackbone(nn.Module):
             :mod:`vggt_ft.backbone.cache`). Refused unless the aggregator is frozen.
     """
 
+    #: init args that name files and folders of the machine it runs on: a checkpoint's kept config never sets
+    #: them (:mod:`vggt_ft.checkpoint_trust`); the command and recipe do.
+    machine_hparams: tuple[str, ...] = ("weights", "cache")
+
     def __init__(self, config: str | dict | VGGTConfig = "vggt-1b", weights: str | None = None,
                  heads: Sequence[str] = ("camera", "depth", "point"), trainable: Policy = "frozen",
                  last_k: int = 0, patterns: list[str] | None = None, lora: LoRAConfig | None = None,

@@ -27,6 +27,7 @@ from torch import Tensor, nn
 
 from vggt_ft.backbone.cache import check_dataset
 from vggt_ft.backbone.module import VGGTBackbone
+from vggt_ft.checkpoint_trust import confine_callback_paths
 from vggt_ft.checkpointing import (SLIM_KEY, TASK_KEY, AtomicCheckpointIO, check_state_dict_fits, check_task_matches,
                                    fill_slim_state_dict, loading_source, slim_state_dict, task_class_path)
 from vggt_ft.io import remove_stale_temporaries
@@ -93,6 +94,9 @@ class TaskModule(L.LightningModule):
     #: little: a run resumed or evaluated on a smaller device sets its own.
     #: Subclasses extend it: ``evaluation_hparams = TaskModule.evaluation_hparams + ("auc_thresholds",)``.
     evaluation_hparams: tuple[str, ...] = ("log_images_every_n_epochs",)
+    #: init args naming files or folders of the machine (a weights file, an output folder): never taken from a
+    #: checkpoint's kept config, always from the command's (:mod:`vggt_ft.checkpoint_trust`). Subclasses extend it.
+    machine_hparams: tuple[str, ...] = ()
 
     def __init__(self, backbone: VGGTBackbone, optimizer: OptimizerCallable = default_optimizer,
                  lr_scheduler: LRSchedulerCallable = default_scheduler, backbone_lr_mult: float = 1.0,
@@ -320,6 +324,8 @@ class TaskModule(L.LightningModule):
         source = str((getattr(trainer, "ckpt_path", None) if trainer is not None else None) or loading_source.get()
                      or "checkpoint")
         check_task_matches(checkpoint, type(self), source)
+        if trainer is not None and trainer.state.fn == "fit":  # only fit restores (and later removes) those paths
+            confine_callback_paths(checkpoint, trainer.callbacks, source)
         fill_slim_state_dict(checkpoint, self.backbone, source=source)
         # A Trainer restore loads strictly (unless the module opts out); load_from_checkpoint's own `strict` is not
         # visible to this hook, so that path is left to Lightning (vggt-ft export words its error).

@@ -95,6 +95,7 @@ class TrackingTask(TaskModule):
     evaluation_hparams = TaskModule.evaluation_hparams + (
         "eval_iters", "query_mode", "visibility_threshold", "eval_protocol", "support_grid", "local_grid",
         "local_extent", "single_point_batch", "max_frames_per_chunk", "num_example_frames")
+    machine_hparams = TaskModule.machine_hparams + ("tracker_weights",)
 
     def __init__(self, backbone: VGGTBackbone, tracker: CoTrackerConfig | dict | None = None,
                  tracker_weights: str | None = None, train_iters: int = 4, eval_iters: int = 6,
