@@ -6,6 +6,7 @@ from functools import partial
 
 import lightning as L
 import numpy as np
+import pytest
 import torch
 from torch.utils.data import default_collate
 
@@ -86,5 +87,13 @@ def test_predict_writes_cameras_depth_and_points_per_folder(tmp_path, monkeypatc
     assert len(PlyData.read(str(out / "kitchen_cameras.ply"))["face"]) == 6 * S
     assert (out / "kitchen.glb").is_file()
     assert len(list((out / "kitchen").glob("depth_*.png"))) == 2 * S  # depth and depth_conf per frame
-    view = load_scene(find_scenes(out)[0])
-    np.testing.assert_allclose(view.points[keep], np.stack([vertex[a] for a in "xyz"], -1), rtol=1e-4, atol=1e-4)
+    cameras_finite = np.isfinite(data["intrinsics"]).all() and np.isfinite(data["extrinsics"]).all()
+    if cameras_finite:
+        view = load_scene(find_scenes(out)[0])
+        np.testing.assert_allclose(view.points[keep], np.stack([vertex[a] for a in "xyz"], -1), rtol=1e-4, atol=1e-4)
+    else:
+        # Two steps from random init may predict an infinite focal length: the viewer shows the point map instead.
+        with pytest.warns(UserWarning, match="non-finite values: showing the point map"):
+            view = load_scene(find_scenes(out)[0])
+        assert view.extrinsics is None
+        np.testing.assert_allclose(view.points, data["world_points"], rtol=1e-6)

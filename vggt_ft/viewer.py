@@ -13,8 +13,10 @@ view's up direction is OpenCV's -y and it starts behind frame 0's camera, lookin
 
 from __future__ import annotations
 
+
 import threading
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -120,8 +122,17 @@ def load_scene(path: str | Path, points_from: str = "depth") -> ViewScene:
         raise InputError(f"{path}: has no world_points, depth or ray_depth (it has {', '.join(sorted(data))})")
     frames = (S, H, W)
     if has_cameras:
-        _array(path, data, "extrinsics", (S, 3, 4), "[S, 3, 4]", finite=True)
-        _array(path, data, "intrinsics", (S, 3, 3), "[S, 3, 3]", finite=True)
+        extrinsics = _array(path, data, "extrinsics", (S, 3, 4), "[S, 3, 4]")
+        intrinsics = _array(path, data, "intrinsics", (S, 3, 3), "[S, 3, 3]")
+        bad = [k for k, v in (("extrinsics", extrinsics), ("intrinsics", intrinsics)) if not np.isfinite(v).all()]
+        if bad and "world_points" in data:
+            # A model that is not trained yet (random init) predicts infinite focal lengths: its point map is
+            # still worth a look, its cameras are not.
+            warnings.warn(f"{path}: {' and '.join(bad)} have non-finite values: showing the point map, no cameras")
+            has_cameras = False
+        elif bad:
+            raise InputError(f"{path}: {' and '.join(bad)} have non-finite values (NaN or infinity), expected "
+                             "finite cameras (and there is no world_points to show instead)")
     extrinsics = data["extrinsics"].astype(np.float64) if has_cameras else None
 
     use_depth = points_from == "depth" and has_cameras and ("depth" in data or "ray_depth" in data)
