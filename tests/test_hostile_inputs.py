@@ -562,6 +562,7 @@ CODE_CASES = {
     "nested-class-path": ("hyper_parameters.backbone.class_path", "payload.VGGTBackbone"),
     "installed-module": ("hyper_parameters._class_path", "this.GeometryTask"),  # `import this` prints a poem
     "nested-installed-module": ("hyper_parameters.loss.class_path", "this.GeometryLoss"),
+    "instantiator": ("hyper_parameters._instantiator", "payload.instantiate"),
 }
 
 
@@ -694,3 +695,53 @@ def test_infer_never_writes_into_an_input_folder(layout, tmp_path, capsys, monke
     assert "random weights" not in err, "the model was built before the outputs were checked"
     for folder in inputs:
         assert sorted(p.name for p in (tmp_path / folder).iterdir()) == ["0.png", "1.png"]
+
+
+# -- what a recipe file may cost to read ---------------------------------------------------------------------------
+def _billion_laughs() -> str:
+    lines = ['a: &a ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]']
+    for i in range(8):
+        prev, name = chr(97 + i), chr(98 + i)
+        lines.append(f"{name}: &{name} [{', '.join(['*' + prev] * 9)}]")
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize("kind", ["billion-laughs", "self-alias", "oversized", "deeply-nested"])
+@pytest.mark.parametrize("how", ["positional", "--config"])
+def test_a_hostile_recipe_file_is_refused_naming_it(kind, how, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    path = tmp_path / f"{kind}.yaml"
+    path.write_text({"billion-laughs": _billion_laughs(), "self-alias": "trainer: &t {callbacks: [*t]}\n",
+                     "oversized": "trainer:\n  callbacks:\n" + "    - {class_path: x}\n" * 60_000,
+                     "deeply-nested": "trainer: " + "[" * 100_000 + "]" * 100_000 + "\n"}[kind])
+    args = ["fit", "geometry", str(path)] if how == "positional" else ["fit", "geometry", "--config", str(path)]
+    assert exit_code(args) == 2
+    assert_one_line_error(capsys.readouterr().err, str(path))
+
+
+# -- what a model predicts ------------------------------------------------------------------------------------------
+def test_infer_with_nan_weights_is_one_line_and_writes_nothing(tmp_path, capsys):
+    weights = tmp_path / "nan.safetensors"
+    save_file({k: torch.full_like(v, float("nan")) if v.is_floating_point() else v
+               for k, v in VGGT("tiny").state_dict().items()}, str(weights))
+    images = tmp_path / "photos"
+    images.mkdir()
+    for i in range(2):
+        cv2.imwrite(str(images / f"{i}.png"), np.full((28, 28, 3), 90 * i, np.uint8))
+    out = tmp_path / "out"
+    assert main(["infer", str(images), "--config", "tiny", "--size", "28", "--weights", str(weights),
+                 "--out", str(out / "o.npz")]) == 2
+    assert_one_line_error(capsys.readouterr().err, "non-finite", "pose_enc", str(weights))
+    assert not out.exists() or not any(out.iterdir()), "files were written before the outputs were checked"
+
+
+def test_infer_max_image_pixels_raises_and_lowers_the_limit(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("VGGT_FT_MAX_IMAGE_PIXELS", "100000000")  # restored after: the flag sets it
+    images = tmp_path / "photos"
+    images.mkdir()
+    cv2.imwrite(str(images / "a.png"), np.zeros((28, 28, 3), np.uint8))
+    args = ["infer", str(images), "--config", "tiny", "--size", "28", "--out", str(tmp_path / "o.npz"),
+            "--no-ply", "--no-glb", "--no-cameras", "--no-maps"]
+    assert main([*args, "--max-image-pixels", str(28 * 28 - 1)]) == 2
+    assert_one_line_error(capsys.readouterr().err, "a.png", "28x28", "--max-image-pixels")
+    assert main([*args, "--max-image-pixels", str(28 * 28)]) == 0

@@ -23,6 +23,8 @@ from pathlib import Path
 
 import torch
 
+from vggt_ft.errors import InputError
+
 
 def infer(args: argparse.Namespace) -> int:
     from vggt_ft.backbone import VGGT, load_and_preprocess_images
@@ -30,6 +32,10 @@ def infer(args: argparse.Namespace) -> int:
 
     # Everything that can be checked before the model runs: the device, the outputs, the inputs.
     check_device(args.device)
+    if args.max_image_pixels is not None:
+        from vggt_ft.images import set_max_image_pixels
+
+        set_max_image_pixels(args.max_image_pixels)
     if args.size < 14 or args.size % 14:
         raise ValueError(f"--size must be a positive multiple of 14 (the patch size), got {args.size}")
     if not 0 <= args.conf_percentile < 100:
@@ -53,10 +59,32 @@ def infer(args: argparse.Namespace) -> int:
         label = f"VGGT on {name} ({len(images)} images)"
         with torch.no_grad(), layer_progress(model, label):
             out = model(images.to(args.device))
+        check_finite_outputs(out, name, args.weights)
         written = write_inference(folder, name, images, out, outputs, args.points)
         print_written(written)
         print(f"open it in the browser: vggt-ft view {folder / (name + '.npz')}")
     return 0
+
+
+def check_finite_outputs(out: dict, scene: str, weights: str | None) -> None:
+    """Cameras and depth a model predicted are finite before anything is written: with ``weights`` an error
+    naming what is not (NaN weights give NaN everywhere), without (random init: a smoke test, whose focal
+    lengths are often infinite) a warning."""
+    from vggt_ft.errors import InputError
+
+    bad = []
+    for key in ("pose_enc", "depth", "world_points"):
+        value = out.get(key)
+        if isinstance(value, torch.Tensor) and not torch.isfinite(value).all():
+            frames = (~torch.isfinite(value)).flatten(2).any(-1)[0] if value.ndim > 2 else None
+            share = f"{int(frames.sum())} of {frames.numel()} frames" if frames is not None else "some values"
+            bad.append(f"{key} ({share})")
+    if not bad:
+        return
+    what = f"the model's outputs for {scene} are non-finite (NaN or infinity): {', '.join(bad)}"
+    if weights:
+        raise InputError(f"{what}; are the weights {weights} finite and of this config? Nothing was written")
+    print(f"vggt-ft: {what}: random weights predict no usable cameras", file=sys.stderr)
 
 
 def print_written(written: list[Path]) -> None:
@@ -215,6 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", default="crop", choices=["crop", "pad"], help="image preprocessing")
     p.add_argument("--size", type=int, default=518, help="target width (crop) or longest side (pad), multiple of 14")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--max-image-pixels", type=int, default=None,
+                   help="refuse images whose header declares more pixels than this (default 100 megapixels, or "
+                        "VGGT_FT_MAX_IMAGE_PIXELS), before decoding them")
     p.add_argument("--conf-percentile", type=float, default=50.0,
                    help="drop points whose confidence is at or below this percentile of the scene's, in [0, 100) "
                         "(default 50, as VGGT's demo)")
@@ -471,23 +502,73 @@ def resolve_recipe(name: str) -> Path:
     raise FileNotFoundError(f"{name!r} is neither a YAML file nor a built-in recipe ({', '.join(builtin_recipes())})")
 
 
+# A recipe or preset is a few kB of YAML: these bound what one may cost to read (a 50 MB file parses for minutes,
+# and a few lines of nested aliases expand to 10^9 nodes where jsonargparse copies them).
+MAX_RECIPE_BYTES = 1 << 20
+MAX_RECIPE_NODES = 100_000
+
+
+def _expanded_nodes(root) -> int:
+    """The number of YAML nodes ``root`` stands for once every alias is expanded (a shared node counted once per
+    reference, as a consumer copying the data builds it; a node that contains itself counts as unbounded)."""
+    import yaml
+
+    def children(node) -> list:
+        if isinstance(node, yaml.SequenceNode):
+            return list(node.value)
+        if isinstance(node, yaml.MappingNode):
+            return [n for pair in node.value for n in pair]
+        return []
+
+    if root is None:
+        return 0
+    unbounded = 1 << 62
+    sizes: dict[int, int] = {}
+    pending: set[int] = set()
+    stack = [(root, False)]
+    while stack:  # post-order without recursion: a deeply nested file must not exhaust Python's stack
+        node, expanded = stack.pop()
+        if expanded:
+            pending.discard(id(node))
+            sizes[id(node)] = min(1 + sum(sizes[id(c)] for c in children(node)), unbounded)
+            continue
+        if id(node) in sizes:
+            continue
+        if id(node) in pending:
+            return unbounded  # an alias to one of its own ancestors
+        pending.add(id(node))
+        stack.append((node, True))
+        stack += [(c, False) for c in children(node) if id(c) not in sizes]
+    return sizes[id(root)]
+
+
 def check_yaml(path: Path) -> None:
     """A recipe's YAML syntax, with the file, line and column (jsonargparse would say ``<unicode string>``)."""
     import yaml
 
+    size = path.stat().st_size if path.is_file() else 0
+    if size > MAX_RECIPE_BYTES:
+        raise InputError(f"{path}: {size:,} bytes, above the {MAX_RECIPE_BYTES:,} a recipe or preset may have (they "
+                         "are a few kB): not read")
     try:
         text = path.read_text()
     except (OSError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path}: cannot be read as a YAML text file: {err}") from None
+        raise InputError(f"{path}: cannot be read as a YAML text file: {err}") from None
     try:
+        nodes = _expanded_nodes(yaml.compose(text, Loader=yaml.SafeLoader))
+        if nodes > MAX_RECIPE_NODES:
+            raise InputError(f"{path}: its aliases expand to {nodes:,} YAML nodes, above the {MAX_RECIPE_NODES:,} a "
+                             "recipe may have (a 'billion laughs' file?): not read")
         data = yaml.safe_load(text)
+    except RecursionError:
+        raise InputError(f"{path}: nested too deeply to be a recipe") from None
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f"{path}:{mark.line + 1}:{mark.column + 1}" if mark is not None else str(path)
         problem = getattr(err, "problem", None) or str(err).splitlines()[0]
-        raise ValueError(f"{where}: YAML syntax error: {problem}") from None
+        raise InputError(f"{where}: YAML syntax error: {problem}") from None
     if data is not None and not isinstance(data, dict):
-        raise ValueError(f"{path}: a recipe must be a YAML mapping (model, data, trainer), got a "
+        raise InputError(f"{path}: a recipe must be a YAML mapping (model, data, trainer), got a "
                          f"{type(data).__name__}")
 
 

@@ -188,7 +188,8 @@ def decode_image(data: bytes, where: str, flags: int = cv2.IMREAD_UNCHANGED,
         raise InputError(
             f"{where}: the image declares {width}x{height} pixels ({width * height / 1e6:.1f} megapixels), above the "
             f"limit of {limit} pixels ({limit / 1e6:g} megapixels); if the file is trusted, raise the limit with "
-            f"{MAX_IMAGE_PIXELS_ENV}={width * height} (or vggt_ft.images.set_max_image_pixels)")
+            f"{MAX_IMAGE_PIXELS_ENV}={width * height} (`vggt-ft infer --max-image-pixels`, or "
+            "vggt_ft.images.set_max_image_pixels)")
     try:
         image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     except cv2.error as err:
