@@ -3,7 +3,9 @@ broken is used silently, every user error is one line naming the file, field or 
 and no fault loses data.
 
 Cases that could crash or run code go through a subprocess (``python -m vggt_ft.cli``); the rest call
-``vggt_ft.cli.main`` in process. The unpickler's own fuzzing is ``tests/test_pickle_fuzz.py``.
+``vggt_ft.cli.main`` in process. The unpickler's own fuzzing is ``tests/test_pickle_fuzz.py``. The rest of the
+suite: ``test_hostile_files.py`` (images, dataset formats, configs, the viewer's files), ``test_hostile_outputs.py``
+(prediction file names, queries files) and ``test_hostile_cache.py`` (feature cache entries, full disks).
 """
 
 from __future__ import annotations
