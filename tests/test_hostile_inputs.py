@@ -747,3 +747,15 @@ def test_infer_max_image_pixels_raises_and_lowers_the_limit(tmp_path, capsys, mo
     assert main([*args, "--max-image-pixels", str(28 * 28 - 1)]) == 2
     assert_one_line_error(capsys.readouterr().err, "a.png", "28x28", "--max-image-pixels")
     assert main([*args, "--max-image-pixels", str(28 * 28)]) == 0
+
+
+@pytest.mark.parametrize("names", [("x/cam", "y/cam"), ("x/Cam", "y/cam"), ("x/a", "y/a_cameras")])
+def test_infer_refuses_scenes_that_would_share_files(names, tmp_path, capsys):
+    for folder in names:
+        (tmp_path / folder).mkdir(parents=True)
+        cv2.imwrite(str(tmp_path / folder / "0.png"), np.zeros((28, 28, 3), np.uint8))
+    out = tmp_path / "out"
+    assert main(["infer", *(str(tmp_path / n) for n in names), "--out", str(out), "--config", "tiny",
+                 "--size", "28"]) == 2
+    assert_one_line_error(capsys.readouterr().err, "would write the same files")
+    assert not out.exists()

@@ -103,7 +103,7 @@ def infer_scenes(inputs: list[str], out: str) -> list[tuple[Path, str, object]]:
     """``(folder, name, images)`` per scene: ``--out X.npz`` makes all inputs one scene ``X`` (a folder of
     images, or image files); ``--out FOLDER`` makes each input folder a scene named after it."""
     from vggt_ft.lightning_cli import check_writable_dir
-    from vggt_ft.scene_outputs import safe_name
+    from vggt_ft.scene_outputs import SCENE_STEMS, OutputNames
 
     path = Path(out)
     if path.suffix == ".npz":
@@ -118,10 +118,8 @@ def infer_scenes(inputs: list[str], out: str) -> list[tuple[Path, str, object]]:
     if not_folders:
         raise ValueError(f"--out {out} is a folder, so every input must be a folder of images (one scene each); "
                          f"not a folder: {', '.join(not_folders[:5])}")
-    names = [safe_name(Path(p).resolve().name) for p in inputs]
-    twice = sorted({n for n in names if names.count(n) > 1})
-    if twice:
-        raise ValueError(f"input folders with the same name would overwrite each other's outputs: {', '.join(twice)}")
+    # The predict writers' rule: the same name twice, names that differ only in case, or a + a_cameras are refused.
+    names = OutputNames(SCENE_STEMS).claim([Path(p).resolve().name for p in inputs], folder=path)
     check_writable_dir(path, "--out folder")
     scenes = [(path, name, folder) for name, folder in zip(names, inputs)]
     check_outputs_outside_inputs(scenes, inputs, out)
