@@ -124,7 +124,8 @@ def test_an_oversized_image_is_refused_before_decoding(fmt, reader, tmp_path):
 
 
 def test_the_pixel_limit_is_raised_by_the_environment_the_function_and_the_argument(tmp_path, monkeypatch):
-    monkeypatch.delenv(MAX_IMAGE_PIXELS_ENV, raising=False)
+    monkeypatch.setenv(MAX_IMAGE_PIXELS_ENV, "1")  # recorded, so what set_max_image_pixels sets is undone after
+    monkeypatch.delenv(MAX_IMAGE_PIXELS_ENV)
     path = tmp_path / "photo.png"
     cv2.imwrite(str(path), np.zeros((30, 40, 3), np.uint8))  # 1200 pixels
     assert max_image_pixels() == DEFAULT_MAX_IMAGE_PIXELS == 100_000_000
@@ -151,6 +152,18 @@ def test_a_bad_pixel_limit_is_named(value, monkeypatch):
     else:
         with pytest.raises(InputError, match="must be a positive whole number"):
             set_max_image_pixels(value)
+
+
+@pytest.mark.parametrize("ext", [".tiff", ".pgm"])
+def test_another_format_under_an_image_name_is_sized_from_its_header_too(ext, tmp_path):
+    """OpenCV decodes by content: a TIFF (or PGM) named .png is read by Pillow's header, not let through."""
+    ok, data = cv2.imencode(ext, np.zeros((11000, 11000), np.uint8))
+    assert ok, ext
+    path = tmp_path / "bomb.png"
+    path.write_bytes(data.tobytes())
+    assert declared_size(path.read_bytes()) == (11000, 11000)
+    with pytest.raises(InputError, match=r"bomb\.png: the image declares 11000x11000 pixels"):
+        read_rgb(path)
 
 
 def test_opencvs_own_limit_is_one_line_too(tmp_path):

@@ -524,22 +524,23 @@ def _tampered(good: Path, path: Path, edit) -> Path:
     return path
 
 
-@pytest.mark.parametrize("form,victim_kind", [("dotdot", "folder"), ("absolute", "file"), ("symlink", "folder")])
-def test_resume_never_removes_anything_outside_the_run_folder(form, victim_kind, tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize("form", ["dotdot", "symlink", "remote"])
+def test_resume_never_removes_anything_outside_the_run_folder(form, tmp_path, capsys, monkeypatch):
     """A restored ModelCheckpoint state names a path outside its folder: Lightning would remove it (recursively)
-    at the next save, checking only the path's text."""
+    at the next save, checking only the path's text (and a remote one without any check)."""
+    import fsspec
+
     monkeypatch.chdir(tmp_path)
     good = tiny_fit(tmp_path, "geometry", "first")
     victim = tmp_path / "victim"
-    if victim_kind == "folder":
-        victim.mkdir()
-        (victim / "data.txt").write_text("precious")
-    else:
-        victim.write_text("precious")
+    victim.mkdir()
+    (victim / "data.txt").write_text("precious")
+    remote = fsspec.filesystem("memory")
+    remote.pipe(f"/victim-{os.getpid()}/data.txt", b"precious")  # this process's in-memory filesystem
     run = tmp_path / "second"
     checkpoints = run / "run" / "checkpoints"
     checkpoints.mkdir(parents=True)
-    target = {"dotdot": f"{checkpoints}/../../../victim", "absolute": str(victim),
+    target = {"dotdot": f"{checkpoints}/../../../victim", "remote": f"memory:///victim-{os.getpid()}",
               "symlink": str(checkpoints / "link.ckpt")}[form]
     if form == "symlink":
         (checkpoints / "link.ckpt").symlink_to(victim, target_is_directory=victim.is_dir())
@@ -553,7 +554,8 @@ def test_resume_never_removes_anything_outside_the_run_folder(form, victim_kind,
     evil = _tampered(good, tmp_path / "evil.ckpt", edit)
     with pytest.warns(UserWarning, match="victim|link.ckpt"):
         assert main(["fit", "geometry", fast_overrides(run, steps=4), f"--ckpt_path={evil}"]) == 0
-    assert (victim / "data.txt" if victim_kind == "folder" else victim).read_text() == "precious"
+    assert (victim / "data.txt").read_text() == "precious"
+    assert remote.cat(f"/victim-{os.getpid()}/data.txt") == b"precious"
     assert (checkpoints / "last.ckpt").is_file(), "the resumed run saved no checkpoint (the case tested nothing)"
 
 
@@ -598,20 +600,61 @@ def test_a_checkpoint_never_chooses_a_module_to_import(case, command, checkpoint
     assert_one_line_error(result.stderr, str(evil), class_path.split(".")[0], "never chooses code")
 
 
-def test_a_checkpoint_never_chooses_folders_or_weights_files(checkpoints, tmp_path, capsys, monkeypatch):
+# The shapes jsonargparse accepts for a class argument: each must lose its machine's paths alike.
+BACKBONE_SHAPES = {
+    "class-path": lambda b: b,
+    "short-class-name": lambda b: {**b, "class_path": "VGGTBackbone"},
+    "no-class-path": lambda b: {"init_args": b["init_args"]},
+    "flat": lambda b: dict(b["init_args"]),
+    "dict-kwargs": lambda b: {"class_path": b["class_path"], "init_args": {k: v for k, v in b["init_args"].items()
+                                                                          if k != "cache"},
+                              "dict_kwargs": {"cache": b["init_args"]["cache"]}},
+}
+
+
+@pytest.mark.parametrize("command", ["validate", "export"])
+@pytest.mark.parametrize("shape", sorted(BACKBONE_SHAPES))
+def test_a_checkpoint_never_chooses_folders_or_weights_files(shape, command, checkpoints, tmp_path, capsys,
+                                                             monkeypatch):
     """Its backbone's cache folder and weights file are the training machine's: the command's are used."""
     monkeypatch.chdir(tmp_path)
     elsewhere = tmp_path / "their-machine" / "cache"
 
     def edit(ckpt):
-        backbone = ckpt["hyper_parameters"]["backbone"]["init_args"]
-        backbone.update(trainable="frozen", cache={"dir": str(elsewhere)},
-                        weights=str(tmp_path / "their-machine" / "model.safetensors"))
+        backbone = ckpt["hyper_parameters"]["backbone"]
+        backbone["init_args"].update(trainable="frozen", cache={"dir": str(elsewhere)})
+        if command == "validate":  # export reads a recorded weights file (only if it exists: this one does not)
+            backbone["init_args"]["weights"] = str(tmp_path / "their-machine" / "model.safetensors")
+        ckpt["hyper_parameters"]["backbone"] = BACKBONE_SHAPES[shape](backbone)
 
     evil = _tampered(checkpoints["geometry"], tmp_path / "moved.ckpt", edit)
-    assert exit_code(["validate", "geometry", fast_overrides(tmp_path), f"--ckpt_path={evil}"]) == 0, \
-        capsys.readouterr().err[-2000:]
+    args = (["validate", "geometry", fast_overrides(tmp_path), f"--ckpt_path={evil}"] if command == "validate" else
+            ["export", str(evil), "--out", str(tmp_path / "m.safetensors")])
+    assert exit_code(args) == 0, capsys.readouterr().err[-2000:]
     assert not (tmp_path / "their-machine").exists(), "the checkpoint's cache folder was created"
+
+
+def test_export_needs_weights_a_checkpoint_names_but_this_machine_lacks(frozen_checkpoint, tmp_path, capsys):
+    """A checkpoint never makes export fetch anything: weights it names that are not here must be given."""
+    ckpt, weights = frozen_checkpoint
+
+    def edit(c):
+        c["hyper_parameters"]["backbone"]["init_args"]["weights"] = "someone/VGGT-private"
+
+    moved = _tampered(ckpt, tmp_path / "moved.ckpt", edit)
+    assert main(["export", str(moved), "--out", str(tmp_path / "a.safetensors")]) == 2
+    assert_one_line_error(capsys.readouterr().err, str(moved), "someone/VGGT-private", "--weights")
+    assert main(["export", str(moved), "--out", str(tmp_path / "a.safetensors"), "--weights", str(weights)]) == 0
+
+
+@pytest.mark.parametrize("which", ["nvs", "frozen"])
+def test_export_in_a_fresh_process_builds_the_task(which, checkpoints, frozen_checkpoint, tmp_path):
+    """Building the task may import what its own code needs (safetensors for a weights file, torchvision for LPIPS)
+    after the checkpoint's values were read with imports refused: in a fresh process nothing is preloaded."""
+    ckpt = checkpoints["nvs"] if which == "nvs" else frozen_checkpoint[0]
+    result = cli(["export", str(ckpt), "--out", str(tmp_path / "m.safetensors")], cwd=tmp_path)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert (tmp_path / "m.safetensors").stat().st_size > 1000
 
 
 def test_a_checkpoint_with_an_argument_this_version_lacks_is_one_line(checkpoints, tmp_path, capsys, monkeypatch):
@@ -682,20 +725,27 @@ def test_export_overwrites_an_existing_file_only_when_told(frozen_checkpoint, tm
     assert out.stat().st_size > 1000
 
 
-@pytest.mark.parametrize("layout", ["npz-beside-its-folder", "folder-holding-the-inputs"])
+INFER_LAYOUTS = {  # inputs, --out
+    "npz-beside-its-folder": (["ph"], "ph.npz"),
+    "folder-holding-the-inputs": (["scenes/a", "scenes/b"], "scenes"),
+    "files-named-like-their-folder": (["ph/0.png", "ph/1.png"], "ph.npz"),
+}
+
+
+@pytest.mark.parametrize("layout", sorted(INFER_LAYOUTS))
 def test_infer_never_writes_into_an_input_folder(layout, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    inputs = ["ph"] if layout == "npz-beside-its-folder" else ["scenes/a", "scenes/b"]
-    for folder in inputs:
+    inputs, out = INFER_LAYOUTS[layout]
+    folders = sorted({str(Path(p).parent) if p.endswith(".png") else p for p in inputs})
+    for folder in folders:
         (tmp_path / folder).mkdir(parents=True)
         for i in range(2):
             cv2.imwrite(str(tmp_path / folder / f"{i}.png"), np.full((28, 28, 3), 40 * i, np.uint8))
-    out = "ph.npz" if layout == "npz-beside-its-folder" else "scenes"
     assert main(["infer", *inputs, "--out", out, "--config", "tiny", "--size", "28"]) == 2
     err = capsys.readouterr().err
-    assert_one_line_error(err, "input folder", str((tmp_path / inputs[0]).resolve()))
+    assert_one_line_error(err, str((tmp_path / folders[0]).resolve()))
     assert "random weights" not in err, "the model was built before the outputs were checked"
-    for folder in inputs:
+    for folder in folders:
         assert sorted(p.name for p in (tmp_path / folder).iterdir()) == ["0.png", "1.png"]
 
 

@@ -111,6 +111,9 @@ def test_recipe_fits_a_few_steps_on_cpu(recipe, tmp_path, monkeypatch):
     assert any(r.get("train/loss") for r in rows), "no training loss was logged"
     assert any(k.startswith("val/") and r[k] for r in rows for k in r), "no validation metric was logged"
     assert list((run / "images").rglob("*.png")), "no example images were logged"
+    # Every task's checkpoint exports (its task found among the toolkit's, never imported from what the file says).
+    assert main(["export", str(run / "checkpoints" / "last.ckpt"), "--out", str(tmp_path / "m.safetensors")]) == 0
+    assert (tmp_path / "m.safetensors").is_file() and (tmp_path / "m.config.json").is_file()
 
 
 @pytest.mark.parametrize("recipe", RECIPES, ids=lambda p: p.stem)

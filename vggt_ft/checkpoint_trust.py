@@ -12,9 +12,15 @@ removed, recursively, at the next save. Here each is reduced to data:
   (:func:`loaded_class`), and the config is parsed under :class:`refuse_new_imports`, so no module is imported
   while a checkpoint's values are read (jsonargparse imports whatever a ``class_path`` names).
 - Machine-specific settings (a class's ``machine_hparams``: the backbone's weights file and cache folder, the
-  tracker's weights file) are dropped from the checkpoint's config: they come from the command and recipe.
+  tracker's weights file) are dropped from the checkpoint's config, and set back to the command's after the merge
+  whatever shape the checkpoint gave them in (:func:`restore_machine_settings`): they come from the command and
+  recipe. (``vggt-ft export`` has no recipe: it reads the weights file a checkpoint records, if it is a file here.)
 - Callback paths: ``ModelCheckpoint``'s restored paths are kept only where they resolve (symlinks and ``..``
   resolved) to a file inside that callback's own folder (:func:`confine_callback_paths`).
+
+This covers the CLI (``fit`` / ``validate`` / ``test`` / ``predict --ckpt_path``, ``export``) and
+:func:`vggt_ft.export.load_task`. ``TaskModule.load_from_checkpoint`` is Lightning's (it allow-lists the task class
+and instantiator, but builds nested classes as the file says): use ``load_task`` for a checkpoint from a stranger.
 """
 
 from __future__ import annotations
@@ -49,7 +55,8 @@ def loaded_class(class_path: Any) -> type | None:
             continue
         obj: Any = module
         for name in parts[split:]:
-            obj = getattr(obj, name, None)
+            # Static lookup: getattr would run a module's __getattr__, which may import (numpy's and torch's do).
+            obj = inspect.getattr_static(obj, name, None)
             if obj is None:
                 return None
         return obj if isinstance(obj, type) else None
@@ -205,6 +212,47 @@ def checkpoint_model_config(checkpoint: dict, source: str, drop: tuple[str, ...]
     if task is not None:
         _check_arguments(task, hparams, "hyper_parameters", source)
     return task, {k: _clean_node(v, f"hyper_parameters.{k}", source) for k, v in hparams.items()}
+
+
+def _class_nodes(node: Any, path: tuple = ()):
+    """``(path, node)`` for every class node (``class_path`` and ``init_args``) of a parsed jsonargparse config,
+    at any depth, ``node`` itself included."""
+    from jsonargparse import Namespace
+
+    if isinstance(node, Namespace):
+        children = vars(node)  # the direct children (keys() lists every nested key, dotted)
+        if isinstance(children.get("class_path"), str) and isinstance(children.get("init_args"), Namespace):
+            yield path, node
+        for key, value in children.items():
+            yield from _class_nodes(value, (*path, key))
+    elif isinstance(node, list):
+        for i, item in enumerate(node):
+            yield from _class_nodes(item, (*path, i))
+
+
+def _machine_keys(node) -> tuple[str, ...]:
+    cls = loaded_class(node.get("class_path"))
+    return tuple(getattr(cls, "machine_hparams", ())) if cls is not None else ()
+
+
+def machine_settings(config: Any) -> dict[tuple, Any]:
+    """``{(node path..., key): value}`` of every machine-specific init argument (a class's ``machine_hparams``) in
+    a parsed config (a jsonargparse ``Namespace``, e.g. the recipe's ``model``)."""
+    return {(*path, key): node.init_args.get(key) for path, node in _class_nodes(config)
+            for key in _machine_keys(node) if key in node.init_args}
+
+
+def restore_machine_settings(config: Any, settings: dict[tuple, Any]) -> None:
+    """Set every machine-specific init argument of ``config`` (parsed, after a checkpoint's values were merged in,
+    in whatever shape it gave them: short class names, flat dicts, ``dict_kwargs``) back to ``settings`` (from
+    :func:`machine_settings` of the command's config), or to ``None`` where the command had none."""
+    for path, node in _class_nodes(config):
+        extra = vars(node).get("dict_kwargs")  # passed to the class as they are, when it is built
+        for key in _machine_keys(node):
+            if isinstance(extra, dict):
+                extra.pop(key, None)
+            if key in node.init_args:
+                node.init_args[key] = settings.get((*path, key))
 
 
 def _inside(path: str, folder: str) -> bool:

@@ -132,13 +132,19 @@ def check_outputs_outside_inputs(scenes: list[tuple[Path, str, object]], inputs:
     from vggt_ft.errors import OutputError
 
     folders = [Path(p).resolve() for p in inputs if Path(p).is_dir()]
+    # Images given as files: their folder must not receive the PNGs (it may hold more photos, a later run reads it).
+    parents = [Path(p).resolve().parent for p in inputs if not Path(p).is_dir()]
     for folder, name, _ in scenes:
         # Every file goes to folder/<name>.* and the PNGs to folder/<name>/.
-        for target in (folder.resolve() / f"{name}.npz", folder.resolve() / name):
+        maps = folder.resolve() / name
+        for target in (folder.resolve() / f"{name}.npz", maps):
             for source in folders:
                 if target == source or source in target.parents:
                     raise OutputError(f"--out {out} would write {target} inside the input folder {source}; choose an "
                                       "--out outside the inputs")
+        if maps in parents:
+            raise OutputError(f"--out {out} would write its depth and confidence PNGs into {maps}, the folder of the "
+                              "input images; choose an --out outside it")
 
 
 def write_inference(folder: Path, name: str, images: torch.Tensor, out: dict, outputs,
@@ -429,8 +435,8 @@ def export(args: argparse.Namespace) -> int:
     check_out_file(args.out, ".safetensors")
     # The inputs known before loading (the checkpoint, --weights); export_task checks the rest before it writes.
     inputs = [Path(p) for p in (args.checkpoint, args.weights) if p]
-    check_outputs(list(export_paths(args.out).values()), inputs + recorded_inputs(args.checkpoint),
-                  overwrite=args.overwrite)
+    paths = export_paths(args.out)  # the task-only file waits for the task: export_task checks it if it writes one
+    check_outputs([paths["vggt"], paths["config"]], inputs + recorded_inputs(args.checkpoint), overwrite=args.overwrite)
     # Reading a VGGT-1B checkpoint and writing 5 GB take minutes: a bar over the two steps says which one runs.
     with tqdm(total=2, desc=f"reading {Path(args.checkpoint).name}", unit="step", file=sys.stderr) as bar:
         task = load_task(args.checkpoint, weights=args.weights)
@@ -544,7 +550,9 @@ def check_yaml(path: Path) -> None:
     """A recipe's YAML syntax, with the file, line and column (jsonargparse would say ``<unicode string>``)."""
     import yaml
 
-    size = path.stat().st_size if path.is_file() else 0
+    if not path.is_file():
+        raise InputError(f"{path}: not a regular file (a recipe or preset is a YAML file)")
+    size = path.stat().st_size
     if size > MAX_RECIPE_BYTES:
         raise InputError(f"{path}: {size:,} bytes, above the {MAX_RECIPE_BYTES:,} a recipe or preset may have (they "
                          "are a few kB): not read")

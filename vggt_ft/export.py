@@ -18,9 +18,9 @@ from pathlib import Path
 from jsonargparse import ArgumentError
 
 from vggt_ft.backbone.weights import WEIGHT_FILES, read_state_dict
-from vggt_ft.checkpoint_trust import checkpoint_model_config, refuse_new_imports
-from vggt_ft.checkpointing import (SLIM_KEY, CheckpointError, check_state_dict_fits, load_checkpoint_file, loading_source,
-                                   task_class_path)
+from vggt_ft.checkpoint_trust import checkpoint_model_config, refuse_new_imports, restore_machine_settings
+from vggt_ft.checkpointing import (SLIM_KEY, CheckpointError, check_state_dict_fits, load_checkpoint_file,
+                                   loading_source, task_class_path)
 from vggt_ft.errors import OutputError
 from vggt_ft.io import save_safetensors_atomic, write_text_atomic
 
@@ -29,12 +29,13 @@ def load_task(checkpoint: str | Path, map_location: str = "cpu", weights: str | 
     """The task module a ``vggt-ft fit`` checkpoint was written by, rebuilt from the recipe config inside it.
 
     The file is read with ``weights_only=True`` and its config as data (:mod:`vggt_ft.checkpoint_trust`): its task
-    must be one this installation has, no module is imported while it is built, and its machine's cache folder is
-    not used. ``weights``: the backbone's weights file (default: the one the checkpoint was trained from; a
-    checkpoint that leaves out frozen tensors checks it by SHA-256).
+    must be one this installation has, no module is imported while its config is read, and its machine's cache
+    folder and tracker weights are not used. ``weights``: the backbone's weights (default: the file the checkpoint
+    was trained from, if it exists here; a checkpoint that leaves out frozen tensors checks it by SHA-256).
     """
     from jsonargparse import ArgumentParser as JsonArgumentParser
 
+    from vggt_ft.lightning_cli import import_tasks
     from vggt_ft.tasks.base import TaskModule
 
     checkpoint = Path(checkpoint)
@@ -45,26 +46,34 @@ def load_task(checkpoint: str | Path, map_location: str = "cpu", weights: str | 
         raise CheckpointError(f"{checkpoint} holds no recipe config (it was not written by `vggt-ft fit`): load it "
                               "with YourTask.load_from_checkpoint(path, backbone=...) and call "
                               "vggt_ft.export.export_task")
-    cls, config = checkpoint_model_config(state, str(checkpoint))
+    import_tasks()  # the toolkit's tasks, imported by our choice before imports are refused
+    with refuse_new_imports(str(checkpoint)):
+        cls, config = checkpoint_model_config(state, str(checkpoint))
     if cls is None or not issubclass(cls, TaskModule):
         raise CheckpointError(f"{checkpoint} was written by {hparams['_class_path']!r}, not a vggt-ft task")
-    backbone = config.get("backbone")
-    if isinstance(backbone, dict) and isinstance(backbone.get("init_args"), dict):
-        # The weights file is the one thing of the training machine export needs (the frozen tensors a slim
-        # checkpoint leaves out come from it, checked by SHA-256): the command's, else the recorded one.
-        recorded = ((hparams.get("backbone") or {}).get("init_args") or {}).get("weights")
-        chosen = weights if weights is not None else recorded
-        if chosen is not None:
-            backbone["init_args"]["weights"] = chosen
-    # Lightning's instantiate_module, split so that the parser (built from the task's signature: our code, which
-    # imports what jsonargparse needs) exists before the checkpoint's values are read with no import allowed.
+    # The weights file is the one thing of the training machine export needs (the frozen tensors a slim checkpoint
+    # leaves out come from it, checked by SHA-256): the command's, else the recorded one if it is a file here (a
+    # checkpoint never makes us fetch from the Hub).
+    backbone = hparams.get("backbone") if isinstance(hparams.get("backbone"), dict) else {}
+    recorded = (backbone.get("init_args") or {}).get("weights") if isinstance(backbone.get("init_args"), dict) \
+        else None
+    if weights is None and isinstance(recorded, str) and recorded not in ("", "none"):
+        if not Path(recorded).exists():
+            raise CheckpointError(f"{checkpoint} was trained from the backbone weights {recorded!r}, which is not a "
+                                  "file or folder here: give them with --weights (a file, a folder, or a Hub id)")
+        weights = recorded
+    # Lightning's instantiate_module, split: the parser (built from the task's signature: our code, which imports
+    # what jsonargparse needs) exists before the checkpoint's values are parsed with no import allowed; building
+    # the task afterwards may import what its own code needs (safetensors, torchvision), never what the file names.
     parser = JsonArgumentParser(exit_on_error=False)
     parser.add_subclass_arguments(cls, "module", fail_untyped=False)
     token = loading_source.set(str(checkpoint))
     try:
         with refuse_new_imports(str(checkpoint)):
             parsed = parser.parse_object({"module": {"class_path": task_class_path(cls), "dict_kwargs": config}})
-            task = parser.instantiate_classes(parsed).module
+        # Whatever shape the checkpoint gave them in: no cache, no tracker weights file, the chosen weights.
+        restore_machine_settings(parsed.module, {("init_args", "backbone", "weights"): weights})
+        task = parser.instantiate_classes(parsed).module
         task.on_load_checkpoint(state)
         check_state_dict_fits(state["state_dict"], task, str(checkpoint))
         task.load_state_dict(state["state_dict"], strict=True)
@@ -83,14 +92,14 @@ def export_checkpoint(checkpoint: str | Path, out: str | Path, overwrite: bool =
 
 
 def recorded_inputs(checkpoint: str | Path) -> list[Path]:
-    """The files a checkpoint says it was trained from (backbone and tracker weights) that exist here, for
-    refusing an ``--out`` over one of them before the checkpoint is loaded."""
+    """The files a checkpoint says it was built from (backbone weights and config file, tracker weights) that
+    exist here, for refusing an ``--out`` over one of them before the checkpoint is loaded."""
     state = load_checkpoint_file(checkpoint, mmap=True)
     hparams = state.get("hyper_parameters") if isinstance(state.get("hyper_parameters"), dict) else {}
     backbone = hparams.get("backbone") if isinstance(hparams.get("backbone"), dict) else {}
     init_args = backbone.get("init_args") if isinstance(backbone.get("init_args"), dict) else {}
     slim = state.get(SLIM_KEY) if isinstance(state.get(SLIM_KEY), dict) else {}
-    named = [init_args.get("weights"), hparams.get("tracker_weights"), slim.get("path")]
+    named = [init_args.get("weights"), init_args.get("config"), hparams.get("tracker_weights"), slim.get("path")]
     found = []
     for value in named:
         if isinstance(value, str) and value and os.path.exists(value):

@@ -137,11 +137,12 @@ _JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
 
 
 def declared_size(data: bytes) -> tuple[int, int] | None:
-    """``(width, height)`` as the header of a JPEG, PNG, BMP or WebP file declares it, without decoding; ``None``
-    for other formats and for headers too broken to say (the decoder refuses those).
+    """``(width, height)`` as the header of an image file declares it, without decoding; ``None`` for headers too
+    broken to say (the decoder refuses those) and formats Pillow does not know either.
 
-    Read by hand because OpenCV has no header-only call, and PIL's ``Image.open`` applies its own process-wide
-    decompression-bomb limit (an error without the size above 179 megapixels) that only a global setting changes.
+    JPEG, PNG, BMP and WebP are read by hand because OpenCV has no header-only call, and PIL's ``Image.open``
+    applies its own process-wide decompression-bomb limit (an error without the size above 179 megapixels) that
+    only a global setting changes; other formats (a TIFF named ``.png``: OpenCV decodes by content) by Pillow.
     """
     if data[:2] == b"\xff\xd8":
         try:
@@ -170,7 +171,29 @@ def declared_size(data: bytes) -> tuple[int, int] | None:
             return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
         if chunk == b"VP8 " and data[23:26] == b"\x9d\x01\x2a":  # lossy: 14-bit sizes after the key-frame start code
             return int.from_bytes(data[26:28], "little") & 0x3FFF, int.from_bytes(data[28:30], "little") & 0x3FFF
-    return None
+        return None
+    return _size_by_pillow(data)
+
+
+def _size_by_pillow(data: bytes) -> tuple[int, int] | None:
+    """The size the header of any other format OpenCV may decode (TIFF, JPEG 2000, PPM, EXR, ...) declares, by
+    Pillow's lazy ``Image.open`` (which reads the header only); ``None`` where Pillow does not know the format.
+    Above its own bomb limit Pillow refuses without the size: then the smallest size it refuses is returned."""
+    import io
+    import warnings
+
+    from PIL import Image
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(io.BytesIO(data)) as image:
+                return image.size
+    except Image.DecompressionBombError:
+        side = int((2 * (Image.MAX_IMAGE_PIXELS or 0)) ** 0.5) + 1
+        return side, side
+    except Exception:  # noqa: BLE001 - any header Pillow cannot read: OpenCV decides (and its errors name the file)
+        return None
 
 
 def decode_image(data: bytes, where: str, flags: int = cv2.IMREAD_UNCHANGED,

@@ -29,14 +29,16 @@ from lightning.pytorch import LightningDataModule
 from jsonargparse import ArgumentError
 from lightning.pytorch.cli import LightningCLI
 
-from vggt_ft.checkpoint_trust import checkpoint_model_config, refuse_new_imports, registered_task
+from vggt_ft.checkpoint_trust import (checkpoint_model_config, machine_settings, refuse_new_imports, registered_task,
+                                     restore_machine_settings)
 from vggt_ft.checkpointing import (CheckpointError, check_task_matches, load_checkpoint_file, resolve_class,
                                    task_class_path)
 from vggt_ft.errors import VggtFtError
 from vggt_ft.tasks.base import TaskModule
 
 # Imported so that recipes may name their classes briefly (``class_path: GeometryTask``).
-TASK_PACKAGES = ("vggt_ft.tasks.geometry", "vggt_ft.tasks.nvs", "vggt_ft.tasks.tracking")
+TASK_PACKAGES = ("vggt_ft.tasks.geometry", "vggt_ft.tasks.nvs", "vggt_ft.tasks.tracking", "vggt_ft.tasks.fisheye",
+                 "vggt_ft.tasks.dynamic")
 
 TRAINER_DEFAULTS: dict[str, Any] = {
     "use_distributed_sampler": False,  # SceneDataModule shards every split across ranks itself
@@ -69,7 +71,8 @@ def _raised_by_us(err: BaseException) -> bool:
 def user_error(err: BaseException) -> BaseException | None:
     """The error a user should read, if ``err`` is (or wraps) one raised by vggt-ft's own checks: a
     :class:`~vggt_ft.errors.VggtFtError` wherever it was raised, or a ``ValueError`` / ``OSError`` / ``KeyError`` /
-    refused pickle raised in our code (the older checks, not yet moved to the base class). jsonargparse wraps errors raised while building recipe classes in its own, burying the message.
+    refused pickle raised in our code (the older checks, not yet moved to the base class). jsonargparse wraps
+    errors raised while building recipe classes in its own, burying the message.
 
     Only explicit causes and unsuppressed contexts are followed: an error raised ``from None`` hides the
     lower-level one it replaced (e.g. an allow-list's ``KeyError``) on purpose.
@@ -274,14 +277,10 @@ class VGGTLightningCLI(LightningCLI):
         checkpoint = check_ckpt_path(ckpt_path, _get(config.get("model"), "class_path"))
         if checkpoint is None:
             return
-        recorded = (checkpoint.get("hyper_parameters") or {}).get("_class_path") \
-            if isinstance(checkpoint.get("hyper_parameters"), dict) else None
-        drop = getattr(registered_task(recorded), "evaluation_hparams", ())
-        task, hparams = checkpoint_model_config(checkpoint, str(ckpt_path), drop=drop)
-        if not hparams and task is None:
-            return
-        if task is not None:
-            hparams = {"class_path": task_class_path(task), "dict_kwargs": hparams}
+        hparams = checkpoint.get("hyper_parameters")
+        recorded = hparams.get("_class_path") if isinstance(hparams, dict) else None
+        recipe_task = resolve_class(_get(config.get("model"), "class_path"))  # the recipe's: the user's choice
+        mine = machine_settings(config.get("model"))
         parsers = [self.parser, *self.parser._subcommands_action._name_parser_map.values()] \
             if getattr(self.parser, "_subcommands_action", None) else [self.parser]
         exits = [p.exit_on_error for p in parsers]
@@ -289,7 +288,15 @@ class VGGTLightningCLI(LightningCLI):
             for p in parsers:
                 p.exit_on_error = False  # a config that does not fit is the checkpoint's error, said in one line
             with refuse_new_imports(str(ckpt_path)):
+                drop = getattr(registered_task(recorded) or recipe_task, "evaluation_hparams", ())
+                task, hparams = checkpoint_model_config(checkpoint, str(ckpt_path), drop=drop)
+                if not hparams and task is None:
+                    return
+                if task is not None:
+                    hparams = {"class_path": task_class_path(task), "dict_kwargs": hparams}
                 self.config = self.parser.parse_object({subcommand: {"model": hparams}}, self.config)
+            # Whatever shape the checkpoint gave them in, the machine's paths are the command's.
+            restore_machine_settings(self.config[subcommand].get("model"), mine)
         except ArgumentError as err:
             raise CheckpointError(f"{ckpt_path}: the recipe config it keeps does not fit this recipe or this vggt-ft "
                                   f"version: {' '.join(str(err).split())[:600]}") from None
