@@ -30,6 +30,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
 import vggt_ft.backbone.cache as cache_module
+import vggt_ft.backbone.cache_tools as cache_tools
 import vggt_ft.checkpointing as checkpointing
 from conftest import REPO
 from test_feature_cache import GEOMETRY_HEADS, _cache_overrides, _namespaces, _summaries, entries, pair
@@ -173,7 +174,7 @@ def test_a_full_disk_while_warming_is_an_error_naming_the_entry(tmp_path, images
     # What vggt-ft cache warm does around each batch.
     with pytest.raises(OutputError, match=rf"could not write {tmp_path / 'cache'}/\w+/\w+\.safetensors: "
                                           rf"{ENOSPC_TEXT} \(ENOSPC\); free space"):
-        cache_module.warm(cache, [("train", [images], 1)], lambda batch, stage: cached(batch))
+        cache_tools.warm(cache, [("train", [images], 1)], lambda batch, stage: cached(batch))
     assert cache.must_write is False, "warm left the cache raising for training"
     assert entries(tmp_path / "cache") == [] and temporaries(tmp_path / "cache") == []
 

@@ -10,7 +10,7 @@
   predictions folder of ``vggt-ft predict geometry|fisheye|dynamic``.
 - ``vggt-ft cache info|clean DIR``: a feature cache folder's namespaces (what each was keyed on, entries, bytes);
   remove old namespaces and killed writes' temporaries. ``vggt-ft cache warm RECIPE [MORE.yaml ...] [--key=value
-  ...]``: fill a recipe's feature cache before ``vggt-ft fit`` (:mod:`vggt_ft.backbone.cache`).
+  ...]``: fill a recipe's feature cache before ``vggt-ft fit`` (:mod:`vggt_ft.backbone.cache_tools`).
 """
 
 from __future__ import annotations
@@ -322,14 +322,14 @@ def add_cache_parser(sub) -> None:
 
 
 def cache_info(args: argparse.Namespace) -> int:
-    from vggt_ft.backbone.cache import cache_info as lines
+    from vggt_ft.backbone.cache_tools import cache_info as lines
 
     print("\n".join(lines(args.dir)))
     return 0
 
 
 def cache_clean(args: argparse.Namespace) -> int:
-    from vggt_ft.backbone.cache import clean_cache
+    from vggt_ft.backbone.cache_tools import clean_cache
 
     report = clean_cache(args.dir, keep_newest=args.keep_newest, prefixes=args.namespace, remove_all=args.all,
                          dry_run=args.dry_run)
@@ -340,7 +340,8 @@ def cache_clean(args: argparse.Namespace) -> int:
 def cache_warm(args: argparse.Namespace) -> int:
     from lightning.pytorch.utilities.model_helpers import is_overridden
 
-    from vggt_ft.backbone.cache import check_dataset, warm
+    from vggt_ft.backbone.cache import check_dataset
+    from vggt_ft.backbone.cache_tools import warm
     from vggt_ft.lightning_cli import build_lightning, recipe_paths
 
     if not args.recipe or args.recipe[0].startswith("-"):
