@@ -465,9 +465,6 @@ BAD_PREDICTIONS = {
     "depth-conf-shape": (*_set("depth_conf", np.ones((2, 16, 12), np.float32)),
                          r"depth_conf must be .* = \[2, 12, 16\], got \[2, 16, 12\]"),
     "depth-shape": (*_set("depth", np.ones((2, 12, 15), np.float32)), r"depth must be .*, got \[2, 12, 15\]"),
-    "nan-extrinsics": (*_set("extrinsics", lambda a: np.where(np.eye(3, 4, dtype=bool), np.nan, a)),
-                       r"extrinsics \[S, 3, 4\] has non-finite values"),
-    "inf-intrinsics": (*_set("intrinsics", lambda a: a + np.inf), r"intrinsics \[S, 3, 3\] has non-finite"),
     "complex-intrinsics": (*_set("intrinsics", lambda a: a.astype(np.complex64)),
                            r"intrinsics has dtype complex64, expected real numbers"),
     "images-shape": (*_set("images", lambda a: a[:, :, :6]), r"images must be \[S, 3, H, W\].*, got \[2, 3, 6, 16\]"),
@@ -488,6 +485,32 @@ def test_a_bad_prediction_file_names_the_key_and_the_shapes(case, tmp_path):
     with pytest.raises(InputError, match=pattern) as info:
         load_scene(path, points_from=points_from)
     assert str(info.value).startswith(f"{path}: ") and len(str(info.value).splitlines()) == 1
+
+
+NON_FINITE_CAMERAS = {"nan-extrinsics": ("extrinsics", lambda a: np.where(np.eye(3, 4, dtype=bool), np.nan, a)),
+                      "inf-intrinsics": ("intrinsics", lambda a: a + np.inf)}
+
+
+@pytest.mark.parametrize("has_point_map", [True, False], ids=["with-point-map", "without"])
+@pytest.mark.parametrize("case", NON_FINITE_CAMERAS)
+def test_non_finite_cameras_show_the_point_map_or_are_refused(case, has_point_map, tmp_path):
+    """A random-init model predicts infinite focal lengths: its point map is still shown (a warning, no cameras);
+    with no point map to fall back on, the file is refused naming the key."""
+    key, edit = NON_FINITE_CAMERAS[case]
+    arrays = {k: v.numpy() for k, v in _prediction_arrays().items()}
+    arrays[key] = edit(arrays[key])
+    if not has_point_map:
+        arrays = {k: v for k, v in arrays.items() if not k.startswith("world_points")}
+    path = tmp_path / "scene.npz"
+    save_npz_atomic(path, arrays)
+    if has_point_map:
+        with pytest.warns(UserWarning, match=f"{key} have non-finite values: showing the point map"):
+            view = load_scene(path)
+        assert view.extrinsics is None and view.intrinsics is None
+        np.testing.assert_allclose(view.points, arrays["world_points"], rtol=1e-6)
+    else:
+        with pytest.raises(InputError, match=f"{key} have non-finite values .* no world_points"):
+            load_scene(path)
 
 
 def test_view_of_a_1d_world_points_file_is_one_line(tmp_path):
