@@ -216,3 +216,23 @@ def test_recipe_runs_as_shipped_with_its_loggers_and_callbacks(recipe, tmp_path,
     (wandb_run,) = run.glob("wandb/offline-run-*")
     assert list(wandb_run.glob("*.wandb")), "the wandb run holds no data"
     assert (run / "config.yaml").is_file()
+
+
+@pytest.mark.parametrize("recipe", RECIPES, ids=lambda p: p.stem)
+def test_recipe_runs_without_any_logger(recipe, tmp_path, monkeypatch, capsys):
+    """`--trainer.logger=false` on a recipe as shipped: its callbacks that only log (LearningRateMonitor) are left
+    out with a note, instead of Lightning's traceback."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["fit", str(recipe), "--trainer.logger=false", "--trainer.max_steps=1",
+                 "--trainer.val_check_interval=1", "--trainer.limit_val_batches=1", "--trainer.enable_progress_bar=false",
+                 f"--trainer.default_root_dir={tmp_path / 'run'}", *phase_flags(recipe)]) == 0
+    assert "LearningRateMonitor (it logs to a logger) is left out" in capsys.readouterr().err
+    assert (tmp_path / "run" / "checkpoints" / "last.ckpt").is_file()
+
+
+@pytest.mark.parametrize("spelling", ["null", "None", "none", ""])
+def test_weights_null_on_the_command_line_is_random_init(spelling, tmp_path, monkeypatch):
+    """jsonargparse hands `--...weights=null` over as the string "None": not a file name, random init."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["fit", "geometry", fast_overrides(tmp_path, steps=1),
+                 f"--model.init_args.backbone.init_args.weights={spelling}"]) == 0

@@ -149,6 +149,24 @@ def check_trainer(trainer: Any) -> None:
     # Anything else (a duration string, timedelta or dict) is Lightning's to check.
 
 
+# Callbacks that only log to the trainer's loggers, and refuse to start without one.
+LOGGING_CALLBACKS = ("LearningRateMonitor",)
+
+
+def drop_logging_callbacks_without_logger(trainer: Any) -> None:
+    """``trainer.logger: false`` (no logger at all): leave out the recipe's callbacks that only log to loggers
+    (``LearningRateMonitor`` would stop the run), saying so, instead of Lightning's traceback."""
+    logger = _get(trainer, "logger")
+    if not (logger is False or (isinstance(logger, (list, tuple)) and not logger)):
+        return
+    callbacks = _items(_get(trainer, "callbacks"))
+    dropped = [c for c in callbacks if str(_get(c, "class_path", "")).rsplit(".", 1)[-1] in LOGGING_CALLBACKS]
+    if dropped:
+        _set(trainer, "callbacks", [c for c in callbacks if c not in dropped])
+        names = ", ".join(sorted({str(_get(c, "class_path")).rsplit(".", 1)[-1] for c in dropped}))
+        print(f"vggt-ft: trainer.logger is false, so {names} (it logs to a logger) is left out", file=sys.stderr)
+
+
 def _items(value: Any) -> list:
     """A logger / callbacks setting as a list (one class may be given alone)."""
     if value is None or isinstance(value, bool):
@@ -252,6 +270,7 @@ class VGGTLightningCLI(LightningCLI):
         config = self.config[self.subcommand] if self.subcommand else self.config
         trainer = _get(config, "trainer")
         check_trainer(trainer)
+        drop_logging_callbacks_without_logger(trainer)
         derive_output_dirs(trainer)
         for what, folder in output_dirs(trainer):
             check_writable_dir(folder, what)

@@ -26,6 +26,7 @@ from .trainable import LoRAConfig, Policy, TrainableSummary, frozen_children, se
 from .weights import load_into, read_state_dict, resolve_weights
 
 BACKBONE_HEADS = ("camera", "depth", "point", "track", "track_features")
+NO_WEIGHTS = ("", "none", "null", "~")  # weights values that mean random init
 _HEAD_PREFIXES = ("camera_head.", "depth_head.", "point_head.", "track_head.")
 
 
@@ -67,7 +68,9 @@ class VGGTBackbone(nn.Module):
         if unknown:
             raise ValueError(f"backbone heads {unknown} do not exist; choose from {list(BACKBONE_HEADS)}")
         self.heads = heads
-        self.weights = None if weights in (None, "", "none") else str(weights)
+        # `--...weights=null` reaches here as the string "None" (jsonargparse, for a `str | None` from the command
+        # line): every spelling of "no weights" means random init, never a file of that name.
+        self.weights = None if weights is None or str(weights).strip().lower() in NO_WEIGHTS else str(weights)
         kwargs = dict(enable_camera="camera" in heads, enable_depth="depth" in heads,
                       enable_point="point" in heads,
                       enable_track="track" in heads or "track_features" in heads,

@@ -98,7 +98,7 @@ def _offline_error(repo_id: str, name: str, err: Exception) -> FileNotFoundError
         f"could not fetch '{name}' of '{repo_id}' from the Hugging Face Hub ({type(err).__name__}: {err}).\n"
         f"Download https://huggingface.co/{repo_id}/resolve/main/{name} on a machine with internet access and "
         f"pass its local path instead of '{repo_id}' (e.g. VGGT.from_pretrained('/data/{repo_id.split('/')[-1]}/"
-        f"{name}')), or fill the Hub cache with `huggingface-cli download {repo_id} {name}`."
+        f"{name}')), or fill the Hub cache with `hf download {repo_id} {name}` (huggingface_hub's command)."
     )
 
 
