@@ -108,3 +108,26 @@ def test_infer_bad_input_exits_nonzero_with_the_file_name(tmp_path, capsys):
     assert main(["infer", str(tmp_path / "missing.jpg"), "--config", "tiny", "--out", str(out)]) == 2
     assert "missing.jpg" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_help_lists_every_command(capsys):
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    out = capsys.readouterr().out
+    for command in ("fit", "validate", "test", "predict", "infer", "view", "export", "cache"):
+        assert f"    {command} " in out, f"{command} missing from vggt-ft --help:\n{out}"
+
+
+@pytest.mark.parametrize("command", ["fit", "validate"])
+def test_a_mistyped_option_is_one_line_first_with_the_nearest_key(command, tmp_path, capsys, monkeypatch):
+    """No prefix matching (`max_step` is not `max_steps`), and the error before anything else, not after the
+    usage of every option."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as info:
+        main([command, "geometry", "--trainer.max_step=2"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[0] == (f"vggt-ft {command}: error: unrecognized arguments: --trainer.max_step=2; did you "
+                                   "mean --trainer.max_steps?"), err[:2000]
+    assert len(err.splitlines()) <= 3
+    assert not (tmp_path / "runs").exists()

@@ -235,6 +235,9 @@ def build_parser() -> argparse.ArgumentParser:
                                      epilog="Training: vggt-ft {fit,validate,test,predict} RECIPE [MORE.yaml ...] "
                                             "[--key=value ...]; built-in recipes: " + ", ".join(builtin_recipes()))
     sub = parser.add_subparsers(dest="command", required=True)
+    # Listed for --help; main() hands these to LightningCLI before argparse sees them.
+    for command, what in LIGHTNING_HELP.items():
+        sub.add_parser(command, help=what, add_help=False)
     p = sub.add_parser("infer", help="predict cameras, depth and points for a set of images",
                        description="Run VGGT on images; writes <name>.npz and beside it a coloured point cloud "
                                    "(<name>.ply), camera frusta (<name>_cameras.ply), both in <name>.glb, and "
@@ -450,7 +453,11 @@ def export(args: argparse.Namespace) -> int:
     return 0
 
 
-LIGHTNING_COMMANDS = ("fit", "validate", "test", "predict")
+LIGHTNING_HELP = {"fit": "train a recipe (a built-in name or a YAML file)",
+                  "validate": "a recipe's validation metrics of a checkpoint (--ckpt_path)",
+                  "test": "a recipe's test metrics of a checkpoint (--ckpt_path)",
+                  "predict": "a recipe's predictions of a checkpoint (--ckpt_path), into <run>/predictions"}
+LIGHTNING_COMMANDS = tuple(LIGHTNING_HELP)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,10 +16,12 @@ and every output folder (writable).
 
 from __future__ import annotations
 
+import difflib
 import importlib
 import inspect
 import os
 import pickle
+import re
 import sys
 import warnings
 from pathlib import Path
@@ -27,7 +29,7 @@ from typing import Any
 
 from lightning.pytorch import LightningDataModule
 from jsonargparse import ArgumentError
-from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from vggt_ft.checkpoint_trust import (checkpoint_model_config, machine_settings, refuse_new_imports, registered_task,
                                      restore_machine_settings)
@@ -258,12 +260,39 @@ def check_ckpt_path(ckpt_path: str | None, model_class_path: str | None) -> dict
     return checkpoint
 
 
+class VGGTArgumentParser(LightningArgumentParser):
+    """LightningCLI's parser, reporting a bad command line as ``vggt-ft <command>: error: ...`` first, with the
+    nearest option for an unknown one, instead of a screenful of usage before the one line that matters."""
+
+    command = "fit"  # the vggt-ft command being parsed, set by build_lightning
+
+    def error(self, message: str, ex: Exception | None = None):
+        if not self.exit_on_error:
+            return super().error(message, ex)
+        parser = getattr(ex, "subcommand_parser", None) or self
+        command = self.command
+        text = " ".join(str(message).split())
+        hint = ""
+        unknown = re.search(r"unrecognized arguments: (--[\w.-]+)", text)
+        if unknown:
+            options = [o for o in getattr(parser, "_option_string_actions", {}) if o.startswith("--")]
+            close = difflib.get_close_matches(unknown.group(1), options, n=1, cutoff=0.6)
+            hint = f"; did you mean {close[0]}?" if close else ""
+        sys.stderr.write(f"vggt-ft {command}: error: {text[:2000]}{hint}\n(vggt-ft {command} RECIPE --help lists every "
+                         "option)\n")
+        sys.exit(2)
+
+
 class VGGTLightningCLI(LightningCLI):
     """LightningCLI with the framework's trainer defaults, derived output folders and preflight checks."""
 
     def __init__(self, *args, recipes: list[str] | None = None, **kwargs) -> None:
         self.recipes = list(recipes or [])
         kwargs.setdefault("trainer_defaults", TRAINER_DEFAULTS)
+        kwargs.setdefault("parser_class", VGGTArgumentParser)
+        # No prefix matching: `--trainer.max_step=2` is a typo to report, not `max_steps`.
+        kwargs.setdefault("parser_kwargs", {"allow_abbrev": False, **{command: {"allow_abbrev": False}
+                                                                      for command in self.subcommands()}})
         super().__init__(*args, **kwargs)
 
     def before_instantiate_classes(self) -> None:
@@ -340,6 +369,7 @@ def build_lightning(argv: list[str], command: str | None = None, **kwargs) -> "V
     # The arguments are passed explicitly (recipes expanded), and LightningCLI warns when sys.argv holds others too.
     # sys.argv itself must stay: Lightning's DDP launcher starts the other ranks by re-running it.
     warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended to run from within Python")
+    VGGTArgumentParser.command = command or argv[0]
     try:
         return VGGTLightningCLI(TaskModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,
                                 args=argv, seed_everything_default=0, recipes=recipe_paths(argv), **kwargs)
