@@ -809,3 +809,22 @@ def test_infer_refuses_scenes_that_would_share_files(names, tmp_path, capsys):
                  "--size", "28"]) == 2
     assert_one_line_error(capsys.readouterr().err, "would write the same files")
     assert not out.exists()
+
+
+def test_fit_into_a_folder_of_an_earlier_run_is_refused_unless_resumed_or_told(tmp_path, capsys, monkeypatch):
+    """A second `fit` into one run folder would write last-v1.ckpt beside the first run's last.ckpt (and every
+    `--ckpt_path <run>/checkpoints/last.ckpt` would load the first run)."""
+    monkeypatch.chdir(tmp_path)
+    fast = fast_overrides(tmp_path)
+    assert main(["fit", "geometry", fast]) == 0
+    last = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    first, files = last.read_bytes(), sorted(p.name for p in last.parent.iterdir())
+    capsys.readouterr()
+    assert main(["fit", "geometry", fast]) == 2
+    assert_one_line_error(capsys.readouterr().err, str(last.parent), "--ckpt_path last", "--overwrite")
+    assert last.read_bytes() == first and sorted(p.name for p in last.parent.iterdir()) == files
+    assert main(["fit", "geometry", fast, "--trainer.max_steps=4", "--ckpt_path", "last"]) == 0  # resuming
+    assert torch.load(last, weights_only=True)["global_step"] == 4
+    assert main(["fit", "geometry", fast, "--overwrite"]) == 0  # starting over
+    assert torch.load(last, weights_only=True)["global_step"] == 2
+    assert not list(last.parent.glob("last-v*.ckpt"))

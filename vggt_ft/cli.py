@@ -468,12 +468,15 @@ def main(argv: list[str] | None = None) -> int:
         if len(argv) == 1 or (len(argv) > 1 and argv[1] in ("-h", "--help")):
             print(f"built-in recipes: {', '.join(builtin_recipes())} (or any YAML file); e.g. vggt-ft {argv[0]} nvs "
                   "--help shows every option of a recipe\n")
+        # --overwrite is ours, not LightningCLI's: fit may start over in a run folder holding an earlier run.
+        overwrite = argv[0] == "fit" and "--overwrite" in argv
+        argv = [a for a in argv if not (overwrite and a == "--overwrite")]
         try:
             argv = expand_recipes(argv)
         except (FileNotFoundError, ValueError) as err:
             print(f"vggt-ft {argv[0]}: error: {err}", file=sys.stderr)
             return 2
-        return run_lightning(argv)
+        return run_lightning(argv, overwrite=overwrite)
     from vggt_ft.errors import VggtFtError
 
     args = build_parser().parse_args(argv)

@@ -35,7 +35,7 @@ from vggt_ft.checkpoint_trust import (checkpoint_model_config, machine_settings,
                                      restore_machine_settings)
 from vggt_ft.checkpointing import (CheckpointError, check_task_matches, load_checkpoint_file, resolve_class,
                                    task_class_path)
-from vggt_ft.errors import VggtFtError
+from vggt_ft.errors import OutputError, VggtFtError
 from vggt_ft.tasks.base import TaskModule
 
 # Imported so that recipes may name their classes briefly (``class_path: GeometryTask``).
@@ -123,6 +123,31 @@ def check_writable_dir(path: str | os.PathLike, what: str) -> None:
         raise NotADirectoryError(f"{what} {path}: {probe} is a file, not a folder")
     if not os.access(probe, os.W_OK | os.X_OK):
         raise PermissionError(f"{what} {path}: {probe} is not writable")
+
+
+def check_new_run(trainer: Any, ckpt_path: Any, overwrite: bool = False) -> None:
+    """``vggt-ft fit`` into a run folder whose checkpoint folder holds an earlier run's checkpoints, not resuming
+    it: refused (Lightning would write ``last-v1.ckpt`` beside the earlier ``last.ckpt``, and every ``--ckpt_path
+    <run>/checkpoints/last.ckpt`` would load the earlier run), or with ``overwrite`` those ``*.ckpt`` files are
+    removed first. Only the first process of a node checks (DDP starts the others once the run is under way)."""
+    if ckpt_path not in (None, "") or int(os.environ.get("LOCAL_RANK", 0)) or int(os.environ.get("NODE_RANK", 0)):
+        return
+    folders = {Path(_get(init_args, key)).expanduser().absolute() for _, init_args, key, _ in _output_slots(trainer)
+               if key == "dirpath" and isinstance(_get(init_args, key), (str, os.PathLike))
+               and "://" not in str(_get(init_args, key))}
+    earlier = [path for folder in sorted(folders) for path in sorted(folder.glob("*.ckpt"))]
+    if not earlier:
+        return
+    if overwrite:
+        for path in earlier:
+            path.unlink()
+        print(f"vggt-ft fit: --overwrite: removed the earlier run's {len(earlier)} checkpoint(s) in "
+              f"{earlier[0].parent}", file=sys.stderr)
+        return
+    names = ", ".join(p.name for p in earlier[:4]) + (", ..." if len(earlier) > 4 else "")
+    raise OutputError(f"{earlier[0].parent} holds the checkpoints of an earlier run ({names}): resume it with "
+                      "--ckpt_path last, give this run another --trainer.default_root_dir, or pass --overwrite to "
+                      "start over (removes those checkpoints)")
 
 
 def check_trainer(trainer: Any) -> None:
@@ -286,8 +311,9 @@ class VGGTArgumentParser(LightningArgumentParser):
 class VGGTLightningCLI(LightningCLI):
     """LightningCLI with the framework's trainer defaults, derived output folders and preflight checks."""
 
-    def __init__(self, *args, recipes: list[str] | None = None, **kwargs) -> None:
+    def __init__(self, *args, recipes: list[str] | None = None, overwrite: bool = False, **kwargs) -> None:
         self.recipes = list(recipes or [])
+        self.overwrite = overwrite
         kwargs.setdefault("trainer_defaults", TRAINER_DEFAULTS)
         kwargs.setdefault("parser_class", VGGTArgumentParser)
         # No prefix matching: `--trainer.max_step=2` is a typo to report, not `max_steps`.
@@ -303,6 +329,8 @@ class VGGTLightningCLI(LightningCLI):
         derive_output_dirs(trainer)
         for what, folder in output_dirs(trainer):
             check_writable_dir(folder, what)
+        if self.subcommand == "fit":
+            check_new_run(trainer, _get(config, "ckpt_path"), self.overwrite)
         check_data(_get(config, "data"))
 
     def _parse_ckpt_path(self) -> None:
@@ -382,6 +410,7 @@ def build_lightning(argv: list[str], command: str | None = None, **kwargs) -> "V
         return None
 
 
-def run_lightning(argv: list[str]) -> int:
-    """Run LightningCLI on ``argv`` (``[subcommand, --config, recipe.yaml, ...]``); 2 on a user error."""
-    return 0 if build_lightning(argv, save_config_kwargs={"overwrite": True}) is not None else 2
+def run_lightning(argv: list[str], overwrite: bool = False) -> int:
+    """Run LightningCLI on ``argv`` (``[subcommand, --config, recipe.yaml, ...]``); 2 on a user error.
+    ``overwrite``: ``fit`` may start over in a run folder holding an earlier run's checkpoints."""
+    return 0 if build_lightning(argv, save_config_kwargs={"overwrite": True}, overwrite=overwrite) is not None else 2
