@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vggt_ft.errors import InputError
+
 
 def _umask() -> int:
     mask = os.umask(0)
@@ -83,6 +85,19 @@ def atomic_write(path: str | Path, write: Callable[[str], None], suffix: str = "
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+def read_utf8(path: str | Path, why: str) -> str:
+    """A user's text file, decoded as UTF-8; otherwise an InputError naming the file, the line and byte of the
+    first undecodable byte, and ``why`` (what the file's format says about its encoding)."""
+    path = Path(path)
+    data = path.read_bytes()
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        line = data[:err.start].count(b"\n") + 1
+        raise InputError(f"{path}:{line}: not UTF-8 text (byte 0x{data[err.start]:02x} at byte {err.start}); "
+                         f"{why}") from None
 
 
 def predictions_dir(output_dir: str | Path | None, trainer) -> Path:

@@ -21,6 +21,7 @@ from typing import Any, Literal
 import yaml
 
 from vggt_ft.errors import InputError, first_line
+from vggt_ft.io import read_utf8
 
 # Package data (vggt_ft/configs links to the top-level configs/ in a checkout): found from any folder.
 PRESETS_DIR = Path(__file__).resolve().parents[1] / "configs" / "backbone"
@@ -109,13 +110,7 @@ class VGGTConfig:
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"VGGT config file not found: {path}")
-        raw = path.read_bytes()
-        try:
-            text = raw.decode("utf-8")
-        except UnicodeDecodeError as err:
-            line = raw[:err.start].count(b"\n") + 1
-            raise InputError(f"{path}:{line}: not UTF-8 text (byte 0x{raw[err.start]:02x} at byte {err.start}); "
-                             "config files are UTF-8") from None
+        text = read_utf8(path, "config files are UTF-8")
         try:
             data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
         except json.JSONDecodeError as err:

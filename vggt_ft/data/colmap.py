@@ -50,6 +50,7 @@ from ..cameras import CAMERA_MODELS as TOOLKIT_CAMERA_MODELS
 from ..cameras import quat_to_mat
 from ..errors import InputError
 from ..images import read_rgb
+from ..io import read_utf8
 from .transforms import (
     camera_views_to_scene,
     reference_target_hw,
@@ -174,14 +175,7 @@ class _Bytes:
 
 def _text_lines(path: Path) -> list[tuple[int, str]]:
     """Numbered lines with comments removed; blank lines are kept (an image's observation line may be empty)."""
-    data = path.read_bytes()
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as err:
-        line = data[:err.start].count(b"\n") + 1
-        raise InputError(f"{path}:{line}: not UTF-8 text (byte 0x{data[err.start]:02x} at byte {err.start}); COLMAP "
-                         "writes its text models as UTF-8") from None
-    lines = text.splitlines()
+    lines = read_utf8(path, "COLMAP writes its text models as UTF-8").splitlines()
     return [(number, line.strip()) for number, line in enumerate(lines, 1) if not line.lstrip().startswith("#")]
 
 

@@ -59,6 +59,7 @@ from torch.utils.data import Dataset
 from ..cameras import CAMERA_MODELS
 from ..errors import InputError
 from ..images import read_image_file, read_rgb
+from ..io import read_utf8
 from .colmap import (ColmapCamera, ColmapImage, fisheye_camera, image_extrinsics, read_cameras, read_images,
                      relative_name_problem)
 from .transforms import camera_views_to_scene, reference_target_hw, sample_frames, scene_item
@@ -78,7 +79,7 @@ def read_split(path: str | os.PathLike) -> list[str]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"ScanNet++ split file not found: {path}")
-    text = _utf8(path, "ScanNet++ writes its split files as UTF-8")
+    text = read_utf8(path, "ScanNet++ writes its split files as UTF-8")
     scenes = []
     for number, line in enumerate(text.splitlines(), 1):
         if line.strip():
@@ -86,16 +87,6 @@ def read_split(path: str | os.PathLike) -> list[str]:
     if not scenes:
         raise InputError(f"{path}: the split file lists no scenes")
     return scenes
-
-
-def _utf8(path: Path, why: str) -> str:
-    data = path.read_bytes()
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as err:
-        line = data[:err.start].count(b"\n") + 1
-        raise InputError(f"{path}:{line}: not UTF-8 text (byte 0x{data[err.start]:02x} at byte {err.start}); "
-                         f"{why}") from None
 
 
 def _scene_id(scene: str, where: str) -> str:
@@ -283,7 +274,7 @@ class ScanNetPPDslrScenes(Dataset):
             images[image.name.split("/")[-1]] = image
         transforms_file = dslr / "nerfstudio" / "transforms.json"
         try:
-            transforms = json.loads(_utf8(transforms_file, "JSON files are UTF-8"))
+            transforms = json.loads(read_utf8(transforms_file, "JSON files are UTF-8"))
         except FileNotFoundError:
             raise FileNotFoundError(f"ScanNet++ scene {scene_id}: missing {transforms_file}") from None
         except json.JSONDecodeError as error:
