@@ -168,13 +168,43 @@ def test_hub_id_goes_through_huggingface_hub(saved_tiny, monkeypatch):
     _, d = saved_tiny
     calls = []
 
-    def fake_download(repo_id, filename):
-        calls.append((repo_id, filename))
+    def fake_download(repo_id, filename, local_files_only=False):
+        from huggingface_hub.errors import LocalEntryNotFoundError
+
+        calls.append((repo_id, filename, local_files_only))
+        if local_files_only:
+            raise LocalEntryNotFoundError("not in the cache")
         return str(d / filename)
 
     monkeypatch.setattr("huggingface_hub.hf_hub_download", fake_download)
+    monkeypatch.setattr("vggt_ft.backbone.weights._hub_unreachable", lambda: None)
     VGGT.from_pretrained("someone/vggt-tiny", config="tiny")
-    assert calls == [("someone/vggt-tiny", "model.safetensors")]
+    # The cache first (both names), then the Hub.
+    assert calls == [("someone/vggt-tiny", "model.safetensors", True), ("someone/vggt-tiny", "model.pt", True),
+                     ("someone/vggt-tiny", "model.safetensors", False)]
+
+
+def test_hub_id_in_the_cache_needs_no_network(saved_tiny, monkeypatch):
+    _, d = saved_tiny
+    monkeypatch.setattr("huggingface_hub.hf_hub_download",
+                        lambda repo_id, filename, local_files_only=False: str(d / filename))
+    monkeypatch.setattr("vggt_ft.backbone.weights._hub_unreachable", lambda: pytest.fail("probed the network"))
+    VGGT.from_pretrained("someone/vggt-tiny", config="tiny")
+
+
+def test_hub_unreachable_fails_at_once_without_retries(monkeypatch):
+    """huggingface_hub would retry a dead connection for 23 s; a failed probe is the error at once."""
+    def online(repo_id, filename, local_files_only=False):
+        from huggingface_hub.errors import LocalEntryNotFoundError
+
+        if local_files_only:
+            raise LocalEntryNotFoundError("not in the cache")
+        pytest.fail("went online although the Hub cannot be reached")
+
+    monkeypatch.setattr("huggingface_hub.hf_hub_download", online)
+    monkeypatch.setattr("vggt_ft.backbone.weights._hub_unreachable", lambda: "huggingface.co cannot be reached")
+    with pytest.raises(FileNotFoundError, match=r"cannot be reached.*--weights /data/VGGT-1B/model.safetensors"):
+        VGGT.from_pretrained("facebook/VGGT-1B")
 
 
 def test_missing_local_file_is_an_error(tmp_path):
