@@ -381,7 +381,11 @@ class VGGTLightningCLI(LightningCLI):
                 p.exit_on_error = value
 
     def instantiate_classes(self) -> None:
-        super().instantiate_classes()
+        from vggt_ft.console import weights_from_checkpoint
+
+        config = self.config[self.subcommand] if self.subcommand else self.config
+        with weights_from_checkpoint(_get(config, "ckpt_path")):  # the backbone's line names it, not "random init"
+            super().instantiate_classes()
         self.model.recipe = self.recipes
 
 
@@ -397,6 +401,9 @@ def build_lightning(argv: list[str], command: str | None = None, **kwargs) -> "V
     # The arguments are passed explicitly (recipes expanded), and LightningCLI warns when sys.argv holds others too.
     # sys.argv itself must stay: Lightning's DDP launcher starts the other ranks by re-running it.
     warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended to run from within Python")
+    from vggt_ft.console import quiet_noise
+
+    quiet_noise()  # Lightning's LeafSpec deprecation and litlogger tip left out; our own warnings as one line
     VGGTArgumentParser.command = command or argv[0]
     try:
         return VGGTLightningCLI(TaskModule, LightningDataModule, subclass_mode_model=True, subclass_mode_data=True,

@@ -40,6 +40,10 @@ class WandbLogger(_LightningWandbLogger):
         os.makedirs(save_dir, exist_ok=True)
         super().__init__(name=name, save_dir=save_dir, project=project,
                          offline=_offline_by_default() if offline is None else offline, log_model=log_model, **kwargs)
+        if self._wandb_init.get("anonymous") is None:
+            # Lightning passes anonymous=None unless asked, and wandb (0.32 here) warns about any value given
+            # ("The anonymous setting has no effect and will be removed") on every run.
+            self._wandb_init.pop("anonymous", None)
 
 
 class CSVLogger(_LightningCSVLogger):

@@ -105,8 +105,10 @@ class VGGTBackbone(nn.Module):
             check_cacheable(self, trainable)
             self.feature_cache = FeatureCache.from_config(cache)
         if verbose:
+            from vggt_ft.console import describe_weights  # says a command's --ckpt_path, whose tensors replace these
+
             print(f"vggt-ft backbone: {self.trainable_count():,} of {self.parameter_count():,} parameters train "
-                  f"(policy {trainable!r}, heads {heads}, weights {self.weights or 'random init'})")
+                  f"(policy {trainable!r}, heads {heads}, weights {describe_weights(self.weights)})")
 
     # ------------------------------------------------------------------------------------------------
     def parameter_count(self) -> int:
