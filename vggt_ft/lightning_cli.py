@@ -388,6 +388,17 @@ class VGGTLightningCLI(LightningCLI):
             super().instantiate_classes()
         self.model.recipe = self.recipes
 
+    def instantiate_trainer(self, **kwargs: Any):
+        """Lightning's, with :func:`vggt_ft.progress.default_callbacks` (progress display, step numbering) added to
+        the recipe's callbacks."""
+        from vggt_ft.progress import default_callbacks
+
+        trainer = self._get(self.config_init, "trainer", default={})
+        extra = default_callbacks(trainer)
+        if extra and "callbacks" not in kwargs:
+            kwargs["callbacks"] = [*_items(_get(trainer, "callbacks")), *extra]
+        return super().instantiate_trainer(**kwargs)
+
 
 def recipe_paths(argv: list[str]) -> list[str]:
     return [argv[i + 1] for i, a in enumerate(argv[:-1]) if a == "--config"]

@@ -3,6 +3,11 @@
 ``WandbLogger`` here is Lightning's with one change of default: it runs offline unless the environment says
 otherwise (``WANDB_MODE=online``, or a ``WANDB_API_KEY``). Runs logged offline can be uploaded later with
 ``wandb sync``.
+
+Step numbers: during ``fit`` (with the :class:`CompletedSteps` callback, which the ``vggt-ft`` CLI adds), both loggers
+record the number of optimiser steps completed, as the checkpoint names do (``{step}`` is ``trainer.global_step``):
+the training losses and learning rate of the N-th step, and a validation run after it, are in the rows of step N, so
+``best-step=500.ckpt`` is the validation of the CSV's step 500. (Lightning alone logs the N-th step as N - 1.)
 """
 
 from __future__ import annotations
@@ -12,12 +17,13 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.loggers import CSVLogger as _LightningCSVLogger
 from lightning.pytorch.loggers import WandbLogger as _LightningWandbLogger
 
 from vggt_ft.io import write_png
 
-__all__ = ["CSVLogger", "WandbLogger", "log_images", "colorize", "to_uint8"]
+__all__ = ["CSVLogger", "CompletedSteps", "WandbLogger", "log_images", "colorize", "to_uint8"]
 
 
 def _offline_by_default() -> bool:
@@ -27,7 +33,37 @@ def _offline_by_default() -> bool:
     return not os.environ.get("WANDB_API_KEY")
 
 
-class WandbLogger(_LightningWandbLogger):
+class _CompletedStepNumbers:
+    """``log_metrics`` adds :attr:`step_offset` to the step Lightning gives (1 while :class:`CompletedSteps` says a
+    fit runs: Lightning's step is then the index of the step under way, from 0)."""
+
+    step_offset = 0
+
+    def log_metrics(self, metrics, step: int | None = None) -> None:
+        super().log_metrics(metrics, None if step is None else step + self.step_offset)
+
+
+class CompletedSteps(Callback):
+    """During ``fit``, our loggers record the number of completed optimiser steps (see the module docstring), the
+    number ``trainer.global_step`` and the checkpoint names say; ``validate`` / ``test`` keep Lightning's numbers.
+    Other loggers are left as they are."""
+
+    @staticmethod
+    def _set(trainer, offset: int) -> None:
+        for logger in trainer.loggers:
+            if isinstance(logger, _CompletedStepNumbers):
+                logger.step_offset = offset
+
+    def setup(self, trainer, pl_module, stage: str) -> None:
+        if stage == "fit":
+            self._set(trainer, 1)
+
+    def teardown(self, trainer, pl_module, stage: str) -> None:
+        if stage == "fit":
+            self._set(trainer, 0)
+
+
+class WandbLogger(_CompletedStepNumbers, _LightningWandbLogger):
     """Lightning's ``WandbLogger``; ``offline=None`` (the default) means offline unless the environment opts in.
 
     ``save_dir=None``: the run folder (``vggt-ft`` fills it from ``trainer.default_root_dir``; else ``.``).
@@ -45,8 +81,31 @@ class WandbLogger(_LightningWandbLogger):
             # ("The anonymous setting has no effect and will be removed") on every run.
             self._wandb_init.pop("anonymous", None)
 
+    def _step_as_given(self, method, *args, **kwargs):
+        offset, self.step_offset = self.step_offset, 0
+        try:
+            return method(*args, **kwargs)
+        finally:
+            self.step_offset = offset
 
-class CSVLogger(_LightningCSVLogger):
+    # Media take the step their caller gives as is (log_images gives trainer.global_step: completed steps).
+    def log_image(self, *args, **kwargs) -> None:
+        return self._step_as_given(super().log_image, *args, **kwargs)
+
+    def log_table(self, *args, **kwargs) -> None:
+        return self._step_as_given(super().log_table, *args, **kwargs)
+
+    def log_text(self, *args, **kwargs) -> None:
+        return self._step_as_given(super().log_text, *args, **kwargs)
+
+    def log_video(self, *args, **kwargs) -> None:
+        return self._step_as_given(super().log_video, *args, **kwargs)
+
+    def log_audio(self, *args, **kwargs) -> None:
+        return self._step_as_given(super().log_audio, *args, **kwargs)
+
+
+class CSVLogger(_CompletedStepNumbers, _LightningCSVLogger):
     """Lightning's ``CSVLogger`` writing ``<save_dir>/csv/version_N/metrics.csv``; ``save_dir=None``: the run folder
     (filled by ``vggt-ft`` from ``trainer.default_root_dir``; else ``.``)."""
 
