@@ -10,8 +10,10 @@ every output folder left unset derives from the one run folder ``trainer.default
 ``ModelCheckpoint`` to ``<run>/checkpoints``, prediction writers to ``<run>/predictions``).
 
 Before anything is built (model, logger, a step), :meth:`VGGTLightningCLI.before_instantiate_classes` checks what
-the run will read and write: the trainer's numbers, ``--ckpt_path`` (readable, a checkpoint of this recipe's task)
-and every output folder (writable).
+the run will read and write: the trainer's numbers, ``--ckpt_path`` (readable, a checkpoint of this recipe's task),
+every output folder (writable) and the data's folders (the data module's ``--data.root`` and the like copied into
+every split's datasets, :func:`fill_data_roots`). A run that fails before it trains removes the output folders it
+created if they are still empty.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from vggt_ft.checkpoint_trust import (checkpoint_model_config, machine_settings,
                                      restore_machine_settings)
 from vggt_ft.checkpointing import (CheckpointError, check_task_matches, load_checkpoint_file, resolve_class,
                                    task_class_path)
-from vggt_ft.errors import OutputError, VggtFtError
+from vggt_ft.errors import InputError, OutputError, VggtFtError
 from vggt_ft.tasks.base import TaskModule
 
 # Imported so that recipes may name their classes briefly (``class_path: GeometryTask``).
@@ -148,6 +150,33 @@ def check_new_run(trainer: Any, ckpt_path: Any, overwrite: bool = False) -> None
     raise OutputError(f"{earlier[0].parent} holds the checkpoints of an earlier run ({names}): resume it with "
                       "--ckpt_path last, give this run another --trainer.default_root_dir, or pass --overwrite to "
                       "start over (removes those checkpoints)")
+
+
+def new_folders(folders: list[str]) -> list[Path]:
+    """For each of ``folders`` that does not exist yet, its outermost missing folder: what this run creates."""
+    out = []
+    for folder in folders:
+        path = Path(folder).expanduser().absolute()
+        if path.exists():
+            continue
+        while not path.parent.exists():
+            path = path.parent
+        if path not in out:
+            out.append(path)
+    return out
+
+
+def remove_empty_folders(tops: list[Path]) -> None:
+    """The folders in ``tops`` (which this run created) and below them removed where they hold no file: a run that
+    stops before it trains leaves no empty run folder behind (a folder holding anything stays)."""
+    for top in tops:
+        if not top.is_dir() or top.is_symlink():
+            continue
+        for folder, _, _ in os.walk(top, topdown=False):  # children first
+            try:
+                os.rmdir(folder)
+            except OSError:
+                pass  # not empty: it holds what the run wrote
 
 
 def check_trainer(trainer: Any) -> None:
@@ -272,6 +301,87 @@ def check_data(data: Any) -> None:
                eval_frames=_get(init, "eval_frames"), num_workers=_get(init, "num_workers", 0))
 
 
+SPLITS = ("train", "val", "test", "predict")
+
+
+def _init_items(init: Any) -> list[tuple[str, Any]]:
+    if isinstance(init, dict):
+        return list(init.items())
+    return list(vars(init).items()) if init is not None and hasattr(init, "__dict__") else []
+
+
+def _dataset_nodes(node: Any, where: str):
+    """``(key, node, class)`` for a recipe's dataset node and every class node inside its init args (a wrapper's
+    ``dataset``, a ``SceneMixture``'s ``datasets``), outermost first."""
+    if node is None or _get(node, "class_path") is None:
+        return
+    yield where, node, resolve_class(_get(node, "class_path"))
+    for key, value in _init_items(_get(node, "init_args")):
+        for i, item in enumerate(value if isinstance(value, (list, tuple)) else [value]):
+            inner = f"{where}.init_args.{key}" + (f"[{i}]" if isinstance(value, (list, tuple)) else "")
+            yield from _dataset_nodes(item, inner)
+
+
+def _check_folder(value: Any, what: str) -> None:
+    if "://" in str(value):
+        return
+    path = Path(str(value))
+    if not path.exists():
+        raise InputError(f"{what} {value}: the folder does not exist")
+    if not path.is_dir():
+        raise InputError(f"{what} {value}: not a folder (a file)")
+
+
+def fill_data_roots(data: Any) -> None:
+    """``SceneDataModule``'s roots (``--data.root DIR``, ...) copied into every split's datasets that declare them
+    (``data_roots``, :mod:`vggt_ft.data.roots`) and leave them unset, before anything is built; then every root is
+    checked: a given folder that does not exist, a dataset's required folder still unset and a module root no dataset
+    of the run takes (a data preset left out: the recipe's synthetic data would train silently) are errors here,
+    before the model (and its weights from the Hub) is built."""
+    from vggt_ft.data.module import SceneDataModule
+    from vggt_ft.data.roots import EVAL_ROOT, EVAL_SPLITS, MODULE_ROOTS
+
+    cls = resolve_class(_get(data, "class_path"))
+    init = _get(data, "init_args")
+    if cls is None or not issubclass(cls, SceneDataModule) or init is None:
+        return
+    given = {name: _get(init, name) for name in (*MODULE_ROOTS, EVAL_ROOT)}
+    for name, value in given.items():
+        if value is not None:
+            _check_folder(value, f"--data.{name}")
+    taken, readers = set(), []
+    for split in SPLITS:
+        for where, node, dataset in _dataset_nodes(_get(init, split), f"data.init_args.{split}"):
+            roots = getattr(dataset, "data_roots", None) or {}
+            args = _get(node, "init_args")
+            if not roots:
+                continue
+            readers.append(f"{split}: {dataset.__name__}")
+            if args is None:
+                args = {}
+                _set(node, "init_args", args)
+            if any(_get(args, own) is not None for own in getattr(dataset, "own_folders", ())):
+                taken.update(roots.values())  # it names its folders itself (e.g. ColmapScenes roots)
+                continue
+            for arg, source in roots.items():
+                if source == "root" and split in EVAL_SPLITS and given[EVAL_ROOT] is not None:
+                    source = EVAL_ROOT
+                taken.add(source)
+                value = _get(args, arg)
+                if value is None and given[source] is not None:
+                    _set(args, arg, given[source])
+                elif value is None and MODULE_ROOTS.get(source, MODULE_ROOTS["root"])[1]:
+                    raise InputError(f"{where}.init_args.{arg} ({dataset.__name__}) is not set: give the folder with "
+                                     f"--data.{source} DIR")
+                elif value is not None and value != given[source]:
+                    _check_folder(value, f"{where}.init_args.{arg}")
+    unused = [name for name, value in given.items() if value is not None and name not in taken]
+    if unused:
+        datasets = ", ".join(readers) or "none of this run's datasets reads a folder"
+        raise InputError(f"--data.{unused[0]} {given[unused[0]]}: no dataset of this run takes it ({datasets}); "
+                         "add the data preset that reads it (configs/data/*.yaml)")
+
+
 def check_ckpt_path(ckpt_path: str | None, model_class_path: str | None) -> dict | None:
     """A ``--ckpt_path`` file must be a readable checkpoint of this recipe's task (read memory-mapped, with
     ``weights_only=True``); returns it, or ``None`` for an alias (``last``, ``best``) or a remote URL."""
@@ -314,12 +424,17 @@ class VGGTLightningCLI(LightningCLI):
     def __init__(self, *args, recipes: list[str] | None = None, overwrite: bool = False, **kwargs) -> None:
         self.recipes = list(recipes or [])
         self.overwrite = overwrite
+        self.new_folders: list[Path] = []  # output folders this run creates (set before anything is built)
         kwargs.setdefault("trainer_defaults", TRAINER_DEFAULTS)
         kwargs.setdefault("parser_class", VGGTArgumentParser)
         # No prefix matching: `--trainer.max_step=2` is a typo to report, not `max_steps`.
         kwargs.setdefault("parser_kwargs", {"allow_abbrev": False, **{command: {"allow_abbrev": False}
                                                                       for command in self.subcommands()}})
-        super().__init__(*args, **kwargs)
+        try:
+            super().__init__(*args, **kwargs)
+        except BaseException:
+            remove_empty_folders(self.new_folders)  # a loggers' or Lightning's makedirs before the failure
+            raise
 
     def before_instantiate_classes(self) -> None:
         config = self.config[self.subcommand] if self.subcommand else self.config
@@ -327,11 +442,14 @@ class VGGTLightningCLI(LightningCLI):
         check_trainer(trainer)
         drop_logging_callbacks_without_logger(trainer)
         derive_output_dirs(trainer)
-        for what, folder in output_dirs(trainer):
+        folders = output_dirs(trainer)
+        self.new_folders = new_folders([folder for _, folder in folders])
+        for what, folder in folders:
             check_writable_dir(folder, what)
-        if self.subcommand == "fit":
-            check_new_run(trainer, _get(config, "ckpt_path"), self.overwrite)
+        fill_data_roots(_get(config, "data"))
         check_data(_get(config, "data"))
+        if self.subcommand == "fit":  # last: --overwrite removes files, only once everything else is known good
+            check_new_run(trainer, _get(config, "ckpt_path"), self.overwrite)
 
     def _parse_ckpt_path(self) -> None:
         """Lightning's: the model config is updated from the hyper-parameters a ``--ckpt_path`` checkpoint holds (so

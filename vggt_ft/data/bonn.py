@@ -90,7 +90,7 @@ class BonnScenes(_TumFormatScenes):
     """Bonn RGB-D Dynamic sequences as evaluation scenes (see the module docstring for the decoding).
 
     Args:
-        root: the folder holding the ``rgbd_bonn_*`` sequence folders.
+        root: the folder holding the ``rgbd_bonn_*`` sequence folders; from a recipe, ``--data.root``.
         sequences: sequence folder names (default: :data:`BONN_SEQUENCES`).
         start, num_frames, stride: positions ``start + i * stride`` among the rgb frames of ``rgb.txt``
             (``num_frames`` of them, or to the end when ``None``). Default: the community's frames 30-139.
@@ -116,7 +116,7 @@ class BonnScenes(_TumFormatScenes):
 
     def __init__(
         self,
-        root: str | os.PathLike,
+        root: str | os.PathLike | None = None,
         sequences: Sequence[str] = BONN_SEQUENCES,
         start: int = 30,
         num_frames: int | None = 110,

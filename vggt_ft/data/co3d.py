@@ -26,6 +26,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ..images import read_image_file, read_rgb
+from .roots import require_root
 from .transforms import reference_target_hw, sample_frames, scene_item, views_to_scene
 
 __all__ = ["Co3dScenes", "depth_paths", "read_annotations", "read_co3d_depth"]
@@ -89,8 +90,8 @@ class Co3dScenes(Dataset):
     """Co3Dv2 sequences as a dataset of multi-frame scenes, each item a dict like ``render_scene``'s.
 
     Args:
-        co3d_dir: dataset root (frames' ``filepath`` are relative to it).
-        annotation_dir: folder of ``<category>_<split>.jgz`` files.
+        co3d_dir: dataset root (frames' ``filepath`` are relative to it); from a recipe, ``--data.root``.
+        annotation_dir: folder of ``<category>_<split>.jgz`` files; from a recipe, ``--data.annotation_root``.
         split: ``"train"``, ``"test"``, ... (the file name suffix).
         categories: categories to read; each one's annotation file must exist. ``None``: every
             ``*_<split>.jgz`` in ``annotation_dir``.
@@ -109,11 +110,12 @@ class Co3dScenes(Dataset):
     """
 
     takes_frame_count = True  # items may be (index, num_frames): see SceneDataModule
+    data_roots = {"co3d_dir": "root", "annotation_dir": "annotation_root"}  # filled by vggt-ft (vggt_ft.data.roots)
 
     def __init__(
         self,
-        co3d_dir: str | os.PathLike,
-        annotation_dir: str | os.PathLike,
+        co3d_dir: str | os.PathLike | None = None,
+        annotation_dir: str | os.PathLike | None = None,
         split: str = "train",
         categories: Sequence[str] | None = None,
         num_frames: int = 8,
@@ -125,7 +127,8 @@ class Co3dScenes(Dataset):
         depth_max_percentile: float | None = 98.0,
         centre_principal_point: bool = True,
     ) -> None:
-        self.co3d_dir, self.annotation_dir = Path(co3d_dir), Path(annotation_dir)
+        self.co3d_dir = require_root(co3d_dir, "Co3dScenes", "co3d_dir")
+        self.annotation_dir = require_root(annotation_dir, "Co3dScenes", "annotation_dir", "annotation_root")
         if not self.annotation_dir.is_dir():
             raise FileNotFoundError(f"Co3D annotation folder not found: {self.annotation_dir}")
         if categories is None:

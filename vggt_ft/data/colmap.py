@@ -51,6 +51,7 @@ from ..cameras import quat_to_mat
 from ..errors import InputError
 from ..images import read_rgb
 from ..io import read_utf8
+from .roots import require_root
 from .transforms import (
     camera_views_to_scene,
     reference_target_hw,
@@ -376,6 +377,8 @@ def read_depth_map(path: str | os.PathLike) -> np.ndarray:
 def find_sparse_dir(root: str | os.PathLike) -> Path:
     """The sparse model folder of a scene: ``root/sparse`` if it holds a model, else ``root/sparse/0``."""
     root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"COLMAP scene folder does not exist: {root}")
     for candidate in (root / "sparse", root / "sparse" / "0"):
         if any((candidate / f"cameras{ext}").is_file() for ext in (".bin", ".txt")):
             return candidate
@@ -383,6 +386,26 @@ def find_sparse_dir(root: str | os.PathLike) -> Path:
         f"{root}: no COLMAP sparse model: expected cameras.bin or cameras.txt in {root / 'sparse'} "
         f"or {root / 'sparse' / '0'}"
     )
+
+
+def scene_folders(root: str | os.PathLike, scenes: Sequence[str] | None = None) -> list[Path]:
+    """The COLMAP scenes of ``root``: the ``scenes`` named (folders of ``root``); else ``root`` itself when it holds
+    ``sparse/``, or its subfolders that do, sorted by name."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"COLMAP root folder does not exist: {root}")
+    if scenes is not None:
+        folders = [root / str(scene) for scene in ([scenes] if isinstance(scenes, str) else scenes)]
+        for folder in folders:
+            if not folder.is_dir():
+                raise FileNotFoundError(f"COLMAP scene folder does not exist: {folder} (scenes are folders of {root})")
+        return folders
+    if (root / "sparse").is_dir():
+        return [root]
+    folders = sorted(p for p in root.iterdir() if (p / "sparse").is_dir())
+    if not folders:
+        raise FileNotFoundError(f"{root}: neither a COLMAP scene (images/ and sparse/) nor a folder of them")
+    return folders
 
 
 def _model_file(sparse_dir: Path, stem: str) -> Path:
@@ -479,7 +502,11 @@ class ColmapScenes(Dataset):
     """COLMAP scene folders as a dataset of multi-frame scenes, each item a dict like ``render_scene``'s.
 
     Args:
-        roots: scene folders (see the module docstring for the layout).
+        roots: scene folders (see the module docstring for the layout); or
+        root: one scene folder, or a folder of them (each subfolder holding ``sparse/`` is a scene); from a recipe,
+            ``--data.root`` (``--data.val_root`` for the val / test scenes when they are elsewhere).
+        scenes: with ``root``, the scene folders of it to use (e.g. some to train on, others to validate on);
+            ``None``: every one.
         num_frames: frames per item when the item is a plain index.
         out_hw: fixed output ``(H, W)``; by default :func:`reference_target_hw` of the first sampled frame's size
             with ``long_side``.
@@ -506,10 +533,12 @@ class ColmapScenes(Dataset):
     """
 
     takes_frame_count = True  # items may be (index, num_frames): see SceneDataModule
+    data_roots = {"root": "root"}  # filled by vggt-ft (vggt_ft.data.roots) unless roots lists the scenes
+    own_folders = ("roots",)
 
     def __init__(
         self,
-        roots: Sequence[str | os.PathLike],
+        roots: Sequence[str | os.PathLike] | None = None,
         num_frames: int = 8,
         out_hw: Sequence[int] | None = None,
         long_side: int = 518,
@@ -517,7 +546,16 @@ class ColmapScenes(Dataset):
         centre_principal_point: bool = True,
         use_mvs_depth: bool = True,
         fisheye: Literal["refuse", "native"] = "refuse",
+        root: str | os.PathLike | None = None,
+        scenes: Sequence[str] | None = None,
     ) -> None:
+        if roots is not None and root is not None:
+            raise InputError("ColmapScenes: give roots (the scene folders) or root (a scene folder, or a folder of "
+                             f"them), not both (root is {root})")
+        if roots is None:
+            roots = scene_folders(require_root(root, "ColmapScenes", "root"), scenes)
+        elif scenes is not None:
+            raise InputError("ColmapScenes scenes picks folders of root; with roots, list the scene folders in roots")
         if isinstance(roots, (str, os.PathLike)):
             roots = [roots]
         if not roots:

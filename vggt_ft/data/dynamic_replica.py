@@ -58,6 +58,7 @@ from torch.utils.data import Dataset
 
 from ..images import read_image_file, read_rgb
 from .point_odyssey import check_track_geometry
+from .roots import require_root
 from .sequences import dynamic_views_to_scene, parse_strides, sample_window, select_tracks
 from .transforms import reference_target_hw, scene_item
 
@@ -194,7 +195,7 @@ class DynamicReplicaScenes(Dataset):
     window of its frames.
 
     Args:
-        root: the dataset folder holding ``<split>/frame_annotations_<split>.jgz``.
+        root: the dataset folder holding ``<split>/frame_annotations_<split>.jgz``; from a recipe, ``--data.root``.
         split: ``"train"``, ``"valid"``, ``"test"``.
         camera: ``"left"`` (the view with trajectories) or ``"right"`` (then ``num_tracks`` must be 0).
         sequences: sequence names to use (each must be annotated); ``None``: all.
@@ -217,10 +218,11 @@ class DynamicReplicaScenes(Dataset):
     """
 
     takes_frame_count = True  # items may be (index, num_frames): see SceneDataModule
+    data_roots = {"root": "root"}  # filled by vggt-ft from --data.root (vggt_ft.data.roots)
 
     def __init__(
         self,
-        root: str | os.PathLike,
+        root: str | os.PathLike | None = None,
         split: str = "train",
         camera: Literal["left", "right"] = "left",
         sequences: Sequence[str] | None = None,
@@ -240,7 +242,7 @@ class DynamicReplicaScenes(Dataset):
         if camera == "right" and num_tracks != 0:
             raise ValueError("Dynamic Replica trajectories exist for the left view only: set num_tracks=0 with "
                              "camera='right'")
-        self.root, self.split, self.camera = Path(root), split, camera
+        self.root, self.split, self.camera = require_root(root, "DynamicReplicaScenes", "root"), split, camera
         self.data_dir = self.root / split
         self.annotation_path = self.data_dir / f"frame_annotations_{split}.jgz"
         self.num_frames, self.strides = int(num_frames), parse_strides(stride)

@@ -10,6 +10,8 @@ import torch
 from torch.utils.data import Dataset
 
 from vggt_ft.backbone.images import _MODES, _preprocess, load_and_preprocess_images
+from vggt_ft.data.roots import require_root
+from vggt_ft.errors import InputError
 from vggt_ft.scene_outputs import SCENE_STEMS, OutputNames, scene_names
 
 VIDEO_EXTENSIONS = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
@@ -36,6 +38,15 @@ def read_video_frames(path: Path, stride: int = 1, max_frames: int | None = None
     return frames
 
 
+def scene_inputs(root: Path) -> list[Path]:
+    """The scenes of ``root``: its subfolders and videos, sorted by name; ``root`` itself when it holds neither."""
+    if not root.is_dir():
+        raise FileNotFoundError(f"ImageFolders root folder does not exist: {root}")
+    inputs = sorted(p for p in root.iterdir() if not p.name.startswith(".") and (
+        p.is_dir() or (p.is_file() and p.suffix.lower() in VIDEO_EXTENSIONS)))
+    return inputs or [root]
+
+
 class ImageFolders(Dataset):
     """One scene per folder or video: ``{"images": [S, 3, H, W] in [0, 1], "name"}``, the name its path relative
     to the folder holding all of them, a video's without its suffix (:func:`~vggt_ft.scene_outputs.scene_names`:
@@ -45,14 +56,24 @@ class ImageFolders(Dataset):
 
     Args:
         folders: folders of images (sorted by file name; frame 0 is the first) or video files (``VIDEO_EXTENSIONS``,
-            decoded with OpenCV).
+            decoded with OpenCV); or
+        root: a folder of them (its subfolders and videos, sorted by name; a folder holding only images is itself
+            the one scene); from a recipe, ``--data.root``.
         mode, size: preprocessing as :func:`~vggt_ft.backbone.images.load_and_preprocess_images` (``crop``: width
             ``size``; ``pad``: longest side ``size``), multiples of 14.
         video_stride, max_frames: for videos, every ``video_stride``-th frame, at most ``max_frames`` of them.
     """
 
-    def __init__(self, folders: list[str], mode: str = "crop", size: int = 518, video_stride: int = 1,
-                 max_frames: int | None = None) -> None:
+    data_roots = {"root": "root"}  # filled by vggt-ft (vggt_ft.data.roots) unless folders lists the scenes
+    own_folders = ("folders",)
+
+    def __init__(self, folders: list[str] | None = None, mode: str = "crop", size: int = 518, video_stride: int = 1,
+                 max_frames: int | None = None, root: str | None = None) -> None:
+        if folders is not None and root is not None:
+            raise InputError(f"ImageFolders: give folders (the scenes) or root (a folder of them), not both (root is "
+                             f"{root})")
+        if folders is None:
+            folders = scene_inputs(require_root(root, "ImageFolders", "root"))
         self.folders = [Path(f) for f in folders]
         for folder in self.folders:
             if folder.is_file() and folder.suffix.lower() in VIDEO_EXTENSIONS:

@@ -104,13 +104,24 @@ class SceneDataModule(L.LightningDataModule):
         limit_val_scenes: evaluate on the first this-many validation scenes only.
         num_workers: DataLoader workers.
         seed: the batch sampler's seed (frame counts and scene order), independent of the global seed.
+        root, annotation_root, depth_root: folders ``vggt-ft`` copies, before anything is built, into the init args
+            of every split's dataset that declares them (``data_roots``, :mod:`vggt_ft.data.roots`) and leaves them
+            unset: ``--data.root /data/scannetpp`` instead of one flag per split and field. ``root``: the dataset
+            folder; ``annotation_root``: Co3D's annotations; ``depth_root``: ScanNet++'s rendered depth when it is not
+            in ``<root>/data``.
+        val_root: the val and test datasets' ``root`` when they read another folder than training (e.g. GSO renders
+            to validate on, object renders of another set to train on); default ``root``.
+            These four are for the CLI: the module keeps them (``roots``) but builds nothing from them (datasets
+            built in Python are given their folders directly).
     """
 
     def __init__(self, train: Dataset | None = None, val: Dataset | None = None, test: Dataset | None = None,
                  predict: Dataset | None = None, max_images: PositiveInt = 48,
                  frames: tuple[PositiveInt, PositiveInt] | None = (2, 24), batch_size: PositiveInt = 1,
                  eval_frames: PositiveInt | None = None, num_batches: PositiveInt | None = None,
-                 limit_val_scenes: PositiveInt | None = None, num_workers: int = 0, seed: int = 0) -> None:
+                 limit_val_scenes: PositiveInt | None = None, num_workers: int = 0, seed: int = 0,
+                 root: str | None = None, annotation_root: str | None = None, depth_root: str | None = None,
+                 val_root: str | None = None) -> None:
         super().__init__()
         check_args(train, val, test, frames=frames, max_images=max_images, batch_size=batch_size,
                    eval_frames=eval_frames, num_workers=num_workers)
@@ -119,6 +130,7 @@ class SceneDataModule(L.LightningDataModule):
         self.eval_frames, self.num_batches = eval_frames, num_batches
         self.limit_val_scenes = limit_val_scenes
         self.num_workers, self.seed = int(num_workers), int(seed)
+        self.roots = {"root": root, "annotation_root": annotation_root, "depth_root": depth_root, "val_root": val_root}
 
     def _require(self, dataset: Dataset | None, split: str) -> Dataset:
         if dataset is None:

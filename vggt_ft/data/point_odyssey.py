@@ -67,6 +67,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ..images import read_image_file, read_rgb
+from .roots import require_root
 from .sequences import dynamic_views_to_scene, parse_strides, sample_window, select_tracks
 from .transforms import reference_target_hw, scene_item
 
@@ -275,7 +276,7 @@ class PointOdysseyScenes(Dataset):
     """PointOdyssey sequences as a dataset of dynamic scenes: one item per sequence, a temporal window of frames.
 
     Args:
-        root: the dataset folder holding ``<split>/<seq>/``.
+        root: the dataset folder holding ``<split>/<seq>/``; from a recipe, ``--data.root``.
         split: ``"train"``, ``"val"``, ``"test"`` (a folder of ``root``).
         sequences: sequence names to use (each must exist); ``None``: every folder of ``<root>/<split>`` with an
             ``rgbs/`` folder (one without an annotation file is an error).
@@ -307,10 +308,11 @@ class PointOdysseyScenes(Dataset):
     """
 
     takes_frame_count = True  # items may be (index, num_frames): see SceneDataModule
+    data_roots = {"root": "root"}  # filled by vggt-ft from --data.root (vggt_ft.data.roots)
 
     def __init__(
         self,
-        root: str | os.PathLike,
+        root: str | os.PathLike | None = None,
         split: str = "train",
         sequences: Sequence[str] | None = None,
         num_frames: int = 8,
@@ -330,7 +332,7 @@ class PointOdysseyScenes(Dataset):
             raise ValueError(f"PointOdysseyScenes dynamic_mask must be 'tracks' or 'unknown', got {dynamic_mask!r}")
         if num_tracks is not None and num_tracks < 0:
             raise ValueError(f"num_tracks must be >= 0 or None, got {num_tracks}")
-        self.root, self.split = Path(root), split
+        self.root, self.split = require_root(root, "PointOdysseyScenes", "root"), split
         self.num_frames, self.strides = int(num_frames), parse_strides(stride)
         self.out_hw, self.long_side, self.seed, self.epoch = out_hw, int(long_side), int(seed), 0
         self.centre_principal_point, self.num_tracks = centre_principal_point, num_tracks

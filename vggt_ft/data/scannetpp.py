@@ -62,6 +62,7 @@ from ..images import read_image_file, read_rgb
 from ..io import read_utf8
 from .colmap import (ColmapCamera, ColmapImage, fisheye_camera, image_extrinsics, read_cameras, read_images,
                      relative_name_problem)
+from .roots import require_root
 from .transforms import camera_views_to_scene, reference_target_hw, sample_frames, scene_item
 
 __all__ = ["NERFSTUDIO_FROM_COLMAP_WORLD", "ScanNetPPDslrScenes", "check_transforms", "nerfstudio_transform",
@@ -171,11 +172,12 @@ class ScanNetPPDslrScenes(Dataset):
     """ScanNet++ DSLR scenes as multi-frame fisheye scenes (see the module docstring for the layout and facts).
 
     Args:
-        root: the dataset folder holding ``data/`` and ``splits/``.
+        root: the dataset folder holding ``data/`` and ``splits/``; from a recipe, ``--data.root``.
         split: scenes of ``<root>/splits/<split>.txt`` (e.g. ``nvs_sem_train``, ``nvs_sem_val``).
         scenes: scene ids to use instead of a split file.
         render_root: folder of the rendered depth, ``<render_root>/<scene>/dslr/render_depth/<stem>.png``
-            (default ``<root>/data``, where ``common/render.py`` writes by default).
+            (default ``<root>/data``, where ``common/render.py`` writes by default); from a recipe,
+            ``--data.depth_root``.
         num_frames: frames per item when the item is a plain index.
         out_hw: fixed output ``(H, W)``, multiples of 14; by default :func:`reference_target_hw` of the photos'
             size with ``long_side``.
@@ -201,10 +203,11 @@ class ScanNetPPDslrScenes(Dataset):
     """
 
     takes_frame_count = True  # items may be (index, num_frames): see SceneDataModule
+    data_roots = {"root": "root", "render_root": "depth_root"}  # filled by vggt-ft (vggt_ft.data.roots)
 
     def __init__(
         self,
-        root: str | os.PathLike,
+        root: str | os.PathLike | None = None,
         split: str | None = "nvs_sem_train",
         scenes: Sequence[str] | None = None,
         render_root: str | os.PathLike | None = None,
@@ -220,7 +223,7 @@ class ScanNetPPDslrScenes(Dataset):
         pose_tolerance: float = 1e-3,
         depth_pixel_offset: float = 0.5,
     ) -> None:
-        self.root = Path(root)
+        self.root = require_root(root, "ScanNetPPDslrScenes", "root")
         if scenes is None:
             if split is None:
                 raise InputError("ScanNetPPDslrScenes needs a split or a list of scenes")

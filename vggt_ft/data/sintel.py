@@ -51,6 +51,7 @@ import torch
 from torch.utils.data import Dataset
 
 from ..images import read_image_file, read_rgb
+from .roots import require_root
 from .sequences import eval_item, frame_windows, pick_frames
 from .transforms import crop_to_centre_principal_point, reference_target_hw, resize_crop, views_to_scene
 
@@ -132,7 +133,8 @@ class SintelScenes(Dataset):
     """MPI Sintel training sequences as evaluation scenes (deterministic frames, no augmentation).
 
     Args:
-        root: the folder holding ``training/`` (see the module docstring for the layout).
+        root: the folder holding ``training/`` (see the module docstring for the layout); from a recipe,
+            ``--data.root``.
         sequences: sequence names; ``None``: every sequence of the pass. Default: the community's 14.
         render_pass: ``"final"`` (motion blur, depth of field, atmosphere; the community's choice) or ``"clean"``.
         start, num_frames, stride: the frames of each sequence, positions ``start + i * stride`` (``num_frames``
@@ -158,10 +160,11 @@ class SintelScenes(Dataset):
     """
 
     takes_frame_count = True  # items may be (index, num_frames): see SceneDataModule
+    data_roots = {"root": "root"}  # filled by vggt-ft from --data.root (vggt_ft.data.roots)
 
     def __init__(
         self,
-        root: str | os.PathLike,
+        root: str | os.PathLike | None = None,
         sequences: Sequence[str] | None = SINTEL_SEQUENCES,
         render_pass: Literal["final", "clean"] = "final",
         start: int = 0,
@@ -178,7 +181,7 @@ class SintelScenes(Dataset):
             raise ValueError(f"SintelScenes render_pass must be 'final' or 'clean', got {render_pass!r}")
         if max_depth is not None and not max_depth > 0:
             raise ValueError(f"SintelScenes max_depth must be positive or None, got {max_depth!r}")
-        self.training = Path(root) / "training"
+        self.training = require_root(root, "SintelScenes", "root") / "training"
         pass_dir = self.training / render_pass
         if not pass_dir.is_dir():
             raise FileNotFoundError(f"Sintel {render_pass} pass folder not found: {pass_dir} (root must hold "

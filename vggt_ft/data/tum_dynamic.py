@@ -45,6 +45,7 @@ from torch.utils.data import Dataset
 
 from ..cameras import quat_to_mat
 from ..images import read_image_file, read_rgb
+from .roots import require_root
 from .sequences import eval_item, frame_windows, pick_frames
 from .transforms import reference_target_hw, views_to_scene
 
@@ -230,6 +231,7 @@ class _TumFormatScenes(Dataset):
     :meth:`world_from_camera` and :meth:`load_image_depth`."""
 
     takes_frame_count = True  # items may be (index, num_frames): see SceneDataModule
+    data_roots = {"root": "root"}  # filled by vggt-ft from --data.root (vggt_ft.data.roots)
     dataset = "TUM"
     window_over_posed = True  # the window counts rgb frames with a pose (else every rgb frame)
 
@@ -242,7 +244,7 @@ class _TumFormatScenes(Dataset):
                              f"lengths, got {tuple(intrinsics)}")
         if not depth_scale > 0:
             raise ValueError(f"{type(self).__name__} depth_scale must be positive, got {depth_scale!r}")
-        self.root = Path(root)
+        self.root = require_root(root, type(self).__name__, "root")
         if not self.root.is_dir():
             raise FileNotFoundError(f"{self.dataset} root folder not found: {self.root}")
         if isinstance(sequences, str):
@@ -339,7 +341,7 @@ class TumDynamicScenes(_TumFormatScenes):
     """TUM RGB-D sequences (by default the eight Freiburg 3 dynamic ones) as evaluation scenes.
 
     Args:
-        root: the folder holding the sequence folders.
+        root: the folder holding the sequence folders; from a recipe, ``--data.root``.
         sequences: sequence folder names (default: :data:`TUM_DYNAMIC_SEQUENCES`).
         start, num_frames, stride: positions ``start + i * stride`` among the rgb frames that have a ground-truth
             pose (``num_frames`` of them, or to the end when ``None``). Default: MonST3R's 90 frames at stride 3.
@@ -365,7 +367,7 @@ class TumDynamicScenes(_TumFormatScenes):
 
     def __init__(
         self,
-        root: str | os.PathLike,
+        root: str | os.PathLike | None = None,
         sequences: Sequence[str] = TUM_DYNAMIC_SEQUENCES,
         start: int = 0,
         num_frames: int | None = 90,

@@ -46,6 +46,7 @@ from torch.utils.data import Dataset
 
 from vggt_ft.errors import InputError
 from vggt_ft.images import read_rgb
+from vggt_ft.data.roots import require_root
 from vggt_ft.data.synthetic import SceneConfig, render_scene
 from vggt_ft.data.transforms import resize_crop
 from vggt_ft.tasks.nvs.rays import SCALE_MODES, normalize_cameras
@@ -283,13 +284,16 @@ class ObjectViewsDataset(_ViewsDataset):
     ``num_context + num_target`` distinct views drawn uniformly, a function of ``(seed, epoch, index)`` for
     ``split="train"`` (see :meth:`set_epoch`) and of ``(seed, index)`` for ``"val"`` / ``"test"``.
     A ``w x h`` in the JSON that differs from the image file's size rescales the intrinsics to the file.
+    ``root``: the folder of object folders; from a recipe, ``--data.root`` (``--data.val_root`` for the val / test
+    objects when they are another set, e.g. GSO).
     """
 
     frame_keys = _OBJECT_FRAME_KEYS
+    data_roots = {"root": "root"}  # filled by vggt-ft from --data.root / --data.val_root (vggt_ft.data.roots)
 
     def __init__(
         self,
-        root: str | Path,
+        root: str | Path | None = None,
         num_context: int = 4,
         num_target: int = 4,
         image_size: int | Sequence[int] = 224,
@@ -301,7 +305,7 @@ class ObjectViewsDataset(_ViewsDataset):
     ) -> None:
         super().__init__(num_context, num_target, image_size, index_file, seed, split, scale_mode,
                          principal_point_origin)
-        self.root = Path(root)
+        self.root = require_root(root, "ObjectViewsDataset", "root")
         if not self.root.is_dir():
             raise FileNotFoundError(f"ObjectViewsDataset: root {self.root} is not a directory")
         self.items = [(d.name, d / OBJECT_CAMERAS_FILE) for d in sorted(self.root.iterdir())

@@ -35,6 +35,7 @@ import torch
 from torch.utils.data import Dataset
 
 from vggt_ft.images import decode_image, read_image_file
+from vggt_ft.data.roots import require_root
 from vggt_ft.data.safe_pickle import safe_load_npy_pickle, safe_load_pickle
 from vggt_ft.data.synthetic import SceneConfig, SyntheticScenes, render_scene
 
@@ -349,7 +350,7 @@ class KubricMovifDataset(Dataset):
     replace augmentation are jittered only when used; frames are [0, 1], not [0, 255].
 
     Args:
-        root: folder of sequence folders.
+        root: folder of sequence folders; from a recipe, ``--data.root``.
         seq_len: ``T`` frames per sample.
         traj_per_sample: ``N`` tracks per sample.
         crop_size: ``(H, W)`` of the returned frames.
@@ -361,11 +362,13 @@ class KubricMovifDataset(Dataset):
         augment_config: augmentation parameters.
     """
 
-    def __init__(self, root: str | os.PathLike, seq_len: int = 24, traj_per_sample: int = 768,
+    data_roots = {"root": "root"}  # filled by vggt-ft from --data.root (vggt_ft.data.roots)
+
+    def __init__(self, root: str | os.PathLike | None = None, seq_len: int = 24, traj_per_sample: int = 768,
                  crop_size: Sequence[int] = (384, 512), split: str = "all", val_size: int = 0,
                  augment: bool | None = None, sample_vis_first_frame: bool = False, seed: int = 0,
                  augment_config: AugmentConfig | None = None) -> None:
-        self.root = Path(root)
+        self.root = require_root(root, "KubricMovifDataset", "root")
         if not self.root.is_dir():
             raise FileNotFoundError(f"Kubric MOVi-F root folder not found: {self.root}")
         if split not in _SPLITS:
@@ -501,6 +504,9 @@ def queries_strided(occluded: np.ndarray, points: np.ndarray, stride: int = 5
 
 
 _KINDS = ("davis", "rgb_stacking", "kinetics")
+# Where each kind lies below the folder the TAP-Vid downloads unpack into (CoTracker's evaluation reads the same).
+TAPVID_FILES = {"davis": "tapvid_davis/tapvid_davis.pkl", "rgb_stacking": "tapvid_rgb_stacking/tapvid_rgb_stacking.pkl",
+                "kinetics": "tapvid_kinetics"}
 _POINT_SCALES = ("cotracker", "tapnet", "pixel_centers")
 
 
@@ -519,13 +525,24 @@ class TapVidDataset(Dataset):
 
     ``query_mode``: ``"first"`` (tracks never visible are dropped) or ``"strided"`` (every 5th frame, see
     :func:`queries_strided`). ``T`` and ``N`` vary per video: use batch size 1. ``valid`` is all True.
+
+    ``path``: the file (folder for Kinetics); or ``root``: the folder holding the unpacked downloads, ``kind``
+    picking :data:`TAPVID_FILES` in it (from a recipe, ``--data.val_root``, or ``--data.root``).
     """
 
-    def __init__(self, path: str | os.PathLike, kind: str, query_mode: str = "first",
+    data_roots = {"root": "root"}  # filled by vggt-ft (vggt_ft.data.roots) unless path names the file
+    own_folders = ("path",)
+
+    def __init__(self, path: str | os.PathLike | None = None, kind: str = "davis", query_mode: str = "first",
                  resize: Sequence[int] | None = (256, 256), point_scale: str = "cotracker",
-                 query_stride: int = 5) -> None:
+                 query_stride: int = 5, root: str | os.PathLike | None = None) -> None:
         if kind not in _KINDS:
             raise ValueError(f"kind must be one of {_KINDS}, got {kind!r}")
+        if path is not None and root is not None:
+            raise ValueError(f"TapVidDataset: give path (the {kind} file) or root (the folder of the TAP-Vid "
+                             f"downloads), not both (root is {root})")
+        if path is None:
+            path = require_root(root, "TapVidDataset", "root") / TAPVID_FILES[kind]
         if query_mode not in ("first", "strided"):
             raise ValueError(f"query_mode must be 'first' or 'strided', got {query_mode!r}")
         if point_scale not in _POINT_SCALES:
