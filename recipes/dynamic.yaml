@@ -11,7 +11,8 @@
 # configs/paper/dynamic-pointodyssey.yaml; evaluation presets: configs/data/{sintel,bonn,tum-dynamic}.yaml.
 #
 #   vggt-ft fit dynamic
-#   vggt-ft fit dynamic configs/data/pointodyssey.yaml configs/paper/dynamic-pointodyssey.yaml --trainer.devices 8
+#   vggt-ft fit dynamic configs/data/pointodyssey.yaml configs/paper/dynamic-pointodyssey.yaml \
+#     --data.root /data/point_odyssey --trainer.devices 8
 #
 # Predicting cameras, depth, points and dynamic masks of a folder of video frames (an .npz, per-frame PLYs and
 # an MP4 of depth and mask beside the input, in runs/dynamic/predictions):

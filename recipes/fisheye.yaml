@@ -10,7 +10,8 @@
 # ScanNet++ DSLR add configs/data/scannetpp.yaml and configs/paper/fisheye-scannetpp.yaml.
 #
 #   vggt-ft fit fisheye
-#   vggt-ft fit fisheye configs/data/scannetpp.yaml configs/paper/fisheye-scannetpp.yaml --trainer.devices 8
+#   vggt-ft fit fisheye configs/data/scannetpp.yaml configs/paper/fisheye-scannetpp.yaml --data.root /data/scannetpp \
+#     --trainer.devices 8
 #
 # Predicting the lens, range and points of folders of fisheye photos (an .npz, a .ply point cloud and every
 # input rectified to a pinhole view, in runs/fisheye/predictions):

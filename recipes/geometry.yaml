@@ -3,7 +3,7 @@
 # As it is, this runs on a fresh machine in a few minutes on a CPU: synthetic scenes (no download), the
 # `tiny` backbone from random init, trained fully. For the paper setup (VGGT-1B weights, frozen aggregator,
 # bf16, 2-24 frames, the reference's learning rate) add `configs/paper/geometry-finetune.yaml`; for your own
-# COLMAP scenes add `configs/data/colmap.yaml` and set `--data.init_args.train.init_args.roots`.
+# COLMAP scenes add `configs/data/colmap.yaml` and `--data.root DIR` (a scene folder, or a folder of them).
 #
 #   vggt-ft fit geometry
 #   vggt-ft fit geometry configs/paper/geometry-finetune.yaml --trainer.devices 8

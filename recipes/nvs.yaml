@@ -4,10 +4,10 @@
 # As it is, this runs on a fresh machine in a few minutes on a CPU: synthetic objects on white (no download),
 # the `tiny` backbone from random init, trained fully, MSE loss only (no LPIPS weights needed). For the paper
 # setup (VGGT-1B weights, 224 px, 4 input views, GSO-style renders, LVSM's optimiser, MSE + 0.5 LPIPS, bf16)
-# add `configs/paper/nvs-gso.yaml` and set its data root.
+# add `configs/paper/nvs-gso.yaml` and give its data folders.
 #
 #   vggt-ft fit nvs
-#   vggt-ft fit nvs configs/paper/nvs-gso.yaml --data.init_args.train.init_args.root=/data/objaverse_renders
+#   vggt-ft fit nvs configs/paper/nvs-gso.yaml --data.root /data/objaverse_renders --data.val_root /data/gso
 #
 # Rendering a folder of images (PNG frames and an MP4 under runs/nvs/predictions, written by the NVSVideoWriter
 # callback below): an orbit around the objects (see vggt_ft/tasks/nvs/render.py for the orbit's assumptions),

@@ -4,18 +4,22 @@
 # dynamic scenes with exact tracks (no download), the `tiny` backbone from random init, a small CoTracker2 (one
 # time and one space block), trained fully. For the paper setup (VGGT-1B weights, CoTracker2 initialisation,
 # Kubric MOVi-F training, TAP-Vid evaluation, CoTracker2's optimiser, bf16) add
-# `configs/paper/tracking-kubric.yaml` and set its paths.
+# `configs/paper/tracking-kubric.yaml`, give its data folders (--data.root: Kubric, --data.val_root: TAP-Vid) and
+# set its CoTracker2 checkpoint.
 #
 #   vggt-ft fit tracking
-#   vggt-ft fit tracking configs/paper/tracking-kubric.yaml --trainer.devices 8
-#   vggt-ft test tracking configs/paper/tracking-kubric.yaml --ckpt_path runs/tracking/checkpoints/last.ckpt
+#   vggt-ft fit tracking configs/paper/tracking-kubric.yaml --data.root data/kubric_movi_f --data.val_root data/tapvid \
+#     --trainer.devices 8
+#   vggt-ft test tracking configs/paper/tracking-kubric.yaml --data.root data/kubric_movi_f --data.val_root data/tapvid \
+#     --ckpt_path runs/tracking/checkpoints/last.ckpt
 #   vggt-ft predict tracking --ckpt_path runs/tracking/checkpoints/last.ckpt   # tracks (.npz) + MP4s
 #   vggt-ft predict tracking --ckpt_path runs/tracking/checkpoints/last.ckpt \
 #       --data.init_args.predict.class_path=vggt_ft.tasks.tracking.VideoQueries \
 #       --data.init_args.predict.init_args.paths=my_video.mp4 --data.init_args.predict.init_args.queries=queries.txt
 #     # your video (or frames folder); queries.txt: 't x y' rows, pixels of the video (or .csv / .npy [N, 3]);
 #     # without queries a grid_size x grid_size grid on frame 0. Out: <run>/predictions/my_video.{npz,mp4}
-#   vggt-ft test tracking configs/paper/tracking-kubric.yaml configs/paper/tapvid-table8.yaml --ckpt_path ...
+#   vggt-ft test tracking configs/paper/tracking-kubric.yaml configs/paper/tapvid-table8.yaml --data.root ... \
+#     --data.val_root ... --ckpt_path ...
 #     # TAP-Vid in CoTracker2's protocol (each query alone with support points), as the paper's Table 8
 #
 # From scratch (this default), CoTracker2 trains on VGGT features that do not yet tell points apart: untrained,

@@ -481,8 +481,8 @@ def test_bonn_default_window_and_missing_matches(tmp_path):
 def test_presets_name_their_usage_and_fit_their_loader(name):
     path = REPO / "configs" / "data" / f"{name}.yaml"
     lines = path.read_text().splitlines()
-    assert lines[0].startswith(f"# vggt-ft test dynamic configs/data/{name}.yaml "
-                               "--data.init_args.test.init_args.root=") and lines[0].endswith("--ckpt_path CKPT")
+    assert lines[0].startswith(f"# vggt-ft test dynamic configs/data/{name}.yaml --data.root ") \
+        and lines[0].endswith("--ckpt_path CKPT")
     fits = [line for line in lines if line.lstrip("# ").split()[:3] == ["vggt-ft", "fit", "dynamic"]]
     assert fits and f"configs/data/{name}.yaml" in fits[0]
     test = yaml.safe_load(path.read_text())["data"]["init_args"]["test"]

@@ -1,4 +1,4 @@
-# vggt-ft fit dynamic configs/data/dynamic-replica.yaml --data.init_args.train.init_args.root=/data/dynamic_replica --data.init_args.val.init_args.root=/data/dynamic_replica
+# vggt-ft fit dynamic configs/data/dynamic-replica.yaml --data.root /data/dynamic_replica
 #
 # Dynamic Replica (as downloaded by dynamic_stereo's scripts/download_dynamic_replica.py: <root>/<split>/
 # frame_annotations_<split>.jgz and <seq>_source_<left|right>/) on top of the dynamic recipe: the left camera (the
@@ -9,14 +9,13 @@
 data:
   class_path: vggt_ft.data.SceneDataModule
   init_args:
+    root: null                 # --data.root: the folder holding train/ and valid/
     train:
       class_path: vggt_ft.data.dynamic_replica.DynamicReplicaScenes
-      init_args: {root: /YOUR/PATH/TO/DYNAMIC_REPLICA, split: train, camera: left, stride: [1, 2, 4],
-                  long_side: 518, num_tracks: 256}
+      init_args: {split: train, camera: left, stride: [1, 2, 4], long_side: 518, num_tracks: 256}
     val:
       class_path: vggt_ft.data.dynamic_replica.DynamicReplicaScenes
-      init_args: {root: /YOUR/PATH/TO/DYNAMIC_REPLICA, split: valid, camera: left, num_frames: 8, stride: 2,
-                  long_side: 518, num_tracks: 256, seed: 1}
+      init_args: {split: valid, camera: left, num_frames: 8, stride: 2, long_side: 518, num_tracks: 256, seed: 1}
     frames: [2, 24]            # frames per training scene, drawn per batch
     max_images: 24             # images per training batch per device
     batch_size: 1              # validation scenes per batch

@@ -1,11 +1,11 @@
 # Label-free fisheye adaptation (Fisheye3R's teacher-student mode, arXiv 2603.28896), for users with perspective
 # photos but no fisheye ground truth; layered on the fisheye recipe (and, for VGGT-1B, its paper preset):
 #
-#   vggt-ft fit fisheye configs/paper/fisheye-scannetpp.yaml configs/data/fisheye-label-free.yaml \
-#     --data.init_args.train.init_args.dataset.init_args.folders='[/photos/scene1, /photos/scene2]'
+#   vggt-ft fit fisheye configs/paper/fisheye-scannetpp.yaml configs/data/fisheye-label-free.yaml --data.root /photos
 #
-# Each training scene is a folder of perspective photos, warped into Kannala-Brandt fisheye views (random lens
-# per scene and epoch, vggt_ft.data.FisheyeViews). The frozen pinhole VGGT (the teacher) predicts cameras, depth
+# root holds the training scenes, each a folder of perspective photos (/photos/scene1, /photos/scene2, ...; a
+# folder holding only photos is itself the one scene), warped into Kannala-Brandt fisheye views (random lens per
+# scene and epoch, vggt_ft.data.FisheyeViews). The frozen pinhole VGGT (the teacher) predicts cameras, depth
 # and points on the perspective originals; sampled where each fisheye pixel came from they supervise the
 # student, and the warp's known lens supervises the rays and distortion. Validation keeps the recipe's
 # synthetic fisheye scenes with true ground truth, so the logged errors are real ones.
@@ -20,6 +20,7 @@ model:
 
 data:
   init_args:
+    root: null                      # --data.root: the folder of photo folders
     train:
       class_path: vggt_ft.data.FisheyeViews
       init_args:
@@ -28,6 +29,6 @@ data:
         coverage: [1.0, 1.3]          # up to a 30 % empty margin around the warped photo, as a circular fisheye has
         dataset:
           class_path: vggt_ft.data.ImageFolders
-          init_args: {folders: [/YOUR/PHOTOS], size: 518}
+          init_args: {size: 518}      # the scenes from --data.root (or list them: folders: [/photos/a, /photos/b])
     frames: null                    # a folder is one scene of fixed size
     batch_size: 1

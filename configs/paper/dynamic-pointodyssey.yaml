@@ -1,6 +1,7 @@
 # VGGT-1B adapted to dynamic scenes with PAGE4D's policy, layered on recipes/dynamic.yaml and the data preset:
 #
-#   vggt-ft fit dynamic configs/data/pointodyssey.yaml configs/paper/dynamic-pointodyssey.yaml --trainer.devices 8
+#   vggt-ft fit dynamic configs/data/pointodyssey.yaml configs/paper/dynamic-pointodyssey.yaml \
+#     --data.root /data/point_odyssey --trainer.devices 8
 #
 # PAGE4D (Zhou et al., "PAGE-4D: Disentangled Pose and Geometry Estimation for 4D Perception"): the released
 # VGGT-1B with the middle of the aggregator unfrozen (frame and global blocks 10-19 of 24; the early blocks that

@@ -1,6 +1,7 @@
 # VGGT-1B adapted to fisheye lenses on ScanNet++ DSLR, layered on recipes/fisheye.yaml and the data preset:
 #
-#   vggt-ft fit fisheye configs/data/scannetpp.yaml configs/paper/fisheye-scannetpp.yaml --trainer.devices 8
+#   vggt-ft fit fisheye configs/data/scannetpp.yaml configs/paper/fisheye-scannetpp.yaml --data.root /data/scannetpp \
+#     --trainer.devices 8
 #
 # Policy: LoRA (rank 16) on every aggregator block and the camera trunk, with VGGT's camera, depth and point
 # heads and the new distortion head trained in full. Why not the frozen aggregator of the geometry preset: a

@@ -1,7 +1,8 @@
 # The reference trainer's fine-tuning setup (facebookresearch/vggt, training/config/default.yaml), layered on
 # recipes/geometry.yaml:
 #
-#   vggt-ft fit geometry configs/data/co3d.yaml configs/paper/geometry-finetune.yaml --trainer.devices 8
+#   vggt-ft fit geometry configs/data/co3d.yaml configs/paper/geometry-finetune.yaml --data.root /data/co3d \
+#     --data.annotation_root /data/co3d_anno --trainer.devices 8
 #
 # VGGT-1B weights, aggregator frozen (kept in eval mode), camera + depth heads trained (the reference turns the
 # point head off), AdamW lr 5e-5 / weight decay 0.05, 5 % linear warm-up then cosine to 1e-8, each module's

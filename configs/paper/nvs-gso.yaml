@@ -1,12 +1,12 @@
 # The paper's VGGT-NVS setting (Sec. 5, Table: GSO), layered on the nvs recipe:
 #
-#   vggt-ft fit nvs configs/paper/nvs-gso.yaml --data.init_args.train.init_args.root=/data/objects_train \
-#     --data.init_args.val.init_args.root=/data/gso
+#   vggt-ft fit nvs configs/paper/nvs-gso.yaml --data.root /data/objects_train --data.val_root /data/gso
 #
 # VGGT-1B weights, fine-tuned fully; 4 input views at 224 px (the paper's size; LVSM's is 256); ObjectViewsDataset on
 # GS-LRM / LaCT-style renders (one folder per object with opencv_cameras.json; the layout is in
-# vggt_ft/tasks/nvs/data.py). The roots below are placeholders: set them to your data. The paper trains on an internal
-# Objaverse-like set (about 20% of Objaverse's size) and evaluates on GSO.
+# vggt_ft/tasks/nvs/data.py): root holds the training objects, val_root the ones to validate on (without it,
+# validation reads root's). The paper trains on an internal Objaverse-like set (about 20% of Objaverse's size) and
+# evaluates on GSO.
 #
 # Optimiser, schedule, clipping and loss follow LVSM's released config (Haian-Jin/LVSM,
 # configs/LVSM_scene_decoder_only.yaml, training: lr 0.0004, beta1 0.9, beta2 0.95, weight_decay 0.05, warmup 3000,
@@ -51,10 +51,11 @@ model:
 
 data:
   init_args:
+    root: null                     # --data.root: the training renders (one folder per object)
+    val_root: null                 # --data.val_root: GSO renders in the same layout
     train:
       class_path: vggt_ft.tasks.nvs.ObjectViewsDataset
       init_args:
-        root: /path/to/object_renders/train   # placeholder: set to your training renders
         num_context: 4
         num_target: 4
         image_size: 224
@@ -63,7 +64,6 @@ data:
     val:
       class_path: vggt_ft.tasks.nvs.ObjectViewsDataset
       init_args:
-        root: /path/to/gso_renders             # placeholder: GSO renders in the same layout
         num_context: 4
         num_target: 4
         image_size: 224

@@ -2,10 +2,11 @@
 # and OA on TAP-Vid Kinetics, RGB-Stacking and DAVIS). Layer it on the Kubric preset, which builds the same model:
 #
 #   vggt-ft test tracking configs/paper/tracking-kubric.yaml configs/paper/tapvid-table8.yaml \
-#       --ckpt_path runs/tracking-kubric/checkpoints/last.ckpt
-#   (RGB-Stacking / Kinetics: --data.init_args.test.init_args.kind rgb_stacking --data.init_args.test.init_args.path
-#    data/tapvid/tapvid_rgb_stacking/tapvid_rgb_stacking.pkl, or kind kinetics and the folder of *_of_0010.pkl shards)
-#   vggt-ft fit tracking configs/paper/tracking-kubric.yaml configs/paper/tapvid-table8.yaml   # validate this way too
+#       --data.root data/kubric_movi_f --data.val_root data/tapvid --ckpt_path runs/tracking-kubric/checkpoints/last.ckpt
+#   (RGB-Stacking / Kinetics: add --data.init_args.test.init_args.kind rgb_stacking, or kinetics: the file, or the
+#    folder of *_of_0010.pkl shards, is found below --data.val_root)
+#   vggt-ft fit tracking configs/paper/tracking-kubric.yaml configs/paper/tapvid-table8.yaml \
+#       --data.root data/kubric_movi_f --data.val_root data/tapvid   # validate this way too
 #
 # What the paper says (vggt-cvpr2025.tex, "Dynamic Point Tracking" and Table 8): CoTracker2 with its feature
 # network replaced by VGGT's tracking features, fine-tuned on Kubric, evaluated on TAP-Vid with AJ, delta_avg^vis
@@ -46,16 +47,14 @@ data:
     val:
       class_path: vggt_ft.tasks.tracking.TapVidDataset
       init_args:
-        path: data/tapvid/tapvid_davis/tapvid_davis.pkl  # SET ME
-        kind: davis
+        kind: davis                # <val_root>/tapvid_davis/tapvid_davis.pkl (--data.val_root, else --data.root)
         query_mode: first
         resize: [256, 256]         # resize_to_256=True (cotracker/datasets/tap_vid_datasets.py:141, 180-182)
         point_scale: cotracker     # target_points *= 255: 1 maps to 256 - 1 (tap_vid_datasets.py:182)
     test:
       class_path: vggt_ft.tasks.tracking.TapVidDataset
       init_args:
-        path: data/tapvid/tapvid_davis/tapvid_davis.pkl  # SET ME; kind: davis | rgb_stacking | kinetics
-        kind: davis
+        kind: davis                # davis | rgb_stacking | kinetics, found below the same folder
         query_mode: first
         resize: [256, 256]
         point_scale: cotracker

@@ -1,12 +1,17 @@
 # The paper's dynamic point tracking (Table 8): CoTracker2 with VGGT-1B as its feature network, initialised from
 # both released models, fine-tuned entirely on Kubric MOVi-F with CoTracker2's recipe, evaluated on TAP-Vid.
-# Layer it on the tracking recipe and set the three paths marked SET ME:
+# Layer it on the tracking recipe, give the data folders and set the CoTracker2 checkpoint (marked SET ME):
 #
-#   vggt-ft fit tracking configs/paper/tracking-kubric.yaml --trainer.devices 8
-#   vggt-ft test tracking configs/paper/tracking-kubric.yaml --ckpt_path runs/tracking-kubric/checkpoints/last.ckpt
+#   vggt-ft fit tracking configs/paper/tracking-kubric.yaml --data.root data/kubric_movi_f --data.val_root data/tapvid \
+#     --trainer.devices 8
+#   vggt-ft test tracking configs/paper/tracking-kubric.yaml --data.root data/kubric_movi_f --data.val_root data/tapvid \
+#     --ckpt_path runs/tracking-kubric/checkpoints/last.ckpt
 #
+# root: CoTracker's Kubric MOVi-F export (<seq>/frames/*.png, <seq>/<seq>.npy); val_root: the folder the TAP-Vid
+# downloads unpack into (tapvid_davis/tapvid_davis.pkl, tapvid_rgb_stacking/..., tapvid_kinetics/), which the val
+# and test sets' kind picks from. Every dataset is built, so `test` needs the Kubric folder too.
 # `vggt-ft test` prints test/AJ, test/delta_avg (the paper's delta_avg^vis) and test/OA, the table's columns
-# (in [0, 1]; the paper reports percentages). For RGB-Stacking or Kinetics change data.test's kind and path.
+# (in [0, 1]; the paper reports percentages). For RGB-Stacking or Kinetics change data.test's kind.
 # CoTracker2 trained with 1 clip per GPU on 32 GPUs; the per-device batch below is 1, so match the global
 # batch with devices x num_nodes (or trainer.accumulate_grad_batches).
 
@@ -55,10 +60,11 @@ model:
 
 data:
   init_args:
+    root: null                     # --data.root: CoTracker's Kubric MOVi-F export (<seq>/frames/*.png, <seq>/<seq>.npy)
+    val_root: null                 # --data.val_root: the TAP-Vid folder (tapvid_davis/tapvid_davis.pkl, ...)
     train:
       class_path: vggt_ft.tasks.tracking.KubricMovifDataset
       init_args:
-        root: data/kubric_movi_f   # SET ME: CoTracker's Kubric MOVi-F export (<seq>/frames/*.png, <seq>/<seq>.npy)
         seq_len: 24
         traj_per_sample: 768
         crop_size: [384, 512]
@@ -66,15 +72,13 @@ data:
     val:
       class_path: vggt_ft.tasks.tracking.TapVidDataset
       init_args:
-        path: data/tapvid/tapvid_davis/tapvid_davis.pkl  # SET ME: TAP-Vid DAVIS pickle
-        kind: davis
+        kind: davis                # <val_root>/tapvid_davis/tapvid_davis.pkl
         query_mode: first
         resize: [256, 256]         # the protocol's grid; the task resizes to the tracker's 384x512 itself
     test:
       class_path: vggt_ft.tasks.tracking.TapVidDataset
       init_args:
-        path: data/tapvid/tapvid_davis/tapvid_davis.pkl  # SET ME (kind: rgb_stacking / kinetics for the others)
-        kind: davis
+        kind: davis                # or rgb_stacking / kinetics, from the same val_root
         query_mode: first
         resize: [256, 256]
     predict:
