@@ -245,8 +245,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("images", nargs="+", help="a folder of images, or image files; with --out FOLDER, folders "
                                              "(one scene each)")
     p.add_argument("--out", required=True, help="output .npz (one scene), or a folder (one scene per input folder)")
-    p.add_argument("--config", default="vggt-1b", help="backbone preset (vggt-1b, small, tiny) or config file")
-    p.add_argument("--weights", default=None, help="checkpoint file / folder, or a Hub id such as facebook/VGGT-1B")
+    p.add_argument("--config", default=None,
+                   help="backbone preset (vggt-1b, small, tiny) or config file (default: the <stem>.config.json "
+                        "beside the weights, as `vggt-ft export` writes it, else vggt-1b)")
+    p.add_argument("--weights", default=None,
+                   help="checkpoint file / folder, weights the package ships (tiny-synthetic: the tiny VGGT trained "
+                        "on synthetic scenes), or a Hub id such as facebook/VGGT-1B")
     p.add_argument("--mode", default="crop", choices=["crop", "pad"], help="image preprocessing")
     p.add_argument("--size", type=int, default=518, help="target width (crop) or longest side (pad), multiple of 14")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")

@@ -15,7 +15,7 @@ from .heads.dpt import DPTHead
 from .heads.track import TrackHead
 from .layers import Block
 from .inputs import check_images, check_query_points
-from .weights import load_into, read_state_dict, resolve_weights
+from .weights import config_for_weights, load_into, read_state_dict, resolve_weights
 
 HEADS = ("camera", "depth", "point", "track")
 
@@ -154,7 +154,9 @@ class VGGT(nn.Module):
     def from_pretrained(cls, source: str | Path, config: VGGTConfig | dict | str | Path | None = None,
                         *, dtype: torch.dtype = torch.float32, device: str | torch.device = "cpu",
                         **kwargs) -> "VGGT":
-        """Build ``config`` (default VGGT-1B) and load weights from a local file / folder or a Hub repo id.
+        """Build ``config`` and load weights from a local file / folder, weights the package ships
+        (``tiny-synthetic``) or a Hub repo id. ``config=None``: the architecture file beside the weights
+        (``<stem>.config.json``), else VGGT-1B.
 
         The model is built on the meta device and the checkpoint tensors are assigned, so a 5 GB checkpoint is
         never held twice nor randomly initialised first. ``dtype`` is the aggregator's (0.9 B of VGGT-1B's 1.26 B
@@ -163,6 +165,7 @@ class VGGT(nn.Module):
         ``enable_*=False`` have their checkpoint tensors dropped; any other mismatch is an error.
         """
         path = resolve_weights(source)
+        config = config_for_weights(config, path)
         state_dict = read_state_dict(path)
         with torch.device("meta"):
             model = cls(config, **kwargs)

@@ -23,7 +23,7 @@ from .config import VGGTConfig
 from .lora import LoRALinear
 from .model import VGGT
 from .trainable import LoRAConfig, Policy, TrainableSummary, frozen_children, set_trainable
-from .weights import load_into, read_state_dict, resolve_weights
+from .weights import config_for_weights, load_into, read_state_dict, resolve_weights
 
 BACKBONE_HEADS = ("camera", "depth", "point", "track", "track_features")
 NO_WEIGHTS = ("", "none", "null", "~")  # weights values that mean random init
@@ -34,8 +34,12 @@ class VGGTBackbone(nn.Module):
     """VGGT with a chosen set of heads, weights and trainable policy.
 
     Args:
-        config: preset name (``vggt-1b``, ``small``, ``tiny``), a config file, a dict or a :class:`VGGTConfig`.
-        weights: ``None`` (random init: smoke tests and synthetic demos), a checkpoint file / folder, or a Hub
+        config: preset name (``vggt-1b``, ``small``, ``tiny``), a config file, a dict or a :class:`VGGTConfig`;
+            ``None``: the architecture the weights came with (``<stem>.config.json`` beside them, as ``vggt-ft
+            export`` and the shipped weights have it), else VGGT-1B. A config that differs from the weights'
+            own is an error.
+        weights: ``None`` (random init), weights the package ships (``tiny-synthetic``: the tiny VGGT trained on
+            synthetic scenes, the embedded recipes' stand-in for VGGT-1B), a checkpoint file / folder, or a Hub
             id such as ``facebook/VGGT-1B``. The tensors of heads not built are ignored; anything else that
             does not fit is an error.
         heads: VGGT heads to build, among ``camera``, ``depth``, ``point``, ``track`` and ``track_features``
@@ -56,7 +60,7 @@ class VGGTBackbone(nn.Module):
     #: them (:mod:`vggt_ft.checkpoint_trust`); the command and recipe do.
     machine_hparams: tuple[str, ...] = ("weights", "cache")
 
-    def __init__(self, config: str | dict | VGGTConfig = "vggt-1b", weights: str | None = None,
+    def __init__(self, config: str | dict | VGGTConfig | None = None, weights: str | None = None,
                  heads: Sequence[str] = ("camera", "depth", "point"), trainable: Policy = "frozen",
                  last_k: int = 0, patterns: list[str] | None = None, lora: LoRAConfig | None = None,
                  train_heads: bool = True, grad_checkpointing: bool = False,
@@ -77,6 +81,7 @@ class VGGTBackbone(nn.Module):
                       frames_chunk_size=frames_chunk_size)
         features_only = "track_features" in heads and "track" not in heads
         self.weights_path: Path | None = None if self.weights is None else resolve_weights(self.weights)
+        config = config_for_weights(config, self.weights_path)
         with torch.device("meta" if self.weights_path is not None else "cpu"):
             self.model = VGGT(config, **kwargs)
         if features_only:
