@@ -23,7 +23,7 @@ from lightning.pytorch.loggers import WandbLogger as _LightningWandbLogger
 
 from vggt_ft.io import write_png
 
-__all__ = ["CSVLogger", "CompletedSteps", "WandbLogger", "log_images", "colorize", "to_uint8"]
+__all__ = ["CSVLogger", "CompletedSteps", "WandbLogger", "log_images", "colorize", "to_uint8", "label_rows"]
 
 
 def _offline_by_default() -> bool:
@@ -136,6 +136,18 @@ def colorize(values: np.ndarray, valid: np.ndarray | None = None, lo: float | No
     scaled = np.clip((values - lo) / max(hi - lo, 1e-8), 0, 1)
     color = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1]
     return np.where(mask[..., None], color, 0).astype(np.uint8)
+
+
+def label_rows(image: np.ndarray, labels: list[tuple[str, int]], width: int = 0) -> np.ndarray:
+    """``[H, W, 3]`` uint8 with a white column on its left naming its rows: ``(text, top row)`` each, the text
+    written from that row down, one line per ``"\\n"``. ``width``: the column's, in pixels (0: the longest line's)."""
+    font, scale, thick, line = cv2.FONT_HERSHEY_SIMPLEX, 0.35, 1, 12
+    lines = [(part, top + 10 + i * line) for text, top in labels for i, part in enumerate(text.split("\n"))]
+    width = width or 6 + max((cv2.getTextSize(t, font, scale, thick)[0][0] for t, _ in lines), default=0)
+    column = np.full((image.shape[0], width, 3), 255, np.uint8)
+    for text, y in lines:
+        cv2.putText(column, text, (3, y), font, scale, (40, 40, 40), thick, cv2.LINE_AA)
+    return np.concatenate([column, image], axis=1)
 
 
 def log_images(module, key: str, images: list[np.ndarray], caption: str | None = None) -> list[Path]:

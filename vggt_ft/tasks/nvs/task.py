@@ -13,11 +13,11 @@ import torch
 from torch import Tensor, nn
 
 from vggt_ft.backbone.module import VGGTBackbone
-from vggt_ft.loggers import log_images, to_uint8
+from vggt_ft.loggers import label_rows, log_images, to_uint8
 from vggt_ft.tasks.base import TaskModule
 
 from .losses import NVSLoss
-from .metrics import NVSMetrics
+from .metrics import NVSMetrics, psnr_per_image
 from .model import NVSNetwork
 from .rays import plucker_rays
 
@@ -84,7 +84,7 @@ class NVSTask(TaskModule):
         count = min(self.max_logged_scenes, batch["context_images"].shape[0])
         grids = [example_grid(batch["context_images"][b], batch["target_images"][b], outputs["pred"][b])
                  for b in range(count)]
-        log_images(self, "val/examples", grids, caption="inputs (top) | targets | predictions (bottom)")
+        log_images(self, "val/examples", grids, caption="inputs (top) | targets | predicted (bottom)")
 
     def predict_step(self, batch: dict, batch_idx: int, dataloader_idx: int = 0) -> dict:
         """Render the batch's target cameras: ``{"images": [B, St, 3, H, W], "name": [B], "context_images"}``."""
@@ -94,8 +94,9 @@ class NVSTask(TaskModule):
 
 
 def example_grid(context: Tensor, target: Tensor, pred: Tensor, gap: int = 2) -> np.ndarray:
-    """``[Sc, 3, H, W]``, ``[St, 3, H, W]`` x2 in [0, 1] -> one ``[3H + 2 gap, max(Sc, St) W, 3]`` uint8 image, rows
-    padded with white where one row has fewer views."""
+    """``[Sc, 3, H, W]``, ``[St, 3, H, W]`` x2 in [0, 1] -> one ``[3H + 2 gap, L + max(Sc, St) W, 3]`` uint8 image:
+    rows inputs | targets | predicted (each prediction's PSNR in dB), padded with white where one row has fewer
+    views, named in a label column ``L`` pixels wide on the left."""
     rows = []
     width = max(context.shape[0], target.shape[0])
     for views in (context, target, pred):
@@ -104,4 +105,11 @@ def example_grid(context: Tensor, target: Tensor, pred: Tensor, gap: int = 2) ->
         tiles += [np.full((h, w, 3), 255, np.uint8)] * (width - len(tiles))
         rows.append(np.concatenate(tiles, axis=1))
     spacer = np.full((gap, rows[0].shape[1], 3), 255, np.uint8)
-    return np.concatenate([rows[0], spacer, rows[1], spacer, rows[2]], axis=0)
+    grid = np.concatenate([rows[0], spacer, rows[1], spacer, rows[2]], axis=0)
+    h = context.shape[-2]
+    # Each prediction's PSNR, left to right, as many as fit under the two title lines.
+    psnr = psnr_per_image(pred.detach().float().clamp(0, 1), target.detach().float())
+    room = max((h - 10) // 12 + 1 - 2, 0)
+    scores = "".join(f"\n{float(v):.1f}" for v in psnr[:room])
+    return label_rows(grid, [("inputs", 0), ("targets", h + gap), (f"predicted\nPSNR dB{scores}", 2 * (h + gap))],
+                      width=64)
