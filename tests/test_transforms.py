@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
 from vggt_ft.cameras import depth_to_world_points, project_points
 from vggt_ft.data.synthetic import SceneConfig, render_scene
-from vggt_ft.data.transforms import crop_to_centre_principal_point, reference_target_hw, resize_crop
+from vggt_ft.data.transforms import _window_around, crop_to_centre_principal_point, reference_target_hw, resize_crop
 
 
 @pytest.fixture(scope="module")
@@ -106,9 +107,61 @@ def test_crop_to_centre_principal_point(view, pp, out_hw):
     image, k, depth, valid = crop_to_centre_principal_point(
         shifted["images"], shifted["intrinsics"], out_hw, depth=shifted["depth"], valid=shifted["valid"])
     assert image.shape == (3, *out_hw) and depth.shape == out_hw
-    assert abs(k[0, 2].item() - out_hw[1] / 2) <= 0.5 + 1e-4
-    assert abs(k[1, 2].item() - out_hw[0] / 2) <= 0.5 + 1e-4
+    # Enlarged (the last case, by 1.53 in y): within s - 0.5 px (test_crop_to_centre_principal_point_bound).
+    for axis, centre in ((0, out_hw[1] / 2), (1, out_hw[0] / 2)):
+        s = (k[axis, axis] / k0[axis, axis]).item()
+        assert abs(k[axis, 2].item() - centre) <= max(0.5, s - 0.5) + 1e-4
     _check_consistent(shifted, image, k, depth, valid)
+
+
+def _largest_window(centre, size):
+    """``_window_around`` by search: the longest ``(start, length)`` in ``[0, size)`` with midpoint ``start +
+    length / 2`` within half a pixel of ``centre``; ``None`` when there is none."""
+    for length in range(size, 0, -1):
+        for start in range(size - length + 1):
+            if abs(start + length / 2 - centre) <= 0.5:
+                return start, length
+    return None
+
+
+@pytest.mark.parametrize("size", [1, 2, 7, 8, 13, 14])
+def test_window_around_is_the_largest(size):
+    for centre in np.arange(0, 4 * size + 1) / 4:  # quarter pixels: integers, .25, .5 (midpoint ties), .75
+        start, length = _window_around(float(centre), size)
+        assert length == _largest_window(centre, size)[1], (centre, size)
+        assert 0 <= start and start + length <= size and abs(start + length / 2 - centre) <= 0.5
+    # A principal point at a pixel's left edge (x.5 in pixel-centre coordinates) gets the full window or the
+    # side's full width plus that pixel.
+    assert _window_around(0.5, 10) == (0, 2) and _window_around(5.0, 10) == (0, 10)
+    assert _window_around(4.5, 9) == (0, 9) and _window_around(3.5, 10) == (0, 8)
+    for centre in (-0.01, size + 0.01, float("nan")):
+        with pytest.raises(ValueError, match="outside the image"):
+            _window_around(centre, size)
+
+
+def test_crop_to_centre_principal_point_bound():
+    # Along an axis scaled by s the principal point lands within max(0.5, s - 0.5) px of W' / 2 (H' / 2), and
+    # enlarging reaches the bound (measured over ~10800 such cases: 0.5 for s <= 1, 1.5 at s = 2, 83.5 at s = 84).
+    rng = np.random.default_rng(0)
+    worst_shrink = worst_excess = 0.0
+    for _ in range(400):
+        h, w = (int(v) for v in rng.integers(9, 65, 2))
+        out_h, out_w = (int(v) for v in rng.choice([14, 28, 42, 56, 98], 2))
+        pp = [float(rng.uniform(0, w)), float(rng.uniform(0, h))]
+        if rng.random() < 0.3:
+            pp = [round(2 * v) / 2 for v in pp]  # pixel edges: the midpoint ties
+        k0 = torch.tensor([[50.0, 0, pp[0]], [0, 50.0, pp[1]], [0, 0, 1]], dtype=torch.float64)
+        _, k, _, _ = crop_to_centre_principal_point(torch.zeros(3, h, w), k0, (out_h, out_w))
+        for axis, centre in ((0, out_w / 2), (1, out_h / 2)):
+            s = (k[axis, axis] / k0[axis, axis]).item()
+            error = abs(k[axis, 2].item() - centre)
+            assert error <= max(0.5, s - 0.5) + 1e-9, (h, w, out_h, out_w, pp, axis, s, error)
+            if s <= 1:
+                worst_shrink = max(worst_shrink, error)
+            else:
+                worst_excess = max(worst_excess, error - 0.5 * s)
+    assert 0.45 < worst_shrink <= 0.5  # half a pixel is the bound when shrinking, not a loose one
+    assert worst_excess > 0.4  # enlarged, the error goes well past s / 2
 
 
 def test_bad_shapes_name_the_argument(view):

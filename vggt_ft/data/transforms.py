@@ -175,10 +175,12 @@ def reference_target_hw(
 def _window_around(centre: float, size: int) -> tuple[int, int]:
     """``(start, length)`` of the largest pixel window of ``[0, size)`` whose midpoint (``start + length / 2``, the
     VGGT principal-point convention) is within half a pixel of ``centre``."""
+    # A length fits when the starts that put its midpoint within half a pixel, [centre - length / 2 - 0.5,
+    # centre - length / 2 + 0.5] (an integer among them), meet [0, size - length]: when length <= 2 * half + 1.
     half = min(centre, size - centre)
-    if half < 0.5:
+    if not half >= 0:
         raise ValueError(f"principal point {centre:.2f} lies outside the image (size {size})")
-    length = max(1, math.floor(2 * half))
+    length = min(size, math.floor(2 * half + 1))
     start = min(max(round(centre - length / 2), 0), size - length)
     return start, length
 
@@ -191,12 +193,17 @@ def crop_to_centre_principal_point(
     depth: torch.Tensor | None = None,
     valid: torch.Tensor | None = None,
 ) -> View:
-    """The reference trainer's crop-around-principal-point + resize: the output has its principal point at the
-    image centre ``(W' / 2, H' / 2)`` (within about half a pixel), as VGGT's decoded cameras assume.
+    """The reference trainer's crop-around-principal-point + resize: the output has its principal point near the
+    image centre ``(W' / 2, H' / 2)``, as VGGT's decoded cameras assume.
 
     Steps (as the reference's ``process_one_image`` without augmentation): crop the largest window centred on the
-    principal point, scale it to cover ``out_hw`` (aspect kept), then crop ``out_hw`` placed so the principal point
-    lands at the centre. Arguments and returns as :func:`resize_crop`.
+    principal point (to half a pixel), scale it to cover ``out_hw`` (aspect kept), then crop ``out_hw`` placed so
+    the principal point lands at the centre. Arguments and returns as :func:`resize_crop`.
+
+    Along an axis scaled by ``s`` (``fx' / fx``, ``fy' / fy``) the principal point is within ``max(0.5, s - 0.5)``
+    px of the centre, and that bound is reached: half a pixel when shrinking, but an enlarged window's half-pixel
+    offset grows with it, and along the axis that fills ``out_hw`` the final crop has no room to take it out (a
+    principal point near an edge leaves a small window and a large ``s``).
     """
     h, w = _check_view(image, intrinsics, depth, valid)
     out_h, out_w = _out_hw(out_hw)
@@ -209,7 +216,8 @@ def crop_to_centre_principal_point(
     new_h, new_w = _cover_size(crop_h, crop_w, out_h, out_w)
     image, k, depth, valid = _resize(*view, new_h, new_w)
     # Place the final window by the principal point, not the image centre: rounding in the steps above can leave
-    # the principal point a fraction of a pixel off-centre, and this step takes that back out.
+    # the principal point a fraction of a pixel off-centre, and this step takes that back out where the resized
+    # view is larger than out_hw along that axis.
     left = min(max(round(float(k[0, 2]) - out_w / 2), 0), new_w - out_w)
     top = min(max(round(float(k[1, 2]) - out_h / 2), 0), new_h - out_h)
     image, k, depth, valid = _crop(image, k, depth, valid, top, left, out_h, out_w)
