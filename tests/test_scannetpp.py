@@ -131,10 +131,12 @@ def test_keys_shapes_and_dtypes(root):
     shapes = {"images": (3, 3, h, w), "ray_depth": (3, h, w), "depth": (3, h, w), "valid": (3, h, w),
               "world_points": (3, h, w, 3), "cam_points": (3, h, w, 3), "extrinsics": (3, 3, 4),
               "intrinsics": (3, 3, 3), "distortion": (3, 4), "camera_model": (3,)}
-    assert set(out) == set(shapes) | {"name"} and out["name"] == SCENE
+    shapes["frame_indices"] = (3,)
+    assert set(out) == set(shapes) | {"name", "frame_names"} and out["name"] == SCENE
     for key, shape in shapes.items():
         assert tuple(out[key].shape) == shape, key
-        expected = {"valid": torch.bool, "camera_model": torch.int64}.get(key, torch.float32)
+        expected = {"valid": torch.bool, "camera_model": torch.int64, "frame_indices": torch.int64}.get(
+            key, torch.float32)
         assert out[key].dtype == expected, key
     assert out["camera_model"].tolist() == [1, 1, 1]  # kannala_brandt
     assert torch.allclose(out["distortion"], torch.tensor(K4, dtype=torch.float32).expand(3, 4))
@@ -148,6 +150,24 @@ def test_keys_shapes_and_dtypes(root):
     module = SceneDataModule(train=dataset, frames=(2, 3), max_images=3)
     batch = next(iter(module.train_dataloader()))
     assert batch["images"].shape[-2:] == (h, w) and batch["name"] == [SCENE]
+    # Default collation: frame_indices [B, S], frame_names S tuples of B names.
+    frames = batch["frame_indices"].shape[1]
+    assert batch["frame_indices"].shape == (1, frames) and len(batch["frame_names"]) == frames
+    usable = [NAMES[0], NAMES[2]]  # sorted by name, is_bad DSC00002 skipped
+    assert batch["frame_names"] == [(usable[i],) for i in batch["frame_indices"][0].tolist()]
+
+
+def test_frame_names_and_indices(root):
+    # The released photo names and positions among the usable frames (DSC00002 is bad), matching each frame's
+    # camera; more frames than the scene has repeat them.
+    usable = [NAMES[0], NAMES[2]]
+    for kwargs, names in (({}, usable), ({"skip_bad": False}, NAMES), ({"test_frames": False}, NAMES[:1])):
+        out = _native(root, num_frames=5, **kwargs)[0]
+        indices = out["frame_indices"].tolist()
+        assert out["frame_indices"].dtype == torch.int64 and len(indices) == 5
+        assert set(indices) == set(range(len(names)))
+        assert out["frame_names"] == [names[i] for i in indices]
+        assert [NAMES[s] for s in _frames_of(out)] == out["frame_names"]
 
 
 def test_reprojection_range_and_half_pixel_shift(root):

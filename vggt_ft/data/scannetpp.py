@@ -198,8 +198,11 @@ class ScanNetPPDslrScenes(Dataset):
     ``(index, num_frames)``. Returns float32 ``images [S, 3, H, W]``, ``ray_depth [S, H, W]`` (range),
     ``depth [S, H, W]`` (z), ``world_points`` / ``cam_points [S, H, W, 3]`` (0 where invalid), ``valid [S, H, W]``
     bool (a ray, a rendered depth, not anonymised), ``extrinsics [S, 3, 4]`` (the COLMAP world frame),
-    ``intrinsics [S, 3, 3]``, ``distortion [S, 4]``, ``camera_model [S]`` int64 (kannala_brandt) and ``name`` (the
-    scene id).
+    ``intrinsics [S, 3, 3]``, ``distortion [S, 4]``, ``camera_model [S]`` int64 (kannala_brandt), ``frame_indices
+    [S]`` int64 (positions among the scene's usable frames sorted by name; drawn in random order, repeated when
+    there are fewer than ``S``), ``frame_names`` (list of ``S`` str: the photos' file names as released, e.g.
+    ``DSC00001.JPG``; PyTorch's default collation turns it into ``S`` tuples of ``B`` names, ``[s][b]``) and
+    ``name`` (the scene id).
     """
 
     takes_frame_count = True  # items may be (index, num_frames): see SceneDataModule
@@ -366,10 +369,13 @@ class ScanNetPPDslrScenes(Dataset):
             raise IndexError(f"scene index {index} out of range for {len(self)} ScanNet++ scenes")
         scene = self.load_scene(index)
         rng = np.random.default_rng([self.seed, self.epoch, index, num_frames])
-        views = [self.load_view(scene, scene.frames[i]) for i in sample_frames(len(scene.frames), num_frames, rng)]
+        positions = sample_frames(len(scene.frames), num_frames, rng)
+        views = [self.load_view(scene, scene.frames[i]) for i in positions]
         out_hw = self.out_hw
         if out_hw is None:
             out_hw = reference_target_hw(*views[0]["image"].shape[1:], long_side=self.long_side)
         out = camera_views_to_scene(views, out_hw, self.centre_principal_point)
+        out["frame_indices"] = torch.tensor(positions, dtype=torch.int64)
+        out["frame_names"] = [scene.frames[i].name for i in positions]
         out["name"] = scene.id
         return out
