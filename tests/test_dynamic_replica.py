@@ -252,6 +252,23 @@ def test_pixel_centre_trajectories_are_refused(tmp_path, scene):
     _dataset(tmp_path, verify=False)[0]
 
 
+def test_depth_in_other_units_is_refused(tmp_path, scene):
+    _write(tmp_path, scene, depth_bits=lambda t, b: (b.view(np.float16) * 100).astype(np.float16).view(np.uint16))
+    with pytest.raises(ValueError, match=r"depth map disagrees .* median depth / z = 100"):
+        _dataset(tmp_path)[0]
+
+
+def test_half_pixel_shift_shared_by_cameras_and_trajectories_is_not_seen(tmp_path, scene):
+    # What verify cannot catch (module docstring): a release whose cameras and traj_2d are both half a pixel from
+    # its images (a renderer in another pixel convention). traj_2d comes from the same cameras, so the offset moves
+    # with them; the depth check samples smooth depth at rounded pixels.
+    s = min(H, W) / 2.0
+    _write(tmp_path, scene, traj_offset=1.0, annotate=lambda R, Tp, f, p: (R, Tp, f, p - 0.5 / s))
+    out = _dataset(tmp_path, num_tracks=16)[0]
+    shift = out["intrinsics"][:, :2, 2] - scene["intrinsics"][:, :2, 2]
+    assert torch.allclose(shift, torch.tensor(0.5), atol=1e-4)
+
+
 def test_untransposed_rotation_is_refused(tmp_path, scene):
     _write(tmp_path, scene, annotate=lambda R, Tp, f, p: (R.T, Tp, f, p))  # R as if column-vector convention
     with pytest.raises(ValueError, match=r"trajectories/000000.pth .*(behind the camera|px \(median\))"):

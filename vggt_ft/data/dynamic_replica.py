@@ -32,8 +32,16 @@ Decode rules and where they come from:
   columns 0-1) and ``verts_inds_vis [N]`` (visible in this frame). They are read with ``torch.load(weights_only=True)``
   only; a file that needs more is refused. ``tracks`` are ``traj_3d_world`` projected with the converted cameras
   (exact in our convention); with ``verify`` each loaded frame requires ``traj_2d - 0.5`` (the corner-origin screen
-  space above) to agree with them (median <= 0.25 px) and the depth map with their camera z (median <= 5 %), so
-  data in another convention is an error naming the file, never a silent half-pixel (or worse) shift.
+  space above) to agree with them (median <= 0.25 px) and the depth map with their camera z (median <= 5 %).
+  That makes an error naming the file of ``traj_2d`` in another screen convention than the cameras (pixel centres:
+  0.71 px; half a pixel along one axis: 0.5 px), cameras in another rotation convention, and depth in other units.
+  It cannot see a half-pixel error that the cameras and ``traj_2d`` share (a renderer's pixel grid half a pixel
+  from PyTorch3D's): ``traj_2d`` comes from the same cameras, so the offset moves with them, and the depth check
+  samples smooth depth at rounded pixels. Reprojecting depth between frames would not see it either: a principal
+  point off by ``d`` in every frame moves a reprojected pixel by ``(I - J) d``, ``J`` the Jacobian of the map
+  between the frames' pixels (to first order): exactly 0 between the rectified stereo views, about 0.01 px
+  between frames 1 degree and 3 cm apart, 0.1 px at 10 degrees (measured for 1280 x 720, f = 640 px, d = 0.5 px).
+  Only the images could tell; the 0.5 rests on PyTorch3D's documented convention, not on a check of the data.
 - dynamic mask: ``mask`` is the binary foreground (the animated characters, the only moving things; the Replica
   room is static) as ``Prob(fg) * 255`` (Implicitron ``MaskAnnotation``; the official loader divides by 255):
   ``dynamic_mask = mask > 127``, known for every frame that has a mask.

@@ -40,7 +40,9 @@ Decode rules and where they come from:
 - v1.0's annotations.npz used other cameras (reprojection.py: ``R2 @ extrinsics @ R1`` and a mirrored ``u``).
   With ``verify`` (default) every loaded frame checks that its cameras reproject the visible tracks' trajs_3d onto
   trajs_2d (median error <= 2 px, loose for float16) and that the depth map agrees with their camera z (median
-  relative error <= 5 %); a file in another convention is a ``ValueError`` saying so, never a silent mismatch.
+  relative error <= 5 %); a file in another camera convention (v1.0's, say) is a ``ValueError`` saying so. Smaller
+  offsets pass (trajs_2d in another pixel convention than the cameras: 0.71 px), and an offset that the cameras
+  and trajs_2d share (they come from one K) cannot show at all: the ``- 0.5`` rests on the generator's code above.
 
 Dynamic mask: PointOdyssey has no per-pixel motion mask; ``masks/`` holds instance segmentation (Cryptomatte
 objects, render_*.py; characters, objects and the static environment alike). With ``dynamic_mask="tracks"`` each

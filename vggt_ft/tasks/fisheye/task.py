@@ -6,7 +6,8 @@ What changes against the geometry task:
   k1..k4 from the same camera tokens; the encoding's FoV entries give the focal length (``fx = W / 2 /
   tan(fov_w / 2)``) and the principal point is the image centre, as in VGGT. The head starts at the coefficients
   that imitate a pinhole lens (its correction is zero-initialised), so with released weights and no fine-tuning
-  every output VGGT gives stays exactly what it was, and the lens predicted is VGGT's pinhole camera;
+  every output VGGT gives stays exactly what it was, and the lens predicted is VGGT's pinhole camera to 0.1 % of
+  the ray angle up to 45 degrees (a degree-9 polynomial in the angle cannot be ``tan`` exactly);
 - the depth head's channel is read as **range** (distance along the pixel's ray), which stays positive past 90
   degrees where z-depth turns negative; near the axis range and z-depth coincide, which is where the released
   model starts from;
