@@ -150,11 +150,11 @@ def test_keys_shapes_and_dtypes(root):
     module = SceneDataModule(train=dataset, frames=(2, 3), max_images=3)
     batch = next(iter(module.train_dataloader()))
     assert batch["images"].shape[-2:] == (h, w) and batch["name"] == [SCENE]
-    # Default collation: frame_indices [B, S], frame_names S tuples of B names.
+    # frame_indices [B, S]; frame_names one list of S names per scene, indexed [b][s] as the tensors are.
     frames = batch["frame_indices"].shape[1]
-    assert batch["frame_indices"].shape == (1, frames) and len(batch["frame_names"]) == frames
+    assert batch["frame_indices"].shape == (1, frames) and len(batch["frame_names"]) == 1
     usable = [NAMES[0], NAMES[2]]  # sorted by name, is_bad DSC00002 skipped
-    assert batch["frame_names"] == [(usable[i],) for i in batch["frame_indices"][0].tolist()]
+    assert batch["frame_names"] == [[usable[i] for i in batch["frame_indices"][0].tolist()]]
 
 
 def test_frame_names_and_indices(root):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import lightning as L
 from jsonargparse.typing import PositiveInt
 from torch.utils.data import DataLoader, Dataset, Subset
+from torch.utils.data import default_collate
 
 from vggt_ft.errors import InputError
 
@@ -158,7 +159,8 @@ class SceneDataModule(L.LightningDataModule):
         # Workers copy the dataset when an epoch starts; persistent ones would keep epoch 0's copy of a dataset that
         # draws per epoch (``set_epoch``).
         per_epoch = hasattr(dataset, "set_epoch")
-        common = dict(num_workers=self.num_workers, persistent_workers=self.num_workers > 0 and not per_epoch,
+        common = dict(num_workers=self.num_workers, collate_fn=collate_scenes,
+                      persistent_workers=self.num_workers > 0 and not per_epoch,
                       current_epoch=self._current_epoch, epoch_dataset=dataset)
         if self.frames is None:
             # One "frame" per item and a budget of batch_size: fixed-size batches of plain indices.
@@ -180,7 +182,7 @@ class SceneDataModule(L.LightningDataModule):
         if world > 1 or count < len(dataset):
             dataset = Subset(dataset, range(rank, count, world))
         return DataLoader(_NamedSamples(dataset, split), batch_size=batch_size or self.batch_size, shuffle=False,
-                          num_workers=self.num_workers)
+                          num_workers=self.num_workers, collate_fn=collate_scenes)
 
     def val_dataloader(self) -> DataLoader:
         return self._eval_loader(self._require(self.val_set, "val"), "val", limit=self.limit_val_scenes)
@@ -205,3 +207,15 @@ class _PlainIndices(Dataset):
     def __getitem__(self, item):
         return self.dataset[item[0] if isinstance(item, tuple) else item]
 
+
+def collate_scenes(items: list[dict]) -> dict:
+    """PyTorch's ``default_collate``, except that a per-frame list of str (``frame_names``) stays one list per
+    scene, ``[B][S]`` as the tensors are indexed, instead of ``S`` tuples of ``B`` names."""
+    first = items[0] if items else None
+    lists = set() if not isinstance(first, dict) else {
+        k for k, v in first.items() if isinstance(v, list) and v and all(isinstance(x, str) for x in v)}
+    if not lists:
+        return default_collate(items)
+    batch = default_collate([{k: v for k, v in item.items() if k not in lists} for item in items])
+    batch.update({k: [list(item[k]) for item in items] for k in lists})
+    return batch

@@ -201,7 +201,7 @@ class ScanNetPPDslrScenes(Dataset):
     ``intrinsics [S, 3, 3]``, ``distortion [S, 4]``, ``camera_model [S]`` int64 (kannala_brandt), ``frame_indices
     [S]`` int64 (positions among the scene's usable frames sorted by name; drawn in random order, repeated when
     there are fewer than ``S``), ``frame_names`` (list of ``S`` str: the photos' file names as released, e.g.
-    ``DSC00001.JPG``; PyTorch's default collation turns it into ``S`` tuples of ``B`` names, ``[s][b]``) and
+    ``DSC00001.JPG``; batched by :class:`~vggt_ft.data.SceneDataModule`, one such list per scene, ``[b][s]``) and
     ``name`` (the scene id).
     """
 
