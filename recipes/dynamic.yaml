@@ -5,8 +5,9 @@
 # reweighted in the aleatoric losses so they are not given up (St4RTrack) (vggt_ft/tasks/dynamic/).
 #
 # As it is, this runs on a fresh machine in a few minutes on a CPU: synthetic scenes whose objects move and
-# deform, mixed with static ones (exact time-varying ground truth, no download), the `tiny` backbone from random
-# init, trained fully.
+# deform, mixed with static ones (exact time-varying ground truth, no download), the `tiny` backbone from the
+# shipped `tiny-synthetic` weights (the tiny VGGT pretrained on static synthetic rooms, standing in for VGGT-1B:
+# README), trained fully.
 # For VGGT-1B with PAGE4D's policy on PointOdyssey add configs/data/pointodyssey.yaml and
 # configs/paper/dynamic-pointodyssey.yaml; evaluation presets: configs/data/{sintel,bonn,tum-dynamic}.yaml.
 #
@@ -31,7 +32,7 @@ model:
       class_path: vggt_ft.backbone.VGGTBackbone
       init_args:
         config: tiny               # a preset (tiny, small, vggt-1b) or a config file
-        weights: null              # or a .safetensors / .pt file, a folder, or a Hub id (facebook/VGGT-1B)
+        weights: tiny-synthetic    # shipped, VGGT-1B's stand-in; or a file, a folder, a Hub id (facebook/VGGT-1B), null
         heads: [camera, depth, point]
         trainable: full            # frozen | full | last_k | patterns | lora (PAGE4D's blocks 10-19: the paper preset)
     loss:
@@ -48,7 +49,7 @@ model:
     optimizer:
       class_path: torch.optim.AdamW
       init_args:
-        lr: 1.0e-3                 # from scratch; PAGE4D fine-tunes VGGT-1B at 1e-5 (the paper preset)
+        lr: 1.0e-3                 # a tiny model; PAGE4D fine-tunes VGGT-1B at 1e-5 (the paper preset)
         betas: [0.9, 0.95]
         weight_decay: 0.05
     lr_scheduler:

@@ -6,7 +6,8 @@
 # per-pixel ray-direction loss beside VGGT's camera, range and point losses (vggt_ft/tasks/fisheye/).
 #
 # As it is, this runs on a fresh machine in a few minutes on a CPU: synthetic fisheye scenes with fields of view
-# of 150-220 degrees (no download), the `tiny` backbone from random init, trained fully. For VGGT-1B on
+# of 150-220 degrees (no download), the `tiny` backbone from the shipped `tiny-synthetic` weights (the tiny VGGT
+# pretrained on synthetic pinhole rooms, standing in for VGGT-1B: README), trained fully. For VGGT-1B on
 # ScanNet++ DSLR add configs/data/scannetpp.yaml and configs/paper/fisheye-scannetpp.yaml.
 #
 #   vggt-ft fit fisheye
@@ -29,7 +30,7 @@ model:
       class_path: vggt_ft.backbone.VGGTBackbone
       init_args:
         config: tiny               # a preset (tiny, small, vggt-1b) or a config file
-        weights: null              # or a .safetensors / .pt file, a folder, or a Hub id (facebook/VGGT-1B)
+        weights: tiny-synthetic    # shipped, VGGT-1B's stand-in; or a file, a folder, a Hub id (facebook/VGGT-1B), null
         heads: [camera, depth, point]
         trainable: full            # frozen | full | last_k | patterns | lora
     loss:
@@ -44,7 +45,7 @@ model:
     optimizer:
       class_path: torch.optim.AdamW
       init_args:
-        lr: 1.0e-3                 # from scratch; fine-tuning VGGT-1B uses 1e-5 .. 5e-5 (the paper preset)
+        lr: 1.0e-3                 # a tiny model; fine-tuning VGGT-1B uses 1e-5 .. 5e-5 (the paper preset)
         betas: [0.9, 0.95]
         weight_decay: 0.05
     lr_scheduler:

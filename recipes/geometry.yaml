@@ -1,7 +1,8 @@
 # Geometry fine-tuning: VGGT's camera, depth and point heads on scenes with ground truth.
 #
 # As it is, this runs on a fresh machine in a few minutes on a CPU: synthetic scenes (no download), the
-# `tiny` backbone from random init, trained fully. For the paper setup (VGGT-1B weights, frozen aggregator,
+# `tiny` backbone from the shipped `tiny-synthetic` weights (the tiny VGGT pretrained on other synthetic rooms,
+# standing in for VGGT-1B: README), trained fully. For the paper setup (VGGT-1B weights, frozen aggregator,
 # bf16, 2-24 frames, the reference's learning rate) add `configs/paper/geometry-finetune.yaml`; for your own
 # COLMAP scenes add `configs/data/colmap.yaml` and `--data.root DIR` (a scene folder, or a folder of them).
 #
@@ -26,7 +27,7 @@ model:
       class_path: vggt_ft.backbone.VGGTBackbone
       init_args:
         config: tiny               # a preset (tiny, small, vggt-1b) or a config file
-        weights: null              # or a .safetensors / .pt file, a folder, or a Hub id (facebook/VGGT-1B)
+        weights: tiny-synthetic    # shipped, VGGT-1B's stand-in; or a file, a folder, a Hub id (facebook/VGGT-1B), null
         heads: [camera, depth, point]
         trainable: full            # frozen | full | last_k | patterns | lora
         grad_checkpointing: false
@@ -39,7 +40,7 @@ model:
     optimizer:
       class_path: torch.optim.AdamW
       init_args:
-        lr: 1.0e-3                 # from scratch; fine-tuning pretrained weights uses 5e-5 (the paper preset)
+        lr: 1.0e-3                 # a tiny model; fine-tuning VGGT-1B uses 5e-5 (the paper preset)
         betas: [0.9, 0.95]
         weight_decay: 0.05
     lr_scheduler:

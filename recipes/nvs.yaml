@@ -2,7 +2,10 @@
 # images without cameras (the paper's VGGT-NVS, trained as LVSM is).
 #
 # As it is, this runs on a fresh machine in a few minutes on a CPU: synthetic objects on white (no download),
-# the `tiny` backbone from random init, trained fully, MSE loss only (no LPIPS weights needed). For the paper
+# the `tiny` backbone from random init, trained fully, MSE loss only (no LPIPS weights needed). Random init, not
+# the shipped `tiny-synthetic` stand-in for VGGT-1B that the geometry, fisheye and dynamic recipes start from:
+# trained for geometry on rooms, 500 steps from it end lower here (held-out PSNR 11.96 dB against 13.32 from
+# random init; the nearest input view, untrained, scores 15.51: python benchmarks/nvs_main_job.py). For the paper
 # setup (VGGT-1B weights, 224 px, 4 input views, GSO-style renders, LVSM's optimiser, MSE + 0.5 LPIPS, bf16)
 # add `configs/paper/nvs-gso.yaml` and give its data folders.
 #
@@ -28,7 +31,7 @@ model:
       class_path: vggt_ft.backbone.VGGTBackbone
       init_args:
         config: tiny               # a preset (tiny, small, vggt-1b) or a config file
-        weights: null              # or a .safetensors / .pt file, a folder, or a Hub id (facebook/VGGT-1B)
+        weights: null              # random init (below); or tiny-synthetic (shipped), a file, a folder, a Hub id
         heads: []                  # the aggregator only: the task brings its ray embedding and RGB head
         trainable: full            # frozen | full | last_k | patterns | lora
         grad_checkpointing: false

@@ -22,6 +22,10 @@
 #     --data.val_root ... --ckpt_path ...
 #     # TAP-Vid in CoTracker2's protocol (each query alone with support points), as the paper's Table 8
 #
+# Random init, not the shipped `tiny-synthetic` stand-in: its track head learned little in its 1000 steps (held-out
+# track error 2.63 -> 2.53 px), 100 steps from it track no better (AJ 0.103 against 0.106:
+# benchmarks/stand_in_vs_scratch.py), and the numbers below are from random init.
+#
 # From scratch (this default), CoTracker2 trains on VGGT features that do not yet tell points apart: untrained,
 # tiny's tracking features are mostly a function of position (75 % of their spatial variance is the same in
 # every scene; nearest-neighbour matching on them: delta_avg 0.03 against 0.21 for "points do not move"), and a
@@ -70,7 +74,7 @@ model:
       class_path: vggt_ft.backbone.VGGTBackbone
       init_args:
         config: tiny               # a preset (tiny, small, vggt-1b) or a config file
-        weights: null              # or a .safetensors / .pt file, a folder, or a Hub id (facebook/VGGT-1B)
+        weights: null              # random init (header); or tiny-synthetic (shipped), a file, a folder, a Hub id
         heads: [track_features]    # the track head's DPT feature extractor alone: CoTracker's fnet
         trainable: full            # frozen | full | last_k | patterns | lora (the paper fine-tunes everything)
         grad_checkpointing: false

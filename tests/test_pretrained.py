@@ -52,6 +52,10 @@ def test_a_file_of_that_name_here_comes_before_the_shipped_weights(tmp_path, mon
     monkeypatch.chdir(tmp_path)
     (tmp_path / NAME).write_bytes(b"")
     assert resolve_weights(NAME).resolve() == tmp_path / NAME
+    (tmp_path / NAME).unlink()
+    (tmp_path / NAME).mkdir()  # e.g. a run folder of that name: the error says what hides the shipped weights
+    with pytest.raises(FileNotFoundError, match="hides the shipped weights"):
+        resolve_weights(NAME)
 
 
 @torch.no_grad()
@@ -117,3 +121,53 @@ def test_infer_reads_the_architecture_exported_beside_the_weights(tmp_path, caps
                  str(tmp_path / "y.npz"), "--size", "56"]) == 2
     assert "does not fit the model" in capsys.readouterr().err
     assert not (tmp_path / "y.npz").exists()
+
+
+# ---------------------------------------------------------------------------------------------- the recipes
+def _recipe_weights(stem: str):
+    import yaml
+
+    from test_recipes import REPO
+
+    config = yaml.safe_load((REPO / "recipes" / f"{stem}.yaml").read_text())
+    return config["model"]["init_args"]["backbone"]["init_args"].get("weights")
+
+
+#: per recipe whose embedded default starts from the shipped weights: the metric (lower is better) that 10 steps
+#: from them must bring below ``ratio`` x the same 10 steps' from random init. Measured here (10 steps): geometry
+#: AbsRel 0.133 vs 0.373, dynamic moving-point error 0.171 vs 0.364, fisheye range AbsRel 0.296 vs 0.326 (the
+#: stand-in saw pinhole lenses only, so fisheye gains least).
+LEARNING_CHECK = {"geometry": ("val/abs_rel", 0.8), "fisheye": ("val/abs_rel", 0.95),
+                  "dynamic": ("val/point_error_dynamic", 0.8)}
+
+
+def _stems_from_shipped_weights() -> list[str]:
+    from test_recipes import RECIPES
+
+    return sorted(p.stem for p in RECIPES if _recipe_weights(p.stem) == NAME)
+
+
+def test_every_recipe_that_starts_from_the_shipped_weights_has_a_learning_check():
+    assert set(_stems_from_shipped_weights()) == set(LEARNING_CHECK)
+
+
+@pytest.mark.parametrize("stem", sorted(LEARNING_CHECK))
+def test_recipe_from_the_shipped_weights_beats_the_same_recipe_from_scratch(stem, tmp_path, monkeypatch):
+    """The embedded default for 10 steps, from ``tiny-synthetic`` and from random init, validated on the same
+    held-out batch. Measured at 100 steps (benchmarks/stand_in_vs_scratch.py): geometry AbsRel 0.119 vs 0.243,
+    dynamic moving-point error 0.192 vs 0.450."""
+    import csv
+
+    from test_recipes import fast_overrides
+    from vggt_ft.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    (metric, ratio), scores = LEARNING_CHECK[stem], {}
+    for weights in (NAME, "null"):
+        run = tmp_path / ("shipped" if weights == NAME else "scratch")
+        assert main(["fit", stem, fast_overrides(run, steps=10), "--trainer.enable_checkpointing=false",
+                     "--trainer.callbacks=[]", f"--model.init_args.backbone.init_args.weights={weights}"]) == 0
+        rows = list(csv.DictReader(next((run / "run").glob("csv/version_*/metrics.csv")).open()))
+        scores[weights] = [float(r[metric]) for r in rows if r.get(metric)][-1]
+    print(stem, metric, scores)
+    assert scores[NAME] < ratio * scores["null"], scores

@@ -96,7 +96,9 @@ def resolve_weights(source: str | Path) -> Path:
         for name in WEIGHT_FILES:
             if (path / name).is_file():
                 return path / name
-        raise FileNotFoundError(f"{path} holds none of {list(WEIGHT_FILES)}")
+        shadowed = (f" (this folder here hides the shipped weights {source!r}: run elsewhere or rename it)"
+                    if str(source) in shipped_weights() else "")
+        raise FileNotFoundError(f"{path} holds none of {list(WEIGHT_FILES)}{shadowed}")
     text = str(source)
     if path.suffix in (".safetensors", ".pt", ".pth") or text.startswith((".", "/", "~")) or text.count("/") != 1:
         raise FileNotFoundError(f"checkpoint not found: {source} (neither a local file, nor weights the package ships "
