@@ -17,7 +17,8 @@ from pathlib import Path
 
 from jsonargparse import ArgumentError
 
-from vggt_ft.backbone.weights import WEIGHT_FILES, read_state_dict
+from vggt_ft.backbone.module import NO_WEIGHTS
+from vggt_ft.backbone.weights import WEIGHT_FILES, read_state_dict, shipped_weights
 from vggt_ft.checkpoint_trust import checkpoint_model_config, refuse_new_imports, restore_machine_settings
 from vggt_ft.checkpointing import (SLIM_KEY, CheckpointError, check_state_dict_fits, load_checkpoint_file,
                                    loading_source, task_class_path)
@@ -57,8 +58,8 @@ def load_task(checkpoint: str | Path, map_location: str = "cpu", weights: str | 
     backbone = hparams.get("backbone") if isinstance(hparams.get("backbone"), dict) else {}
     recorded = (backbone.get("init_args") or {}).get("weights") if isinstance(backbone.get("init_args"), dict) \
         else None
-    if weights is None and isinstance(recorded, str) and recorded not in ("", "none"):
-        if not Path(recorded).exists():
+    if weights is None and isinstance(recorded, str) and recorded.strip().lower() not in NO_WEIGHTS:
+        if not Path(recorded).exists() and recorded not in shipped_weights():
             raise CheckpointError(f"{checkpoint} was trained from the backbone weights {recorded!r}, which is not a "
                                   "file or folder here: give them with --weights (a file, a folder, or a Hub id)")
         weights = recorded
