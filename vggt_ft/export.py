@@ -56,8 +56,12 @@ def load_task(checkpoint: str | Path, map_location: str = "cpu", weights: str | 
     # leaves out come from it, checked by SHA-256): the command's, else the recorded one if it is a file here (a
     # checkpoint never makes us fetch from the Hub).
     backbone = hparams.get("backbone") if isinstance(hparams.get("backbone"), dict) else {}
-    recorded = (backbone.get("init_args") or {}).get("weights") if isinstance(backbone.get("init_args"), dict) \
-        else None
+    # Whichever shape jsonargparse was given the backbone in: init_args, dict_kwargs, or flat.
+    recorded = None
+    for where in (backbone.get("init_args"), backbone.get("dict_kwargs"), backbone):
+        if isinstance(where, dict) and isinstance(where.get("weights"), str):
+            recorded = where["weights"]
+            break
     if weights is None and isinstance(recorded, str) and recorded.strip().lower() not in NO_WEIGHTS:
         if not Path(recorded).exists() and recorded not in shipped_weights():
             raise CheckpointError(f"{checkpoint} was trained from the backbone weights {recorded!r}, which is not a "
