@@ -13,29 +13,16 @@ model that ignores the target camera could at best do without blending).
 from __future__ import annotations
 
 import argparse
-import csv
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import torch
+from stand_in_vs_scratch import fit_recipe  # the same subprocess fit and CSV read (benchmarks/ is on sys.path)
 
 
 def fit(weights: str, steps: int, run: Path, extra: list[str]) -> tuple[float, list[tuple[int, float]]]:
-    command = [sys.executable, "-m", "vggt_ft.cli", "fit", "nvs",
-               f"--model.init_args.backbone.init_args.weights={weights}", f"--trainer.max_steps={steps}",
-               f"--trainer.default_root_dir={run}", "--trainer.logger=[{class_path: vggt_ft.loggers.CSVLogger}]",
-               *extra]
-    start = time.perf_counter()
-    done = subprocess.run(command, capture_output=True, text=True)
-    seconds = time.perf_counter() - start
-    if done.returncode != 0:
-        raise SystemExit(f"{' '.join(command)} failed:\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
-    rows = list(csv.DictReader(next(run.glob("csv/version_*/metrics.csv")).open()))
-    psnr = [(int(r["step"]), float(r["val/psnr"])) for r in rows if r.get("val/psnr")]
-    return seconds, psnr
+    return fit_recipe("nvs", weights, steps, run, "val/psnr", extra)
 
 
 def baselines() -> dict[str, float]:

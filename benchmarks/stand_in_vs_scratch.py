@@ -34,23 +34,31 @@ def monitor(recipe: str) -> tuple[str, str]:
     raise SystemExit(f"recipes/{recipe}.yaml has no monitored ModelCheckpoint")
 
 
-def fit(recipe: str, weights: str, steps: int, run: Path, metric: str) -> tuple[float, float]:
-    every = max(steps // 2, 1)
+def fit_recipe(recipe: str, weights: str, steps: int, run: Path, metric: str,
+               extra: list[str] | tuple[str, ...] = ()) -> tuple[float, list[tuple[int, float]]]:
+    """``vggt-ft fit RECIPE`` from ``weights`` for ``steps`` steps in a subprocess, CSV logs under ``run``: its wall
+    time and ``(step, value)`` of ``metric`` at each validation."""
     command = [sys.executable, "-m", "vggt_ft.cli", "fit", recipe,
                f"--model.init_args.backbone.init_args.weights={weights}", f"--trainer.max_steps={steps}",
-               f"--trainer.val_check_interval={every}", f"--trainer.default_root_dir={run}",
-               "--trainer.logger=[{class_path: vggt_ft.loggers.CSVLogger}]"]
-    if recipe == "tracking":  # its feature phase would take every step of a short run
-        command += [f"--model.init_args.feature_warmup_steps={steps // 4}",
-                    f"--model.init_args.lr_scheduler.init_args.restarts=[{steps // 4}]"]
+               f"--trainer.default_root_dir={run}", "--trainer.logger=[{class_path: vggt_ft.loggers.CSVLogger}]",
+               *extra]
     start = time.perf_counter()
     done = subprocess.run(command, capture_output=True, text=True)
     seconds = time.perf_counter() - start
     if done.returncode != 0:
-        raise SystemExit(f"{' '.join(command)} failed:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
+        raise SystemExit(f"{' '.join(command)} failed:\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}")
     rows = list(csv.DictReader(next(run.glob("csv/version_*/metrics.csv")).open()))
-    values = [float(r[metric]) for r in rows if r.get(metric)]
-    return seconds, values[-1]
+    return seconds, [(int(r["step"]), float(r[metric])) for r in rows if r.get(metric)]
+
+
+def fit(recipe: str, weights: str, steps: int, run: Path, metric: str) -> tuple[float, float]:
+    """:func:`fit_recipe` validating twice; the wall time and the last validation's ``metric``."""
+    extra = [f"--trainer.val_check_interval={max(steps // 2, 1)}"]
+    if recipe == "tracking":  # its feature phase would take every step of a short run
+        extra += [f"--model.init_args.feature_warmup_steps={steps // 4}",
+                  f"--model.init_args.lr_scheduler.init_args.restarts=[{steps // 4}]"]
+    seconds, values = fit_recipe(recipe, weights, steps, run, metric, extra)
+    return seconds, values[-1][1]
 
 
 def main() -> int:
