@@ -18,7 +18,7 @@ from pathlib import Path
 from jsonargparse import ArgumentError
 
 from vggt_ft.backbone.module import NO_WEIGHTS
-from vggt_ft.backbone.weights import WEIGHT_FILES, read_state_dict, shipped_weights
+from vggt_ft.backbone.weights import WEIGHT_FILES, config_path_beside, read_state_dict, shipped_weights
 from vggt_ft.checkpoint_trust import checkpoint_model_config, refuse_new_imports, restore_machine_settings
 from vggt_ft.checkpointing import (SLIM_KEY, CheckpointError, check_state_dict_fits, load_checkpoint_file,
                                    loading_source, task_class_path)
@@ -117,7 +117,7 @@ def recorded_inputs(checkpoint: str | Path) -> list[Path]:
 def export_paths(out: str | Path) -> dict[str, Path]:
     """The files ``vggt-ft export --out OUT`` may write, by kind."""
     out = Path(out)
-    return {"vggt": out, "config": out.with_name(out.stem + ".config.json"),
+    return {"vggt": out, "config": config_path_beside(out),
             "task": out.with_name(out.stem + ".task.safetensors")}
 
 
