@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import os
 import pickle
+import shutil
 import signal
 import subprocess
 import sys
@@ -828,3 +829,20 @@ def test_fit_into_a_folder_of_an_earlier_run_is_refused_unless_resumed_or_told(t
     assert main(["fit", "geometry", fast, "--overwrite"]) == 0  # starting over
     assert torch.load(last, weights_only=True)["global_step"] == 2
     assert not list(last.parent.glob("last-v*.ckpt"))
+
+
+def test_resuming_a_moved_run_folder_replaces_its_own_checkpoints(tmp_path, capsys, monkeypatch):
+    """A run folder moved (or copied) elsewhere and resumed there: its ModelCheckpoint state names the old folder, so
+    Lightning would restore none of it and write last-v1.ckpt beside the moved last.ckpt (and a second best-*.ckpt);
+    the state is renamed into the new folder instead (checkpoint_trust.rebase_moved_folder)."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["fit", "geometry", fast_overrides(tmp_path / "old")]) == 0
+    shutil.move(tmp_path / "old", tmp_path / "new")
+    folder = tmp_path / "new" / "run" / "checkpoints"
+    before = sorted(p.name for p in folder.iterdir())
+    assert main(["fit", "geometry", fast_overrides(tmp_path / "new"), "--trainer.max_steps=4", "--ckpt_path",
+                 "last"]) == 0
+    after = sorted(p.name for p in folder.iterdir())
+    assert "last.ckpt" in after and not [n for n in after if "-v" in n], after
+    assert len(after) == len(before), (before, after)  # each callback replaced its own file
+    assert torch.load(folder / "last.ckpt", weights_only=True)["global_step"] == 4

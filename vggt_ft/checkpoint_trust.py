@@ -260,6 +260,29 @@ def _inside(path: str, folder: str) -> bool:
     return real != root and os.path.commonpath([real, root]) == root and not os.path.isdir(real)
 
 
+def rebase_moved_folder(state: dict, folder: str) -> None:
+    """A ``ModelCheckpoint`` state written in another folder (``state["dirpath"]``), resumed from a checkpoint inside
+    ``folder``: the run folder was moved or copied. Its paths are renamed into ``folder`` (same file names) and its
+    ``dirpath`` set to ``folder``, so Lightning restores them: else it restores none, and writes ``last-v1.ckpt``
+    beside the moved ``last.ckpt``, which every ``--ckpt_path <run>/checkpoints/last.ckpt`` would then load.
+    Only call it when the checkpoint being resumed lies inside ``folder`` (the folder is the resumed run's own)."""
+    old = state.get("dirpath")
+    if not isinstance(old, str) or not old or os.path.realpath(old) == os.path.realpath(folder):
+        return
+
+    def moved(path):
+        if not isinstance(path, str) or not path or os.path.dirname(path) != old.rstrip("/\\"):
+            return path
+        return os.path.join(folder, os.path.basename(path))
+
+    for name in CALLBACK_PATH_KEYS:
+        state[name] = moved(state.get(name))
+    best = state.get("best_k_models")
+    if isinstance(best, dict):
+        state["best_k_models"] = {moved(p): v for p, v in best.items()}
+    state["dirpath"] = folder
+
+
 def confine_callback_paths(checkpoint: dict, callbacks: list, source: str) -> list[str]:
     """Drop every ``ModelCheckpoint`` path in ``checkpoint["callbacks"]`` that is not a file inside the folder of
     the callback that will restore it (Lightning removes a superseded ``last_model_path`` / k-th best
@@ -274,6 +297,8 @@ def confine_callback_paths(checkpoint: dict, callbacks: list, source: str) -> li
         if not isinstance(state, dict):
             continue
         folder = folders.get(key)
+        if folder and _inside(source, str(folder)):
+            rebase_moved_folder(state, str(folder))
         for name in CALLBACK_PATH_KEYS:
             path = state.get(name)
             if isinstance(path, str) and path and not (folder and _inside(path, str(folder))):
