@@ -593,6 +593,21 @@ class Runner:
 
     def run_argv(self, described: Described, ctx: Context) -> list[str]:
         """The command's words with the substitutions applied, and the test's flags after them."""
+        argv = self.documented_argv(described, ctx)
+        if described.kind not in LIGHTNING + ("cache warm",):
+            return argv
+        extra = {**CPU, **tiny_flags(described), **small_flags(described)}
+        if described.kind == "fit":
+            extra.update(FIT)
+            extra.update(phase_flags(described))
+            if described.flag("ckpt_path") == "last":
+                extra["trainer.max_steps"] = RESUMED  # on from the run it resumes, to its next last.ckpt
+        extra.update(EVALUATE.get(described.kind, {}))
+        return argv + [f"--{key}={yaml_value(value)}" for key, value in extra.items()]
+
+    @staticmethod
+    def documented_argv(described: Described, ctx: Context) -> list[str]:
+        """The command's words with the substitutions applied (:data:`SUBSTITUTIONS`)."""
         words = [SUBSTITUTIONS[w](w, ctx) if w in SUBSTITUTIONS and not w.startswith("-") else w
                  for w in described.command.words]
         if described.kind == "infer":
@@ -610,14 +625,7 @@ class Runner:
             if substitute is not None and value is not None:
                 value = substitute(value, ctx)
             argv.append(f"--{name}" if value is None else f"--{name}={value}")
-        extra = {**CPU, **tiny_flags(described), **small_flags(described)}
-        if described.kind == "fit":
-            extra.update(FIT)
-            extra.update(phase_flags(described))
-            if described.flag("ckpt_path") == "last":
-                extra["trainer.max_steps"] = RESUMED  # on from the run it resumes, to its next last.ckpt
-        extra.update(EVALUATE.get(described.kind, {}))
-        return argv + [f"--{key}={yaml_value(value)}" for key, value in extra.items()]
+        return argv
 
     def _run(self, described: Described) -> Result:
         where = described.command.where

@@ -10,6 +10,11 @@
 # decay 0.01. The camera, depth and point heads train with the blocks. The mask head's rate is the base rate
 # here and the backbone's is half of it (backbone_lr_mult: 0.5): vggt-ft's groups are backbone / heads, so
 # VGGT's heads also train at 2e-5 (PAGE4D: 1e-5), the one deviation.
+#
+# At this size on a CPU (random VGGT-1B, float32, the smallest inputs its data take), one training step peaks at
+# 11.9 GB resident, 533 M backbone parameters training: benchmarks/presets_full_size.py
+# (tests/test_presets_full_size.py runs that step). Real image sizes add activations; bf16 autocast shrinks those,
+# not the float32 parameters, gradients and AdamW moments.
 model:
   init_args:
     backbone:

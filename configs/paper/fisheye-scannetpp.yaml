@@ -14,6 +14,11 @@
 # weights; the depth head learns range instead of z, which is why it trains in full.
 # lr: AdamW 5e-5 for the heads (the reference fine-tuning rate), x2 for the LoRA adapters (backbone_lr_mult),
 # 5 % warm-up then cosine, each module clipped at norm 1.0, bf16 autocast, 2-24 frames under 48 images per GPU.
+#
+# At this size on a CPU (random VGGT-1B, float32, the smallest inputs its data take), one training step peaks at
+# 7.9 GB resident, 95 M backbone parameters training: benchmarks/presets_full_size.py
+# (tests/test_presets_full_size.py runs that step). Real image sizes add activations; bf16 autocast shrinks those,
+# not the float32 parameters, gradients and AdamW moments.
 model:
   init_args:
     backbone:

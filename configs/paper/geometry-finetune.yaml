@@ -9,6 +9,11 @@
 # gradient clipped at norm 1.0, bf16 autocast, 2-24 frames per scene under 48 images per GPU, 518 px,
 # 20 epochs of 800 steps. One deviation: the reference decays every parameter; vggt-ft's parameter groups never
 # decay norms, biases and tokens (timm's convention), which only touches the heads here.
+#
+# At this size on a CPU (random VGGT-1B, float32, the smallest inputs its data take), one training step peaks at
+# 8.3 GB resident, 249 M backbone parameters training: benchmarks/presets_full_size.py
+# (tests/test_presets_full_size.py runs that step). Real image sizes add activations; bf16 autocast shrinks those,
+# not the float32 parameters, gradients and AdamW moments.
 model:
   init_args:
     backbone:

@@ -19,6 +19,11 @@
 #
 # LPIPS must be available (torchvision and the VGG16 ImageNet weights in the torch hub cache; vggt_ft.tasks.nvs.
 # lpips_available() says what is missing): without it this preset stops at start with the file to place.
+#
+# At this size on a CPU (random VGGT-1B, float32, the smallest inputs its data take), one training step peaks at
+# 15.8 GB resident, 909 M backbone parameters training: benchmarks/presets_full_size.py
+# (tests/test_presets_full_size.py runs that step). Real image sizes add activations; bf16 autocast shrinks those,
+# not the float32 parameters, gradients and AdamW moments.
 
 model:
   init_args:

@@ -18,6 +18,11 @@
 # delta_avg uses TAP-Vid's 1, 2, 4, 8, 16 pixel thresholds at 256x256 (cotracker/evaluation/core/eval_utils.py).
 # Cost: one VGGT pass per distinct query frame of a video (on the clip from that frame on) and one tracker row per
 # query, where the joint protocol needs one of each per video.
+#
+# At this size on a CPU (random VGGT-1B, float32, the smallest inputs its data take), one training step peaks at
+# 16.9 GB resident, 932 M backbone parameters training: benchmarks/presets_full_size.py
+# (tests/test_presets_full_size.py runs that step). Real image sizes add activations; bf16 autocast shrinks those,
+# not the float32 parameters, gradients and AdamW moments.
 
 model:
   init_args:

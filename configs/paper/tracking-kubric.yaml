@@ -14,6 +14,11 @@
 # (in [0, 1]; the paper reports percentages). For RGB-Stacking or Kinetics change data.test's kind.
 # CoTracker2 trained with 1 clip per GPU on 32 GPUs; the per-device batch below is 1, so match the global
 # batch with devices x num_nodes (or trainer.accumulate_grad_batches).
+#
+# At this size on a CPU (random VGGT-1B, float32, the smallest inputs its data take), one training step peaks at
+# 16.8 GB resident, 932 M backbone parameters training: benchmarks/presets_full_size.py
+# (tests/test_presets_full_size.py runs that step). Real image sizes add activations; bf16 autocast shrinks those,
+# not the float32 parameters, gradients and AdamW moments.
 
 model:
   init_args:
