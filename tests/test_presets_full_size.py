@@ -99,19 +99,21 @@ def run_full_size(argv: list[str], folder: Path) -> tuple[subprocess.CompletedPr
     return done, (int(peak[-1]) * 1024 / 1e9 if peak else None)
 
 
+_WRITE_RANDOM_VGGT_1B = """
+import sys, torch
+from safetensors.torch import save_file
+from vggt_ft.backbone.config import VGGTConfig
+from vggt_ft.backbone.model import VGGT
+torch.manual_seed(0)
+state = {k: v.to(torch.bfloat16) for k, v in VGGT(VGGTConfig.resolve("vggt-1b")).state_dict().items()}
+save_file(state, sys.argv[1])
+"""
+
+
 def write_random_vggt_1b(path: Path) -> Path:
-    """Random VGGT-1B weights (all heads, seed 0) as one bfloat16 safetensors file (~2.5 GB; loading casts)."""
-    import torch
-    from safetensors.torch import save_file
-
-    from vggt_ft.backbone.config import VGGTConfig
-    from vggt_ft.backbone.model import VGGT
-
-    torch.manual_seed(0)
-    model = VGGT(VGGTConfig.resolve("vggt-1b"))
-    state = {k: v.to(torch.bfloat16) for k, v in model.state_dict().items()}
-    del model
-    save_file(state, str(path))
+    """Random VGGT-1B weights (all heads, seed 0) as one bfloat16 safetensors file (~2.5 GB; loading casts), written
+    by a process of its own: the 7 GB it takes are not kept by this one while the presets run."""
+    subprocess.run([sys.executable, "-c", _WRITE_RANDOM_VGGT_1B, str(path)], check=True)
     return path
 
 
