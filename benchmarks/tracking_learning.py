@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import pickle
 import tempfile
 import time
 from pathlib import Path
@@ -36,7 +35,7 @@ from vggt_ft.backbone import VGGTBackbone
 from vggt_ft.backbone.config import VGGTConfig
 from vggt_ft.data import SceneDataModule
 from vggt_ft.optim import WarmupCosine
-from vggt_ft.tasks.tracking import SyntheticTracks, TapVidDataset, TrackingTask
+from vggt_ft.tasks.tracking import SyntheticTracks, TapVidDataset, TrackingTask, write_tapvid
 from vggt_ft.tasks.tracking.metrics import static_baseline
 
 QUIET = dict(logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
@@ -151,21 +150,6 @@ def score(task: TrackingTask, data: list[dict], threshold: float | None = None) 
         return evaluate(task, data, batch_size=2)
 
 
-def write_tapvid(samples: list[dict], path: Path) -> None:
-    """``samples`` as a TAP-Vid RGB-Stacking-style pickle: uint8 frames, points in [0, 1] (pixel centres at
-    ``(x + 0.5) / W``: read back with ``point_scale="pixel_centers"`` they are the same pixels), ``occluded``.
-    Tracks that are not valid in every frame (padding, behind the camera) are left out."""
-    videos = []
-    for s in samples:
-        keep = s["valid"].all(dim=0)
-        video = (s["video"].permute(0, 2, 3, 1) * 255).round().clamp(0, 255).to(torch.uint8).numpy()
-        H, W = video.shape[1:3]
-        points = (s["tracks"][:, keep] + 0.5) / torch.tensor([W, H], dtype=torch.float32)
-        videos.append({"video": video, "points": points.permute(1, 0, 2).numpy(),
-                       "occluded": (~s["visibility"][:, keep]).T.numpy()})
-    path.write_bytes(pickle.dumps(videos, protocol=4))
-
-
 def score_protocols(task: TrackingTask, path: Path) -> dict[str, dict]:
     """The TAP-Vid file at ``path`` scored with the ``joint`` and ``single_point`` protocols, each with its time."""
     data = TapVidDataset(path, "rgb_stacking", query_mode="first", resize=None, point_scale="pixel_centers")
@@ -267,7 +251,8 @@ def main() -> None:
     if args.tapvid_protocols:
         with tempfile.TemporaryDirectory() as tmp:
             path = Path(tmp) / "held_out_tapvid.pkl"
-            write_tapvid([s for d in held_out.values() for s in d], path)
+            write_tapvid([s for d in held_out.values() for s in d], path, kind="rgb_stacking",
+                         point_scale="pixel_centers")
             protocols = score_protocols(task, path)
 
     k = max(1, len(log.losses) // 10)

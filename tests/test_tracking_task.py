@@ -564,61 +564,119 @@ def test_presets_undo_the_recipes_from_scratch_phases(preset, capsys):
 
 HELD_OUT = dict(num_frames=8, height=112, width=112, num_tracks=64, texture_noise=0.2, seed=100000)  # 100000..
 HELD_OUT_MARGIN = 0.05  # delta_avg above "points do not move": the issue's "clear margin"
+# Held-out test sets, each a dataset of `num_scenes` videos: the recipe's own generator (rigid, deforming), and
+# SpriteTracks (issue 30): another generator, its all-identical frames and its constant shift.
+HELD_OUT_SETS = {
+    "rigid": ("SyntheticTracks", dict(HELD_OUT, motion="rigid")),
+    "deform": ("SyntheticTracks", dict(HELD_OUT, motion="deform")),
+    "sprites": ("SpriteTracks", dict(num_frames=24, seed=500000)),
+    "identical": ("SpriteTracks", dict(num_frames=24, motion="identical", seed=600000)),
+    "shift": ("SpriteTracks", dict(num_frames=24, motion="shift", shift=[1.5, 0.5], seed=700000)),
+}
+IDENTICAL_DRIFT_PX = 0.5  # issue 30: on identical frames every track stays within this of its query
+
+
+def held_out(name: str, num_scenes: int):
+    cls, kwargs = HELD_OUT_SETS[name]
+    return getattr(__import__("vggt_ft.tasks.tracking", fromlist=[cls]), cls)(num_scenes, **kwargs)
 
 
 def fit_recipe_and_score_held_out(tmp_path, num_scenes: int, *fit_flags: str) -> dict[str, tuple[dict, dict]]:
-    """``vggt-ft fit tracking [fit_flags]``, then ``vggt-ft test`` of its last checkpoint on ``num_scenes`` rigid
-    and ``num_scenes`` deforming scenes it never trained on; per motion (its metrics, "points do not move"'s)."""
+    """``vggt-ft fit tracking [fit_flags]``, then ``vggt-ft test`` of its last checkpoint on ``num_scenes`` videos
+    of each of :data:`HELD_OUT_SETS`, never trained on; per set (its metrics, "points do not move"'s)."""
     run = tmp_path / "run"
     assert main(["fit", "tracking", f"--trainer.default_root_dir={run}", "--trainer.enable_progress_bar=false",
                  *fit_flags]) == 0
     results = {}
-    for motion in ("rigid", "deform"):
-        held_out = {"class_path": "vggt_ft.tasks.tracking.SyntheticTracks",
-                    "init_args": dict(HELD_OUT, num_scenes=num_scenes, motion=motion)}
-        logs = tmp_path / f"test-{motion}"
-        overrides = tmp_path / f"{motion}.yaml"
+    for name, (cls, kwargs) in HELD_OUT_SETS.items():
+        test_set = {"class_path": f"vggt_ft.tasks.tracking.{cls}", "init_args": dict(kwargs, num_scenes=num_scenes)}
+        logs = tmp_path / f"test-{name}"
+        overrides = tmp_path / f"{name}.yaml"
         overrides.write_text(yaml.safe_dump({
-            "data": {"init_args": {"test": held_out}},
+            "data": {"init_args": {"test": test_set}},
             "trainer": {"default_root_dir": str(run), "enable_progress_bar": False,
                         "logger": [{"class_path": "lightning.pytorch.loggers.CSVLogger",
                                     "init_args": {"save_dir": str(logs), "name": "csv"}}]}}))
         assert main(["test", "tracking", str(overrides), "--ckpt_path", str(run / "checkpoints" / "last.ckpt")]) == 0
         (metrics,) = logs.glob("csv/version_*/metrics.csv")
         (row,) = [r for r in csv.DictReader(metrics.open()) if r.get("test/AJ")]
-        data = SyntheticTracks(num_scenes, motion=motion, **HELD_OUT)
-        results[motion] = ({k: float(row[f"test/{k}"]) for k in ("AJ", "delta_avg", "OA")},
-                           static_baseline(data[i] for i in range(len(data))))
+        data = held_out(name, num_scenes)
+        results[name] = ({k: float(row[f"test/{k}"]) for k in ("AJ", "delta_avg", "OA")},
+                         static_baseline(data[i] for i in range(len(data))))
     return results
 
 
+@torch.no_grad()
+def drift_on_identical_frames(checkpoint, num_scenes: int) -> float:
+    """The largest distance (px) of a visible point's predicted track from its query, on identical-frame videos."""
+    from vggt_ft.export import load_task
+
+    task = load_task(checkpoint).eval()
+    worst = 0.0
+    for sample in held_out("identical", num_scenes):
+        keep = sample["valid"].any(0)
+        queries = sample["queries"][keep]
+        tracks, _ = task(sample["video"][None], queries[None])
+        visible = sample["visibility"][:, keep]
+        worst = max(worst, float((tracks[0] - queries[None, :, 1:]).norm(dim=-1)[visible].max()))
+    return worst
+
+
 def test_held_out_check_runs_the_recipe_and_scores_unseen_scenes(tmp_path, monkeypatch):
-    """The harness of the long check below, in a few steps: fit, test on held-out scenes, baseline on the same."""
+    """The harness of the long checks below, in a few steps: fit, test on each held-out set, baseline on the same."""
     monkeypatch.chdir(tmp_path)
     results = fit_recipe_and_score_held_out(tmp_path, 2, "--trainer.max_steps=2",
                                             "--model.init_args.feature_warmup_steps=1")
-    for motion, (result, baseline) in results.items():
-        assert all(math.isfinite(v) and 0 <= v <= 1 for v in (*result.values(), *baseline.values())), motion
-        assert set(result) == {"AJ", "delta_avg", "OA"} and baseline["delta_avg"] < 1
+    assert set(results) == set(HELD_OUT_SETS)
+    for name, (result, baseline) in results.items():
+        assert all(math.isfinite(v) and 0 <= v <= 1 for v in (*result.values(), *baseline.values())), name
+        assert set(result) == {"AJ", "delta_avg", "OA"}
+        assert baseline["delta_avg"] == 1.0 if name == "identical" else baseline["delta_avg"] < 1, (name, baseline)
+    assert math.isfinite(drift_on_identical_frames(tmp_path / "run" / "checkpoints" / "last.ckpt", 1))
+
+
+@pytest.fixture(scope="module")
+def shipped_recipe(tmp_path_factory):
+    """``vggt-ft fit tracking`` exactly as shipped (its 4000 steps, ~35 minutes on one CPU thread), scored on 16
+    videos of each held-out set: (its folder, the results), shared by the long checks."""
+    tmp_path = tmp_path_factory.mktemp("shipped-tracking")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(tmp_path)
+        results = fit_recipe_and_score_held_out(tmp_path, 16)
+    report = {m: ({k: round(r[k], 3) for k in ("AJ", "delta_avg", "OA")},
+                  {k: round(b[k], 3) for k in ("AJ", "delta_avg", "OA")}) for m, (r, b) in results.items()}
+    print(f"held-out (trained, points do not move): {report}")
+    return tmp_path, results, report
 
 
 @pytest.mark.long
-def test_recipe_as_shipped_tracks_held_out_scenes(tmp_path, monkeypatch):
-    """Issue 13's check: ``vggt-ft fit tracking`` exactly as shipped (its 4000 steps, ~35 minutes on one CPU
-    thread), then ``vggt-ft test`` on 16 rigid and 16 deforming scenes it never trained on. On both kinds its
+def test_recipe_as_shipped_tracks_held_out_scenes(shipped_recipe):
+    """Issue 13's check: on 16 rigid and 16 deforming scenes of its own generator it never trained on, its
     delta_avg beats "points do not move" by :data:`HELD_OUT_MARGIN`, and its AJ and OA beat that baseline's.
     Measured (issue 13): delta_avg +0.065 / +0.063 (rigid / deforming), AJ 0.157 / 0.136 against 0.109 / 0.094,
     OA 0.750 / 0.702 against 0.735 / 0.673 (3000 steps fell short: +0.046 rigid). OA's rigid margin is the
     thinnest: the benchmark's run of the same recipe in another scene order ties it (0.735)."""
-    monkeypatch.chdir(tmp_path)
-    results = fit_recipe_and_score_held_out(tmp_path, 16)
-    report = {m: ({k: round(r[k], 3) for k in ("AJ", "delta_avg", "OA")},
-                  {k: round(b[k], 3) for k in ("AJ", "delta_avg", "OA")}) for m, (r, b) in results.items()}
-    print(f"held-out (trained, points do not move): {report}")
-    for motion, (result, baseline) in results.items():  # both scored before either is judged
+    _, results, report = shipped_recipe
+    for motion in ("rigid", "deform"):  # both scored before either is judged
+        result, baseline = results[motion]
         assert result["delta_avg"] >= baseline["delta_avg"] + HELD_OUT_MARGIN, report
         assert result["AJ"] > baseline["AJ"], report
         assert result["OA"] > baseline["OA"], report
+
+
+@pytest.mark.long
+def test_recipe_as_shipped_tracks_videos_of_another_generator(shipped_recipe):
+    """Issue 30's target: on SpriteTracks videos (another generator) and on their constant-shift variant, delta_avg
+    and AJ beat "points do not move" by :data:`HELD_OUT_MARGIN`; on identical frames no track moves more than
+    :data:`IDENTICAL_DRIFT_PX` from its query. (Not met yet: benchmarks/tracking_generalisation.py, the
+    tracking recipe's header.)"""
+    folder, results, report = shipped_recipe
+    drift = drift_on_identical_frames(folder / "run" / "checkpoints" / "last.ckpt", 16)
+    for name in ("sprites", "shift"):
+        result, baseline = results[name]
+        assert result["delta_avg"] >= baseline["delta_avg"] + HELD_OUT_MARGIN, (name, report)
+        assert result["AJ"] >= baseline["AJ"] + HELD_OUT_MARGIN, (name, report)
+    assert drift <= IDENTICAL_DRIFT_PX, (drift, report)
 
 
 @pytest.mark.slow

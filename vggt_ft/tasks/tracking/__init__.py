@@ -14,9 +14,11 @@ from .features import CoTrackerFnetAdapter, VGGTTrackingFeatures
 from .losses import cotracker2_losses
 from .metrics import TapVidMetrics, compute_tapvid_metrics
 from .render import TrackWriter, VideoQueries, compare_tracks, draw_tracks, write_mp4
+from .sprites import SpriteTracks
+from .tapvid_file import write_tapvid
 from .task import TrackingTask
 
 __all__ = ["CoTracker2Tracker", "CoTrackerConfig", "CoTrackerFnetAdapter", "KubricMovifDataset", "PerFrameEncoder",
-           "SyntheticTracks", "TapVidDataset", "TapVidMetrics", "TrackWriter", "TrackingTask", "VGGTTrackingFeatures",
-           "VideoQueries", "WindowPredictions", "compare_tracks", "compute_tapvid_metrics", "cotracker2_losses",
-           "draw_tracks", "load_cotracker2_weights", "write_mp4"]
+           "SpriteTracks", "SyntheticTracks", "TapVidDataset", "TapVidMetrics", "TrackWriter", "TrackingTask",
+           "VGGTTrackingFeatures", "VideoQueries", "WindowPredictions", "compare_tracks", "compute_tapvid_metrics",
+           "cotracker2_losses", "draw_tracks", "load_cotracker2_weights", "write_mp4", "write_tapvid"]
