@@ -5,7 +5,9 @@
 # the `tiny` backbone from random init, trained fully, MSE loss only (no LPIPS weights needed). Random init, not
 # the shipped `tiny-synthetic` stand-in for VGGT-1B that the geometry, fisheye and dynamic recipes start from:
 # trained for geometry on rooms, 500 steps from it end lower here (held-out PSNR 11.96 dB against 13.32 from
-# random init; the nearest input view, untrained, scores 15.51: python benchmarks/nvs_main_job.py). For the paper
+# random init; the nearest input view, untrained, scores 15.51: python benchmarks/nvs_main_job.py). From random
+# init the renders are grey silhouettes where the objects stand in each target view, colours not yet learned
+# (1000 steps: 15.13 dB, still below the nearest input view). For the paper
 # setup (VGGT-1B weights, 224 px, 4 input views, GSO-style renders, LVSM's optimiser, MSE + 0.5 LPIPS, bf16)
 # add `configs/paper/nvs-gso.yaml` and give its data folders.
 #
