@@ -846,3 +846,18 @@ def test_resuming_a_moved_run_folder_replaces_its_own_checkpoints(tmp_path, caps
     assert "last.ckpt" in after and not [n for n in after if "-v" in n], after
     assert len(after) == len(before), (before, after)  # each callback replaced its own file
     assert torch.load(folder / "last.ckpt", weights_only=True)["global_step"] == 4
+
+
+def test_a_null_two_classes_deep_says_how_to_give_it(tmp_path, capsys):
+    """jsonargparse passes `--data.init_args.test.init_args.resize=null` on as the string 'None' once the dataset's
+    class_path is set on the command line; the error says so and the one-flag spelling works."""
+    test = ["--data.init_args.test=vggt_ft.tasks.tracking.TapVidDataset",
+            "--data.init_args.test.init_args.path=x.pkl"]
+    assert exit_code(["fit", "tracking", *test, "--data.init_args.test.init_args.resize=null",
+                      "--print_config"]) == 2
+    err = capsys.readouterr().err
+    assert "the string 'None'" in err and "in one flag" in err, err
+    assert exit_code(["fit", "tracking", "--data.init_args.test={class_path: vggt_ft.tasks.tracking.TapVidDataset,"
+                      " init_args: {path: x.pkl, resize: null}}", "--print_config"]) == 0
+    printed = yaml.safe_load(capsys.readouterr().out)
+    assert printed["data"]["init_args"]["test"]["init_args"]["resize"] is None

@@ -413,6 +413,11 @@ class VGGTArgumentParser(LightningArgumentParser):
             options = [o for o in getattr(parser, "_option_string_actions", {}) if o.startswith("--")]
             close = difflib.get_close_matches(unknown.group(1), options, n=1, cutoff=0.6)
             hint = f"; did you mean {close[0]}?" if close else ""
+        elif re.search(r"NestedArg\(key='[^']*', val='None'\)", text):
+            # jsonargparse hands `null` on to an init arg two classes deep as the string 'None'
+            hint = ("\n(a null given to a flag inside a class's init_args reaches the parser as the string 'None': set "
+                    "it in a YAML layered on the recipe, or give the whole class in one flag, e.g. "
+                    "--data.init_args.test='{class_path: ..., init_args: {resize: null}}')")
         sys.stderr.write(f"vggt-ft {command}: error: {text[:2000]}{hint}\n(vggt-ft {command} RECIPE --help lists every "
                          "option)\n")
         sys.exit(2)
