@@ -359,3 +359,15 @@ def test_texture_noise_changes_only_the_images_and_moves_with_the_surface(motion
     same_point = (colour[1:] - colour[:-1]).abs().sum(-1)[both].median()
     other_point = (colour[1:] - colour[:-1].roll(1, dims=1)).abs().sum(-1)[both].median()
     assert both.sum() > 100 and same_point < 0.6 * other_point, (same_point, other_point)
+
+
+@pytest.mark.parametrize("background", ["room", "white"])
+def test_camera_motion_zero_is_a_still_camera_and_the_rest_of_the_scene_stays(background):
+    base = dict(num_frames=4, height=56, width=56, num_tracks=8, motion="rigid", background=background, seed=3)
+    moving, still = render_scene(SceneConfig(**base)), render_scene(SceneConfig(**base, camera_motion=0.0))
+    assert torch.equal(still["extrinsics"], still["extrinsics"][:1].expand_as(still["extrinsics"]))
+    assert not torch.equal(moving["extrinsics"][0], moving["extrinsics"][-1])
+    assert torch.equal(moving["intrinsics"], still["intrinsics"])  # the same draws: only the path is scaled
+    assert torch.equal(render_scene(SceneConfig(**base, camera_motion=1.0))["images"], moving["images"])
+    with pytest.raises(ValueError, match="camera_motion must be in"):
+        SceneConfig(**base, camera_motion=1.5)

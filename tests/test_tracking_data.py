@@ -374,3 +374,14 @@ def test_synthetic_tracks_pads_when_too_few_visible():
     k = int(s["valid"].any(0).sum())
     assert k < 40
     assert not s["valid"][:, k:].any() and (s["tracks"][:, k:] == 0).all()
+
+
+def test_synthetic_tracks_take_camera_motions_in_turn_after_the_motions():
+    kw = dict(num_frames=3, height=28, width=28, num_tracks=8, seed=3, motion=["rigid", "deform"])
+    mixed, moving = SyntheticTracks(4, camera_motion=[1.0, 0.0], **kw), SyntheticTracks(4, **kw)
+    for i in (0, 1):  # scenes 0, 1: rigid and deforming with the camera's usual path
+        assert torch.equal(mixed[i]["video"], moving[i]["video"])
+    for i in (2, 3):  # scenes 2, 3: the same motions, a still camera
+        assert not torch.equal(mixed[i]["video"], moving[i]["video"])
+    with pytest.raises(ValueError, match="camera_motion"):
+        SyntheticTracks(2, camera_motion=[], **kw)

@@ -66,6 +66,9 @@ class SceneConfig:
             generator of its own, so the rest of the scene is the one ``fov_deg`` alone gives).
         max_ray_deg: fisheye only: the image circle. Pixels whose ray is further than this from the optical axis
             see nothing (black, invalid), as on a circular fisheye lens; at most 135.
+        camera_motion: how far the camera travels, as a share of its usual path (1: the arc and the small
+            per-frame shake; 0: a camera that stands still, so only objects move; the scene's draws are the same
+            for any value).
         texture_noise: standard deviation (albedo units, per colour channel) of a band-limited colour noise added
             to every surface: wavelengths of 0.12..0.5 world units on objects (3..13 pixels at the default
             112-pixel 60-degree view), 3x longer on the room's walls, attached to the surface (it moves and
@@ -88,6 +91,7 @@ class SceneConfig:
     fov_deg_max: float | None = None
     max_ray_deg: float = 120.0
     texture_noise: float = 0.0
+    camera_motion: float = 1.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -107,6 +111,9 @@ class SceneConfig:
             raise ValueError(f"camera must be one of {_CAMERAS}, got {self.camera!r}")
         if self.background not in _BACKGROUNDS:
             raise ValueError(f"background must be one of {_BACKGROUNDS}, got {self.background!r}")
+        if not 0.0 <= float(self.camera_motion) <= 1.0:
+            raise ValueError(f"camera_motion must be in [0, 1] (a share of the usual camera path), got "
+                             f"{self.camera_motion}")
         if not 0.0 <= float(self.texture_noise) <= 1.0:
             raise ValueError(f"texture_noise must be in [0, 1] (albedo units), got {self.texture_noise}")
         if not 0.0 < float(self.max_ray_deg) <= 135.0:
@@ -162,19 +169,22 @@ def _sample_cameras(cfg: SceneConfig, gen: torch.Generator, times: torch.Tensor)
     radius = _uniform(gen, (), 3.0, 3.6)
     az0 = _uniform(gen, (), 0.0, 2 * math.pi)
     sign = 1.0 if torch.rand((), generator=gen).item() < 0.5 else -1.0
+    travel = float(cfg.camera_motion)  # scales what moves, after the draws: the scene is the same otherwise
     if cfg.background == "room":
         arc = sign * _uniform(gen, (), 0.35, 0.8)
         height = _uniform(gen, (), 0.3, 1.2)
-        az = az0 + arc * times
+        az = az0 + travel * arc * times
         position = torch.stack([radius * torch.cos(az), radius * torch.sin(az), height.expand(S)], dim=-1)
-        position = position + 0.02 * torch.randn(S, 3, generator=gen, dtype=torch.float64)
+        shake = 0.02 * torch.randn(S, 3, generator=gen, dtype=torch.float64)
+        position = position + travel * shake  # x 1.0 is exact: the default scene is unchanged
         target = 0.05 * torch.randn(3, generator=gen, dtype=torch.float64) * torch.tensor([1.0, 1.0, 0.5])
-        target = target + 0.01 * torch.randn(S, 3, generator=gen, dtype=torch.float64)
+        aim = 0.01 * torch.randn(S, 3, generator=gen, dtype=torch.float64)
+        target = target + travel * aim
     else:  # cameras on a sphere looking at the origin
         arc = sign * _uniform(gen, (), 0.6, 1.5)
         el0, el1 = _uniform(gen, (2,), 0.15, 0.8).unbind()
-        az = az0 + arc * times
-        el = el0 + (el1 - el0) * times
+        az = az0 + travel * arc * times
+        el = el0 + travel * (el1 - el0) * times
         position = radius * torch.stack(
             [torch.cos(el) * torch.cos(az), torch.cos(el) * torch.sin(az), torch.sin(el)], dim=-1
         )

@@ -650,6 +650,10 @@ class SyntheticTracks(Dataset):
         num_tracks: ``N``.
         motion: ``"static"``, ``"rigid"`` or ``"deform"``; or a list of them, taken in turn (scene ``i`` moves
             as ``motion[i % len(motion)]``): ``[rigid, deform]`` trains on both kinds.
+        camera_motion: :class:`SceneConfig`'s share of the camera's path (0: a still camera, so the room's points
+            stand still and only objects move); or a list, taken in turn after the motions (scene ``i`` has
+            ``camera_motion[(i // len(motion)) % len(camera_motion)]``): ``[1.0, 0.0]`` gives each motion with a
+            moving and a still camera.
         oversample: rendered tracks per kept track.
         keep_in_memory: keep each sample once rendered (scenes are deterministic: the same sample either way).
             Rendering costs ~0.25 s per 112-pixel, 8-frame scene, more than a tiny model's training step; kept,
@@ -659,7 +663,8 @@ class SyntheticTracks(Dataset):
 
     def __init__(self, num_scenes: int, num_frames: int = 8, height: int = 112, width: int = 112,
                  num_tracks: int = 64, seed: int = 0, motion: str | list[str] = "rigid", oversample: int = 4,
-                 keep_in_memory: bool = False, **scene_kwargs: Any) -> None:
+                 keep_in_memory: bool = False, camera_motion: float | list[float] = 1.0,
+                 **scene_kwargs: Any) -> None:
         if num_tracks < 1 or oversample < 1:
             raise ValueError(f"num_tracks and oversample must be >= 1, got {num_tracks}, {oversample}")
         motions = [motion] if isinstance(motion, str) else list(motion)
@@ -667,10 +672,16 @@ class SyntheticTracks(Dataset):
             raise ValueError("motion: expected a motion or a non-empty list of motions, got []")
         cfg = SceneConfig(num_frames=num_frames, height=height, width=width, motion=motions[0],
                           num_tracks=num_tracks * oversample, **scene_kwargs)
+        travels = [float(camera_motion)] if isinstance(camera_motion, (int, float)) else \
+            [float(c) for c in camera_motion]
+        if not travels:
+            raise ValueError("camera_motion: expected a number or a non-empty list of numbers, got []")
         for other in motions[1:]:
             dataclasses.replace(cfg, motion=other)  # validates it (SceneConfig checks its fields)
+        for travel in travels:
+            dataclasses.replace(cfg, camera_motion=travel)
         self.scenes = SyntheticScenes(num_scenes, cfg, seed=seed)
-        self.motions = motions
+        self.motions, self.camera_motions = motions, travels
         self.num_tracks = int(num_tracks)
         self._kept: dict[int, dict[str, Any]] | None = {} if keep_in_memory else None
 
@@ -689,6 +700,9 @@ class SyntheticTracks(Dataset):
         cfg = self.scenes.config(index)
         if len(self.motions) > 1:
             cfg = dataclasses.replace(cfg, motion=self.motions[index % len(self.motions)])
+        travel = self.camera_motions[(index // len(self.motions)) % len(self.camera_motions)]
+        if travel != cfg.camera_motion:
+            cfg = dataclasses.replace(cfg, camera_motion=travel)
         scene = render_scene(cfg)
         visible = scene["track_visibility"].numpy()
         tracks = scene["tracks"].numpy()
