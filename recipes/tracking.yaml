@@ -64,6 +64,22 @@
 # CoTracker2's evaluation protocol (each query alone with support grids, `eval_protocol: single_point`) against the
 # joint one on the same 32 held-out scenes written as a TAP-Vid file (that run): AJ 0.142 vs 0.156, delta_avg
 # 0.261 vs 0.274, OA 0.692 vs 0.719; 138 s vs 4 s.
+#
+# Beyond its generator (issue 30; not solved): `python benchmarks/tracking_generalisation.py CKPT` scores a fit
+# through `vggt-ft test` on SpriteTracks videos (another generator: 2D sprites over a textured background that pans
+# in half of them, 24 frames), on videos whose frames are all identical, on a constant shift, and on this recipe's
+# generator (16 videos of 8 frames). Numbers are delta_avg for the fit against "points do not move", measured:
+#   this recipe, as shipped:                 sprites 0.136 / 0.490, identical 0.251 / 1.000, shift 0.137 / 0.071,
+#                                            own generator 0.260 / 0.205
+#   trained on its generator + SpriteTracks: sprites 0.293 / 0.490, identical 0.549 / 1.000, shift 0.356 / 0.071,
+#   (256 scenes each, 8 frames)              own generator 0.256 / 0.205
+# On identical frames the shipped fit moves tracks by 4.9 px (median; 95th percentile 50.8 px), the mixture by
+# 1.55 px (4.6 px). Per point, static points drift (median 8.1 px on sprites). The error grows with the distance
+# from the query frame, across the 24-frame videos' several tracker windows: this recipe trains on clips of one
+# window (8 frames), and nearly all its points move (5 % of observations are of still points: the camera always
+# moves). SyntheticTracks' `camera_motion: [1.0, 0.0]` gives half the scenes a still camera. Training on that, and
+# on longer clips, is the next measurement. The target (tests/test_tracking_task.py, long) is still to meet:
+# +0.05 delta_avg and AJ over "points do not move" on every generator, and identical frames within 0.5 px.
 
 seed_everything: 0
 

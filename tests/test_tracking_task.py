@@ -668,8 +668,9 @@ def test_recipe_as_shipped_tracks_held_out_scenes(shipped_recipe):
 def test_recipe_as_shipped_tracks_videos_of_another_generator(shipped_recipe):
     """Issue 30's target: on SpriteTracks videos (another generator) and on their constant-shift variant, delta_avg
     and AJ beat "points do not move" by :data:`HELD_OUT_MARGIN`; on identical frames no track moves more than
-    :data:`IDENTICAL_DRIFT_PX` from its query. (Not met yet: benchmarks/tracking_generalisation.py, the
-    tracking recipe's header.)"""
+    :data:`IDENTICAL_DRIFT_PX` from its query. Not met yet (benchmarks/tracking_generalisation.py, measured on the
+    recipe as shipped): sprites delta_avg 0.136 against 0.490, shift 0.137 against 0.071, identical frames 4.9 px
+    median drift; the tracking recipe's header has the experiments."""
     folder, results, report = shipped_recipe
     drift = drift_on_identical_frames(folder / "run" / "checkpoints" / "last.ckpt", 16)
     for name in ("sprites", "shift"):
