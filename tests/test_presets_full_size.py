@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from conftest import REPO
-from test_documented_commands import (CPU, DESCRIBED, Context, Described, Runner, phase_flags, small_flags,
+from test_documented_commands import (CPU, DESCRIBED, Context, Described, Runner, at, phase_flags, small_flags,
                                       yaml_value)
 
 pytestmark = pytest.mark.slow
@@ -71,9 +71,7 @@ def full_size_flags(described: Described, weights: Path) -> dict:
     flags = {}
     for module in ("backbone", "teacher"):  # a label-free teacher is VGGT-1B as well
         key = f"model.init_args.{module}.init_args"
-        node = described.config
-        for part in key.split("."):
-            node = node.get(part) if isinstance(node, dict) else None
+        node = at(described.config, key)
         if isinstance(node, dict):
             assert node.get("config") == "vggt-1b", f"{described.command.where}: {module} is not VGGT-1B"
             flags[f"{key}.weights"] = str(weights)

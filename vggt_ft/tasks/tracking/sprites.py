@@ -35,6 +35,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from .data import _first_visible, _gather_queries, _sample
+
 __all__ = ["SpriteTracks"]
 
 MOTIONS = ("sprites", "identical", "shift")
@@ -63,8 +65,8 @@ def _texture(rng: np.random.Generator, h: int, w: int, flat: bool) -> np.ndarray
     return np.clip(tex, 0.0, 1.0).astype(np.float32)
 
 
-def _shape_mask(rng: np.random.Generator, size: int) -> tuple[np.ndarray, str]:
-    """``[size, size]`` float32 mask of a random shape centred in its square, and the shape's name."""
+def _shape_mask(rng: np.random.Generator, size: int) -> np.ndarray:
+    """``[size, size]`` float32 mask of a random shape centred in its square."""
     shape = _SHAPES[int(rng.integers(len(_SHAPES)))]
     mask = np.zeros((size, size), np.uint8)
     c, r = size / 2.0, size / 2.0
@@ -78,7 +80,7 @@ def _shape_mask(rng: np.random.Generator, size: int) -> tuple[np.ndarray, str]:
         angles = rng.uniform(0, 2 * np.pi) + np.array([0, 2 * np.pi / 3, 4 * np.pi / 3])
         points = np.stack([c + 0.9 * r * np.cos(angles), c + 0.9 * r * np.sin(angles)], 1)
         cv2.fillPoly(mask, [points.round().astype(np.int32)], 1)
-    return mask.astype(np.float32), shape
+    return mask.astype(np.float32)
 
 
 def _pose(centre: np.ndarray, angle: float, scale: float, size: int) -> np.ndarray:
@@ -172,7 +174,7 @@ class SpriteTracks(Dataset):
         sprites = []
         for _ in range(self.num_sprites):
             size = int(rng.integers(max(8, min(H, W) // 5), max(9, min(H, W) // 2)))
-            mask, _ = _shape_mask(rng, size)
+            mask = _shape_mask(rng, size)
             flat = bool(rng.random() < 0.3)
             start = np.array([rng.uniform(0.15, 0.85) * W, rng.uniform(0.15, 0.85) * H]) + offsets[0] - low
             if self.motion == "sprites":
@@ -182,8 +184,7 @@ class SpriteTracks(Dataset):
                 velocity, spin, growth = np.zeros(2), 0.0, 0.0
             angle0 = rng.uniform(0, 2 * np.pi) if self.motion == "sprites" else 0.0
             poses = [_pose(start + t * velocity, angle0 + t * spin, 1.0 + t * growth, size) for t in range(T)]
-            sprites.append({"mask": mask, "texture": _texture(rng, size, size, flat), "flat": flat, "poses": poses,
-                            "size": size})
+            sprites.append({"mask": mask, "texture": _texture(rng, size, size, flat), "flat": flat, "poses": poses})
 
         # Frames: the canvas through the window, then each sprite warped on top in order.
         frames = np.empty((T, H, W, 3), np.float32)
@@ -235,20 +236,13 @@ class SpriteTracks(Dataset):
                 covered = covers[t, k, yi, xi] > 0.5
                 above |= covered & (owner < k)
             visible[t] = inside & ~above
-        first = np.argmax(visible, axis=0)
         keep = visible.any(axis=0)
-        queries = np.concatenate([first[:, None], tracks[first, np.arange(N)]], axis=1)
-        textured = np.array([True if o < 0 else not sprites[o]["flat"] for o in owner])
+        queries = _gather_queries(tracks, _first_visible(visible))
         valid = np.broadcast_to(keep[None], (T, N)).copy()
-        sample = {
-            "video": torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous(),
-            "tracks": torch.from_numpy(np.where(valid[..., None], tracks, 0.0).astype(np.float32)),
-            "visibility": torch.from_numpy(visible & valid),
-            "valid": torch.from_numpy(valid),
-            "queries": torch.from_numpy(np.where(keep[:, None], queries, 0.0).astype(np.float32)),
-            "name": f"sprites_{self.motion}_{seed}",
-            "query_mode": "first",
-        }
+        sample = _sample(torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous(),
+                         np.where(valid[..., None], tracks, 0.0), visible & valid, valid,
+                         np.where(keep[:, None], queries, 0.0), f"sprites_{self.motion}_{seed}")
         if self.point_labels:
+            textured = np.array([True if o < 0 else not sprites[o]["flat"] for o in owner])
             sample.update(on_background=torch.from_numpy(owner < 0), textured=torch.from_numpy(textured))
         return sample
