@@ -8,7 +8,9 @@ TAP-Vid (``--data.init_args.test`` a :class:`TapVidDataset` on that file):
 - ``sprites``: :class:`SpriteTracks`, an independent generator (2D sprites over a panning textured background,
   24 frames);
 - ``identical``: SpriteTracks videos whose frames are all the same (every track must stay at its query);
-- ``shift``: SpriteTracks videos translated by (1.5, 0.5) pixels a frame (every track moves by that).
+- ``shift``: SpriteTracks videos translated by (1.5, 0.5) pixels a frame (every track moves by that);
+- ``photos`` (with ``--photos DIR``): :class:`PhotoWarpTracks`, a third generator: real photos under a moving
+  virtual camera (pan, zoom, roll, tilt) with a sliding occluder cut from another photo, 24 frames.
 
 Then, in this process, the same checkpoint's per-point errors (pixels, on frames after each query where the point
 is visible), split by what might explain them: static vs moving points (ground truth more than 1 px from the
@@ -16,7 +18,7 @@ query), near vs far from the query frame (1-2 frames vs 5 and more), background 
 flat surfaces (SpriteTracks knows each point's), beside the error "points do not move" makes on the same points.
 
     vggt-ft fit tracking                                            # the recipe as shipped (or any fit)
-    python benchmarks/tracking_generalisation.py runs/tracking/checkpoints/last.ckpt
+    python benchmarks/tracking_generalisation.py runs/tracking/checkpoints/last.ckpt --photos ../shared/images
 """
 
 from __future__ import annotations
@@ -31,11 +33,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vggt_ft.tasks.tracking import SpriteTracks, SyntheticTracks, write_tapvid
+from vggt_ft.tasks.tracking import PhotoWarpTracks, SpriteTracks, SyntheticTracks, write_tapvid
 from vggt_ft.tasks.tracking.metrics import static_baseline
 
 
-def sets(scenes: int) -> dict[str, list[dict]]:
+def sets(scenes: int, photos: Path | None = None) -> dict[str, list[dict]]:
     recipe = SyntheticTracks(scenes, num_frames=8, height=112, width=112, num_tracks=64, motion=["rigid", "deform"],
                              texture_noise=0.2, seed=100000)
     return {
@@ -46,7 +48,7 @@ def sets(scenes: int) -> dict[str, list[dict]]:
         "shift": [SpriteTracks(scenes // 2, num_frames=24, motion="shift", shift=(1.5, 0.5), point_labels=True,
                                seed=700000)[i]
                   for i in range(scenes // 2)],
-    }
+    } | ({"photos": list(PhotoWarpTracks(scenes, photos, num_frames=24, seed=800000))} if photos else {})
 
 
 def cli_test(ckpt: Path, tapvid: Path, run: Path) -> dict[str, float]:
@@ -115,10 +117,17 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoint", type=Path, help="a `vggt-ft fit tracking` checkpoint")
     parser.add_argument("--scenes", type=int, default=16, help="videos of recipe and sprites (half for the others)")
+    parser.add_argument("--photos", type=Path, default=None,
+                        help="a folder of photos: also score PhotoWarpTracks videos of them (e.g. ../shared/images)")
+    parser.add_argument("--sets", nargs="+", default=None, help="score only these sets (default: all)")
     args = parser.parse_args()
     from vggt_ft.export import load_task
 
-    data = sets(args.scenes)
+    data = sets(args.scenes, args.photos)
+    unknown = set(args.sets or ()) - set(data)
+    if unknown:
+        parser.error(f"--sets: no set {sorted(unknown)}; the sets are {sorted(data)} (photos needs --photos)")
+    data = {k: v for k, v in data.items() if args.sets is None or k in args.sets}
     task = load_task(args.checkpoint).eval()
     print(f"{args.checkpoint}: visibility threshold {task.visibility_threshold}")
     with tempfile.TemporaryDirectory() as tmp:
@@ -132,7 +141,7 @@ def main() -> int:
                       f"{ours[k] - static[k]:+.3f}")
             errors = point_errors(task, samples)
             print("  per point (frames after the query where visible):")
-            print("\n".join(describe(errors, name != "recipe")))
+            print("\n".join(describe(errors, "on_background" in samples[0])))
             if name == "identical":
                 print(f"  identical frames: tracks move {np.median(errors['ours']):.2f} px (median), "
                       f"{np.percentile(errors['ours'], 95):.2f} px (95th percentile) from their queries")

@@ -17,7 +17,7 @@ import yaml
 from torch import Tensor
 from torch.utils.data import default_collate
 
-from conftest import REPO
+from conftest import IMAGES, REPO
 from vggt_ft.backbone import VGGTBackbone
 from vggt_ft.backbone.trainable import LoRAConfig
 from vggt_ft.cli import main
@@ -564,15 +564,16 @@ def test_presets_undo_the_recipes_from_scratch_phases(preset, capsys):
 
 HELD_OUT = dict(num_frames=8, height=112, width=112, num_tracks=64, texture_noise=0.2, seed=100000)  # 100000..
 HELD_OUT_MARGIN = 0.05  # delta_avg above "points do not move": the issue's "clear margin"
-# Held-out test sets, each a dataset of `num_scenes` videos: the recipe's own generator (rigid, deforming), and
-# SpriteTracks (issue 30): another generator, its all-identical frames and its constant shift.
+# Held-out test sets, each a dataset of `num_scenes` videos: the recipe's own generator (rigid, deforming),
+# SpriteTracks (issue 30): another generator, its all-identical frames and its constant shift, and PhotoWarpTracks:
+# a third, real photos under a moving camera (where ../shared/images is there: a bare clone has no photos).
 HELD_OUT_SETS = {
     "rigid": ("SyntheticTracks", dict(HELD_OUT, motion="rigid")),
     "deform": ("SyntheticTracks", dict(HELD_OUT, motion="deform")),
     "sprites": ("SpriteTracks", dict(num_frames=24, seed=500000)),
     "identical": ("SpriteTracks", dict(num_frames=24, motion="identical", seed=600000)),
     "shift": ("SpriteTracks", dict(num_frames=24, motion="shift", shift=[1.5, 0.5], seed=700000)),
-}
+} | ({"photos": ("PhotoWarpTracks", dict(images=str(IMAGES), num_frames=24, seed=800000))} if IMAGES.is_dir() else {})
 IDENTICAL_DRIFT_PX = 0.5  # issue 30: on identical frames every track stays within this of its query
 
 
@@ -666,14 +667,15 @@ def test_recipe_as_shipped_tracks_held_out_scenes(shipped_recipe):
 
 @pytest.mark.long
 def test_recipe_as_shipped_tracks_videos_of_another_generator(shipped_recipe):
-    """Issue 30's target: on SpriteTracks videos (another generator) and on their constant-shift variant, delta_avg
-    and AJ beat "points do not move" by :data:`HELD_OUT_MARGIN`; on identical frames no track moves more than
-    :data:`IDENTICAL_DRIFT_PX` from its query. Not met yet (benchmarks/tracking_generalisation.py, measured on the
+    """Issue 30's target: on SpriteTracks videos (another generator), their constant-shift variant and
+    PhotoWarpTracks videos (a third; where ../shared/images is there), delta_avg and AJ beat "points do not move"
+    by :data:`HELD_OUT_MARGIN`; on identical frames no track moves more than :data:`IDENTICAL_DRIFT_PX` from its
+    query. Not met yet (benchmarks/tracking_generalisation.py, measured on the
     recipe as shipped): sprites delta_avg 0.136 against 0.490, shift 0.137 against 0.071, identical frames 4.9 px
     median drift; the tracking recipe's header has the experiments."""
     folder, results, report = shipped_recipe
     drift = drift_on_identical_frames(folder / "run" / "checkpoints" / "last.ckpt", 16)
-    for name in ("sprites", "shift"):
+    for name in [n for n in ("sprites", "shift", "photos") if n in results]:
         result, baseline = results[name]
         assert result["delta_avg"] >= baseline["delta_avg"] + HELD_OUT_MARGIN, (name, report)
         assert result["AJ"] >= baseline["AJ"] + HELD_OUT_MARGIN, (name, report)
