@@ -15,7 +15,8 @@ TAP-Vid (``--data.init_args.test`` a :class:`TapVidDataset` on that file):
 Then, in this process, the same checkpoint's per-point errors (pixels, on frames after each query where the point
 is visible), split by what might explain them: static vs moving points (ground truth more than 1 px from the
 query), near vs far from the query frame (1-2 frames vs 5 and more), background vs sprite and textured vs
-flat surfaces (SpriteTracks knows each point's), beside the error "points do not move" makes on the same points.
+flat surfaces (SpriteTracks knows each point's), beside the error "points do not move" makes on the same points;
+on identical frames also how the drift changes with the number of tracker updates per window.
 
     vggt-ft fit tracking                                            # the recipe as shipped (or any fit)
     python benchmarks/tracking_generalisation.py runs/tracking/checkpoints/last.ckpt --photos ../shared/images
@@ -32,7 +33,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 
+from vggt_ft.cli import expand_recipes
 from vggt_ft.tasks.tracking import PhotoWarpTracks, SpriteTracks, SyntheticTracks, write_tapvid
 from vggt_ft.tasks.tracking.metrics import static_baseline
 
@@ -129,7 +132,12 @@ def main() -> int:
         parser.error(f"--sets: no set {sorted(unknown)}; the sets are {sorted(data)} (photos needs --photos)")
     data = {k: v for k, v in data.items() if args.sets is None or k in args.sets}
     task = load_task(args.checkpoint).eval()
-    print(f"{args.checkpoint}: visibility threshold {task.visibility_threshold}")
+    # `vggt-ft test` evaluates as the recipe says (TrackingTask.evaluation_hparams), not as the checkpoint was fitted:
+    # the per-point errors below use the same number of tracker updates.
+    recipe = yaml.safe_load(Path(expand_recipes(["test", "tracking"])[2]).read_text())["model"]["init_args"]
+    task.eval_iters = int(recipe["eval_iters"])
+    print(f"{args.checkpoint}: the recipe's evaluation (visibility threshold {recipe['visibility_threshold']}, "
+          f"{task.eval_iters} tracker updates per window)")
     with tempfile.TemporaryDirectory() as tmp:
         for name, samples in data.items():
             path = write_tapvid(samples, Path(tmp) / f"{name}.pkl")
@@ -145,6 +153,13 @@ def main() -> int:
             if name == "identical":
                 print(f"  identical frames: tracks move {np.median(errors['ours']):.2f} px (median), "
                       f"{np.percentile(errors['ours'], 95):.2f} px (95th percentile) from their queries")
+                # A tracker's update at the right place should be ~0: does the drift settle or grow with updates?
+                by_updates = []
+                for iters in (1, 2, 4, 8):
+                    task.eval_iters = iters
+                    by_updates.append(f"{iters}: {np.median(point_errors(task, samples)['ours']):.2f}")
+                task.eval_iters = int(recipe["eval_iters"])
+                print(f"  identical frames, median drift (px) by tracker updates per window: {', '.join(by_updates)}")
     return 0
 
 

@@ -1,11 +1,12 @@
 # Dynamic point tracking: CoTracker2 on VGGT's tracking features (the paper's Table 8), trained end to end.
 #
-# As it is, this runs on a fresh machine on a CPU (35 minutes on one thread, 4000 steps): synthetic
-# dynamic scenes with exact tracks (no download), the `tiny` backbone from random init, a small CoTracker2 (one
-# time and one space block), trained fully. For the paper setup (VGGT-1B weights, CoTracker2 initialisation,
-# Kubric MOVi-F training, TAP-Vid evaluation, CoTracker2's optimiser, bf16) add
-# `configs/paper/tracking-kubric.yaml`, give its data folders (--data.root: Kubric, --data.val_root: TAP-Vid) and
-# set its CoTracker2 checkpoint.
+# As it is, this runs on a fresh machine on a CPU (about 40 minutes on one thread, 4000 steps; 47 measured beside
+# another training): videos with exact tracks from two generators that share no code, SyntheticTracks (3D rooms
+# and objects) and SpriteTracks (2D sprites over a panning background), plus still clips (no download), the `tiny`
+# backbone from random init, a small CoTracker2 (one time and one space block), trained fully. For the paper
+# setup (VGGT-1B weights, CoTracker2 initialisation, Kubric MOVi-F training, TAP-Vid evaluation, CoTracker2's
+# optimiser, bf16) add `configs/paper/tracking-kubric.yaml`, give its data folders (--data.root: Kubric,
+# --data.val_root: TAP-Vid) and set its CoTracker2 checkpoint.
 #
 #   vggt-ft fit tracking
 #   vggt-ft fit tracking configs/paper/tracking-kubric.yaml --data.root data/kubric_movi_f --data.val_root data/tapvid \
@@ -36,50 +37,55 @@
 # of its own (`restarts`). Also for from scratch: `feature_norm` (CoTracker2's correlations need features of
 # unit scale), `texture_noise` (every point a neighbourhood of its own), a smaller tracker and vis_weight 1.
 #
-# Visibility threshold 0.25: CoTracker2's visibility loss is balanced (the visible and the occluded entries'
+# Visibility threshold 0.14: CoTracker2's visibility loss is balanced (the visible and the occluded entries'
 # losses are averaged apart, then added), so the probability it learns is the posterior with the training prior's
 # odds divided out: it exceeds the prior's occluded fraction where the posterior exceeds 1/2 (approximately: the
-# loss balances each batch's entries, the prior is pooled over the data). Here 75 % of the loss's entries (valid,
-# from each query's frame on) are visible, so 0.25 is where a point is more likely visible than not, what TAP-Vid's
-# OA and AJ count. Derived, not tuned: 0.1 scores OA a little higher, 0.5 AJ and OA lower (table). CoTracker2's
-# evaluator uses 0.9, for its fully trained model; the paper preset sets 0.9 back.
+# loss balances each batch's entries, the prior is pooled over the data). Here 86 % of the loss's entries (valid,
+# from each query's frame on) are visible, so 0.14 is where a point is more likely visible than not, what TAP-Vid's
+# OA and AJ count. Derived, not tuned (tests/test_tracking_task.py derives it from this file's data; with the one
+# generator it was 0.25, and there 0.1 scored OA a little higher, 0.5 AJ and OA lower). CoTracker2's evaluator uses
+# 0.9, for its fully trained model; the paper preset sets 0.9 back.
 #
-# Measured (issue 13): `vggt-ft fit tracking` as shipped, then `vggt-ft test` on 16 rigid / 16 deforming scenes
-# never trained on (seeds 100000..; the long test test_recipe_as_shipped_tracks_held_out_scenes, 37-40 min on one
-# thread with its validations and tests):
-#                 points do not move   trained (4000 steps)
-#   delta_avg     0.206 / 0.191        0.271 / 0.254  (+0.065 / +0.063; rigid / deforming scenes)
-#   AJ            0.109 / 0.094        0.157 / 0.136  (threshold 0.25; 0.5: 0.142 / 0.126; 0.9: 0.059 / 0.058)
-#   OA            0.735 / 0.673        0.750 / 0.702  (threshold 0.25; 0.1: 0.762 / 0.710; 0.5: 0.654 / 0.628)
-# On 16 + 16 other unseen scenes (seeds 300000..): delta_avg +0.085 / +0.077, AJ 0.165 / 0.150 (static 0.103 /
-# 0.096), OA 0.742 / 0.722 (static 0.720 / 0.684). "Points do not move" calls every point visible, and ~70 % are.
-# 3000 steps (1000 + 2000) were not enough through the CLI: +0.046 / +0.051 (the benchmark, with another scene
-# order, +0.066 / +0.053: runs move by ~0.02). The benchmark with this recipe's model, data and schedule (another
-# scene order) scores 4000 steps on the same held-out scenes at delta_avg +0.082 / +0.069, AJ 0.169 / 0.145, OA
-# 0.735 / 0.708 (rigid OA only ties the baseline: its margin is the thinnest; 35 min on one thread):
+# Four updates per window in evaluation, as in training (CoTracker2 evaluates with 6): this small tracker's update
+# is no contraction. On identical frames each update moves a track further (median drift 0.24 / 0.43 / 0.71 / 1.39
+# px after 1 / 2 / 4 / 8 updates), and 6 scored below 4 on every held-out set (delta_avg on 8 videos each: own
+# generator 0.282 vs 0.286, sprites 0.369 vs 0.395, photos 0.272 vs 0.278).
+#
+# Measured (issues 13 and 30): `vggt-ft fit tracking` as shipped, then `vggt-ft test` on videos it never trained
+# on, against "points do not move" (which calls every point visible): issue 13's 16 rigid / 16 deforming scenes of
+# its own generator (seeds 100000..), then `python benchmarks/tracking_generalisation.py CKPT --photos
+# ../shared/images`: held-out SpriteTracks (24 frames: several tracker windows), SpriteTracks' identical frames and
+# constant shift (1.5, 0.5) px a frame, and PhotoWarpTracks, a third generator it never saw (real photos under a
+# moving virtual camera with a sliding occluder, 24 frames):
+#                              delta_avg ours / static   AJ ours / static   OA ours / static
+#   own generator, rigid       0.299 / 0.206             0.171 / 0.109      0.749 / 0.735
+#   own generator, deforming   0.275 / 0.191             0.147 / 0.094      0.694 / 0.673
+#   sprites                    0.409 / 0.490             0.266 / 0.302      0.857 / 0.855
+#   identical frames           0.754 / 1.000             0.676 / 1.000      0.996 / 1.000
+#   constant shift             0.469 / 0.071             0.350 / 0.034      0.888 / 0.843
+#   photos (never trained on)  0.283 / 0.095             0.172 / 0.048      0.822 / 0.797
+# On identical frames tracks move 0.71 px from their queries (median; 95th percentile 2.31 px). Still short of
+# issue 30's target (tests/test_tracking_task.py, long): +0.05 delta_avg and AJ over "points do not move" on every
+# generator (sprites falls short: half its points stand still, and a still point tracked to within 1-2 px loses to
+# one copied exactly) and every track on identical frames within 0.5 px of its query.
+#
+# How the data got here (same held-out sets, delta_avg ours / static):
+#   its own generator alone, camera always moving, 6 updates, threshold 0.25 (issue 13's recipe): rigid 0.271 /
+#     0.206, deforming 0.254 / 0.191; sprites 0.136 / 0.490, identical 0.251 (drift 4.9 px median, 50.8 px 95th
+#     percentile), shift 0.137 / 0.071, photos 0.126 / 0.095. It had learned its generator, not tracking: static
+#     points drifted (8.1 px median on sprites), and 5 % of its training observations were of still points.
+#   + SpriteTracks (256 scenes): sprites 0.293, identical 0.549 (1.55 px), shift 0.356, photos 0.240, own
+#     generator 0.256 / 0.205 (16 mixed videos): a second generator is what lifts the third.
+#   + a still camera in half of SyntheticTracks' scenes and 32 still clips (this file), 4 updates: the table.
+#   Alone, the still camera (no SpriteTracks) lifted little: sprites 0.221, identical 0.459, shift 0.177.
+# Issue 13's recipe, also measured: 3000 steps (1000 + 2000) were not enough (+0.046 / +0.051); before the
+# per-phase schedule (one constant lr after 2000 feature steps, 3000 in all) +0.051 / +0.053; CoTracker2's
+# evaluation protocol (each query alone with support grids, `eval_protocol: single_point`) against the joint one
+# on 32 held-out scenes: AJ 0.142 vs 0.156, delta_avg 0.261 vs 0.274, OA 0.692 vs 0.719; 138 s vs 4 s. The
+# one-generator learning benchmark (its own scene order; 35 min on one thread):
 #   OMP_NUM_THREADS=1 python benchmarks/tracking_learning.py --size 112 --tracks 64 --texture-noise 0.2 \
 #       --train-motion mix --feature-norm --lr 2e-3 --steps 4000 --feature-warmup 1000 --restarts 1000 \
 #       --visibility-threshold 0.25 --thresholds 0.5 0.9 --tapvid-protocols
-# Before the per-phase schedule (one constant lr after 2000 feature steps, 3000 in all): +0.051 / +0.053.
-# CoTracker2's evaluation protocol (each query alone with support grids, `eval_protocol: single_point`) against the
-# joint one on the same 32 held-out scenes written as a TAP-Vid file (that run): AJ 0.142 vs 0.156, delta_avg
-# 0.261 vs 0.274, OA 0.692 vs 0.719; 138 s vs 4 s.
-#
-# Beyond its generator (issue 30; not solved): `python benchmarks/tracking_generalisation.py CKPT` scores a fit
-# through `vggt-ft test` on SpriteTracks videos (another generator: 2D sprites over a textured background that pans
-# in half of them, 24 frames), on videos whose frames are all identical, on a constant shift, and on this recipe's
-# generator (16 videos of 8 frames). Numbers are delta_avg for the fit against "points do not move", measured:
-#   this recipe, as shipped:                 sprites 0.136 / 0.490, identical 0.251 / 1.000, shift 0.137 / 0.071,
-#                                            own generator 0.260 / 0.205
-#   trained on its generator + SpriteTracks: sprites 0.293 / 0.490, identical 0.549 / 1.000, shift 0.356 / 0.071,
-#   (256 scenes each, 8 frames)              own generator 0.256 / 0.205
-# On identical frames the shipped fit moves tracks by 4.9 px (median; 95th percentile 50.8 px), the mixture by
-# 1.55 px (4.6 px). Per point, static points drift (median 8.1 px on sprites). The error grows with the distance
-# from the query frame, across the 24-frame videos' several tracker windows: this recipe trains on clips of one
-# window (8 frames), and nearly all its points move (5 % of observations are of still points: the camera always
-# moves). SyntheticTracks' `camera_motion: [1.0, 0.0]` gives half the scenes a still camera. Training on that, and
-# on longer clips, is the next measurement. The target (tests/test_tracking_task.py, long) is still to meet:
-# +0.05 delta_avg and AJ over "points do not move" on every generator, and identical frames within 0.5 px.
 
 seed_everything: 0
 
@@ -106,13 +112,13 @@ model:
       latent_dim: 32
     tracker_weights: null          # a released CoTracker2 checkpoint (everything but its fnet loads)
     train_iters: 4                 # tracker updates per window (CoTracker2: 4 in training, 6 in evaluation)
-    eval_iters: 6
+    eval_iters: 4                  # = train_iters: this small tracker drifts with updates it never trained (header)
     query_mode: first              # TAP-Vid evaluation mode: queries at each track's first visible frame; or
                                    # strided (every 5th frame, earlier frames tracked backward, as CoTracker);
                                    # must equal the evaluation data's query_mode (checked per batch)
     eval_protocol: joint           # joint: a video's queries tracked together; single_point: CoTracker2's
                                    # published protocol, each query alone with support points (tapvid-table8.yaml)
-    visibility_threshold: 0.25     # visible where p > 0.25 (metrics, overlays): the training data's occluded
+    visibility_threshold: 0.14     # visible where p > 0.14 (metrics, overlays): the training data's occluded
                                    # fraction, for a balanced loss (header); CoTracker2's evaluator: 0.9 (paper presets)
     max_frames_per_chunk: null     # frames per VGGT pass; later chunks repeat frame 0 as their reference
     vis_weight: 1.0                # CoTracker2: 10; from scratch the positions must come first (header)
@@ -136,18 +142,27 @@ model:
 data:
   class_path: vggt_ft.data.SceneDataModule
   init_args:
-    train:
-      class_path: vggt_ft.tasks.tracking.SyntheticTracks
+    train:                         # two generators that share no code, and still clips (header)
+      class_path: vggt_ft.data.SceneMixture
       init_args:
-        num_scenes: 256
-        num_frames: 8
-        height: 112
-        width: 112
-        num_tracks: 64
-        motion: [rigid, deform]    # in turn: objects that move rigidly, and objects that also deform
-        texture_noise: 0.2         # colour noise on every surface: each point's neighbourhood is its own
-        keep_in_memory: true       # each scene rendered once (~0.25 s, more than a training step)
-        seed: 0
+        datasets:
+          - class_path: vggt_ft.tasks.tracking.SyntheticTracks     # 3D rooms and objects, pinhole renderer
+            init_args:
+              num_scenes: 256
+              num_frames: 8
+              height: 112
+              width: 112
+              num_tracks: 64
+              motion: [rigid, deform]      # in turn: objects that move rigidly, and objects that also deform
+              camera_motion: [1.0, 0.0]    # in turn after the motions: a moving camera, a still one (static points)
+              texture_noise: 0.2           # colour noise on every surface: each point's neighbourhood is its own
+              keep_in_memory: true         # each scene rendered once (~0.25 s, more than a training step)
+              seed: 0
+          - class_path: vggt_ft.tasks.tracking.SpriteTracks        # 2D sprites over a textured, panning background
+            init_args: {num_scenes: 256, num_frames: 8, height: 112, width: 112, num_tracks: 64, seed: 0}
+          - class_path: vggt_ft.tasks.tracking.SpriteTracks        # still clips: every track stays at its query
+            init_args: {num_scenes: 32, num_frames: 8, height: 112, width: 112, num_tracks: 64, motion: identical,
+                        seed: 50000}
     val:
       class_path: vggt_ft.tasks.tracking.SyntheticTracks
       init_args:

@@ -529,11 +529,19 @@ def test_recipe_visibility_threshold_is_its_training_datas_occluded_fraction():
     (valid, from each query's frame on): if the data changes, so must the threshold."""
     from vggt_ft.tasks.tracking.losses import query_frame_mask
 
+    def build(node):  # the recipe's class_path / init_args node, as LightningCLI builds it
+        if isinstance(node, list):
+            return [build(v) for v in node]
+        if not (isinstance(node, dict) and "class_path" in node):
+            return node
+        module, name = node["class_path"].rsplit(".", 1)
+        kwargs = {k: build(v) for k, v in node.get("init_args", {}).items()}
+        return getattr(importlib.import_module(module), name)(**kwargs)
+
     recipe = yaml.safe_load((REPO / "recipes" / "tracking.yaml").read_text())
-    train = dict(recipe["data"]["init_args"]["train"]["init_args"], num_scenes=32, keep_in_memory=False)
-    data = SyntheticTracks(**train)
+    data = build(recipe["data"]["init_args"]["train"])
     visible = entries = 0
-    for i in range(len(data)):
+    for i in range(0, len(data), 8):  # every 8th scene: each generator in the recipe's proportion
         item = data[i]
         mask = query_frame_mask(item["queries"][None, :, 0], item["visibility"].shape[0])[0] & item["valid"]
         visible += int((item["visibility"] & mask).sum())
@@ -565,8 +573,9 @@ def test_presets_undo_the_recipes_from_scratch_phases(preset, capsys):
 HELD_OUT = dict(num_frames=8, height=112, width=112, num_tracks=64, texture_noise=0.2, seed=100000)  # 100000..
 HELD_OUT_MARGIN = 0.05  # delta_avg above "points do not move": the issue's "clear margin"
 # Held-out test sets, each a dataset of `num_scenes` videos: the recipe's own generator (rigid, deforming),
-# SpriteTracks (issue 30): another generator, its all-identical frames and its constant shift, and PhotoWarpTracks:
-# a third, real photos under a moving camera (where ../shared/images is there: a bare clone has no photos).
+# SpriteTracks (issue 30): the recipe's second generator, its all-identical frames and its constant shift, and
+# PhotoWarpTracks: a third it never trains on, real photos under a moving camera (where ../shared/images is there:
+# a bare clone has no photos).
 HELD_OUT_SETS = {
     "rigid": ("SyntheticTracks", dict(HELD_OUT, motion="rigid")),
     "deform": ("SyntheticTracks", dict(HELD_OUT, motion="deform")),
@@ -638,7 +647,7 @@ def test_held_out_check_runs_the_recipe_and_scores_unseen_scenes(tmp_path, monke
 
 @pytest.fixture(scope="module")
 def shipped_recipe(tmp_path_factory):
-    """``vggt-ft fit tracking`` exactly as shipped (its 4000 steps, ~35 minutes on one CPU thread), scored on 16
+    """``vggt-ft fit tracking`` exactly as shipped (its 4000 steps, ~40 minutes on one CPU thread), scored on 16
     videos of each held-out set: (its folder, the results), shared by the long checks."""
     tmp_path = tmp_path_factory.mktemp("shipped-tracking")
     with pytest.MonkeyPatch.context() as mp:
@@ -654,9 +663,9 @@ def shipped_recipe(tmp_path_factory):
 def test_recipe_as_shipped_tracks_held_out_scenes(shipped_recipe):
     """Issue 13's check: on 16 rigid and 16 deforming scenes of its own generator it never trained on, its
     delta_avg beats "points do not move" by :data:`HELD_OUT_MARGIN`, and its AJ and OA beat that baseline's.
-    Measured (issue 13): delta_avg +0.065 / +0.063 (rigid / deforming), AJ 0.157 / 0.136 against 0.109 / 0.094,
-    OA 0.750 / 0.702 against 0.735 / 0.673 (3000 steps fell short: +0.046 rigid). OA's rigid margin is the
-    thinnest: the benchmark's run of the same recipe in another scene order ties it (0.735)."""
+    Measured (the recipe's two generators and still clips, issue 30): delta_avg +0.093 / +0.084 (rigid / deforming),
+    AJ 0.171 / 0.147 against 0.109 / 0.094, OA 0.749 / 0.694 against 0.735 / 0.673; OA's margin is the thinnest.
+    Issue 13's one-generator recipe: +0.065 / +0.063 (3000 steps fell short: +0.046 rigid)."""
     _, results, report = shipped_recipe
     for motion in ("rigid", "deform"):  # both scored before either is judged
         result, baseline = results[motion]
@@ -667,12 +676,13 @@ def test_recipe_as_shipped_tracks_held_out_scenes(shipped_recipe):
 
 @pytest.mark.long
 def test_recipe_as_shipped_tracks_videos_of_another_generator(shipped_recipe):
-    """Issue 30's target: on SpriteTracks videos (another generator), their constant-shift variant and
-    PhotoWarpTracks videos (a third; where ../shared/images is there), delta_avg and AJ beat "points do not move"
-    by :data:`HELD_OUT_MARGIN`; on identical frames no track moves more than :data:`IDENTICAL_DRIFT_PX` from its
-    query. Not met yet (benchmarks/tracking_generalisation.py, measured on the
-    recipe as shipped): sprites delta_avg 0.136 against 0.490, shift 0.137 against 0.071, identical frames 4.9 px
-    median drift; the tracking recipe's header has the experiments."""
+    """Issue 30's target: on held-out SpriteTracks videos (the recipe's second generator), their constant-shift
+    variant and PhotoWarpTracks videos (a third, never trained on; where ../shared/images is there), delta_avg and
+    AJ beat "points do not move" by :data:`HELD_OUT_MARGIN`; on identical frames no track moves more than
+    :data:`IDENTICAL_DRIFT_PX` from its query. Not met yet (benchmarks/tracking_generalisation.py, measured on the
+    recipe as shipped): shift (+0.399 delta_avg, +0.316 AJ) and photos (+0.188, +0.124) pass; sprites does not
+    (delta_avg 0.409 against 0.490, AJ 0.266 against 0.302), nor identical frames (0.71 px median drift, 2.31 px
+    95th percentile); the tracking recipe's header has the experiments."""
     folder, results, report = shipped_recipe
     drift = drift_on_identical_frames(folder / "run" / "checkpoints" / "last.ckpt", 16)
     for name in [n for n in ("sprites", "shift", "photos") if n in results]:

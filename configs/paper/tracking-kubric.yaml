@@ -46,7 +46,7 @@ model:
     feature_norm: false
     feature_warmup_steps: 0
     correspondence_weight: 0.0
-    visibility_threshold: 0.9      # CoTracker2's evaluator's thr (the recipe's 0.25 suits its from-scratch model)
+    visibility_threshold: 0.9      # CoTracker2's evaluator's thr (the recipe's 0.14 suits its from-scratch model)
     query_mode: first              # must match data.val / data.test query_mode (checked per batch); strided
                                    # also tracks backward from each query, as CoTracker's backward_tracking
     vggt_size: null                # 384x512 clips run through VGGT at 378x518 (nearest multiples of 14)
