@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 from torch.utils.data import Dataset
 
 from vggt_ft.backbone import VGGTBackbone
@@ -262,11 +263,26 @@ def test_unknown_storage_dtype_is_named(tmp_path):
 
 
 # -- recipes -----------------------------------------------------------------------------------------------
+def _four_training_clips() -> dict:
+    """The tracking recipe's train node with 4 clips in all (batch 2: 2 steps an epoch), each of its datasets kept."""
+    import copy
+
+    from conftest import REPO
+
+    recipe = yaml.safe_load((REPO / "recipes" / "tracking.yaml").read_text())
+    train = copy.deepcopy(recipe["data"]["init_args"]["train"])
+    parts = train["init_args"]["datasets"] if train["class_path"].endswith("SceneMixture") else [train]
+    assert len(parts) <= 4
+    for i, part in enumerate(parts):
+        part["init_args"]["num_scenes"] = 4 // len(parts) + (i < 4 % len(parts))
+    return train
+
+
 def _cache_overrides(tmp_path, steps: int):
     from test_recipes import fast_overrides
 
     return fast_overrides(tmp_path, steps=steps, extra={
-        "data.init_args.train.init_args.num_scenes": 4,  # batch 2: 2 steps an epoch
+        "data.init_args.train": _four_training_clips(),
         "model.init_args.backbone.init_args.cache.dir": str(tmp_path / "cache")})
 
 
