@@ -78,6 +78,10 @@
 #     generator 0.256 / 0.205 (16 mixed videos): a second generator is what lifts the third.
 #   + a still camera in half of SyntheticTracks' scenes and 32 still clips (this file), 4 updates: the table.
 #   Alone, the still camera (no SpriteTracks) lifted little: sprites 0.221, identical 0.459, shift 0.177.
+#   The table's data in 12-frame clips (two tracker windows: the hand-over trains; 90 min instead of 47 beside
+#   another training): sprites 0.406, identical 0.725 (0.83 px), shift 0.477, photos 0.292: no better.
+#   128 still clips instead of 32: identical 0.895 (0.34 px median drift, 1.16 px 95th percentile), sprites 0.413,
+#   but photos 0.245 and its own validation 0.268 against 0.285 at step 3500: still clips trade motion for rest.
 # Issue 13's recipe, also measured: 3000 steps (1000 + 2000) were not enough (+0.046 / +0.051); before the
 # per-phase schedule (one constant lr after 2000 feature steps, 3000 in all) +0.051 / +0.053; CoTracker2's
 # evaluation protocol (each query alone with support grids, `eval_protocol: single_point`) against the joint one
