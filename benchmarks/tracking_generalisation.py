@@ -35,7 +35,7 @@ import numpy as np
 import torch
 import yaml
 
-from vggt_ft.cli import expand_recipes
+from vggt_ft.cli import resolve_recipe
 from vggt_ft.tasks.tracking import PhotoWarpTracks, SpriteTracks, SyntheticTracks, write_tapvid
 from vggt_ft.tasks.tracking.metrics import static_baseline
 
@@ -134,7 +134,7 @@ def main() -> int:
     task = load_task(args.checkpoint).eval()
     # `vggt-ft test` evaluates as the recipe says (TrackingTask.evaluation_hparams), not as the checkpoint was fitted:
     # the per-point errors below use the same number of tracker updates.
-    recipe = yaml.safe_load(Path(expand_recipes(["test", "tracking"])[2]).read_text())["model"]["init_args"]
+    recipe = yaml.safe_load(resolve_recipe("tracking").read_text())["model"]["init_args"]
     task.eval_iters = int(recipe["eval_iters"])
     print(f"{args.checkpoint}: the recipe's evaluation (visibility threshold {recipe['visibility_threshold']}, "
           f"{task.eval_iters} tracker updates per window)")

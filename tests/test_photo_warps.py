@@ -6,15 +6,9 @@ import pytest
 import torch
 
 from conftest import need_shared
+from test_sprites import _colour_at
 from vggt_ft.tasks.tracking import PhotoWarpTracks
 from vggt_ft.tasks.tracking.sprites import _value_noise
-
-
-def _colour_at(video: torch.Tensor, t: int, xy: torch.Tensor) -> torch.Tensor:
-    """Bilinear ``[N, 3]`` colours of frame ``t`` at pixels ``xy [N, 2]`` (pixel centres at integers)."""
-    _, _, H, W = video.shape
-    grid = torch.stack([xy[:, 0] / (W - 1), xy[:, 1] / (H - 1)], dim=-1) * 2 - 1
-    return torch.nn.functional.grid_sample(video[t:t + 1], grid[None, None].float(), align_corners=True)[0, :, 0].T
 
 
 @pytest.fixture(scope="module")

@@ -316,6 +316,16 @@ def _sample(video: torch.Tensor, tracks: np.ndarray, visible: np.ndarray, valid:
     }
 
 
+def _sample_of_seen_points(video: torch.Tensor, tracks: np.ndarray, visible: np.ndarray, name: str) -> dict[str, Any]:
+    """The sample of a generator's ``N`` points, all kept in place: ``tracks [T, N, 2]``, ``visible [T, N]``; a point
+    never visible is an invalid row (zero tracks and query), every other one queried at its first visible frame."""
+    keep = visible.any(axis=0)
+    queries = _gather_queries(tracks, _first_visible(visible))
+    valid = np.broadcast_to(keep[None], visible.shape).copy()
+    return _sample(video, np.where(valid[..., None], tracks, 0.0), visible & valid, valid,
+                   np.where(keep[:, None], queries, 0.0), name)
+
+
 # --------------------------------------------------------------------------------------------------------------
 # Kubric MOVi-F
 # --------------------------------------------------------------------------------------------------------------

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .data import _first_visible, _gather_queries, _sample
+from .data import _sample_of_seen_points
 from .sprites import _shape_mask
 
 __all__ = ["PhotoWarpTracks"]
@@ -186,7 +186,8 @@ class PhotoWarpTracks(Dataset):
             texture = source[y0:y0 + size, x0:x0 + size]
             start = np.array([rng.uniform(0.2, 0.8) * W, rng.uniform(0.2, 0.8) * H]) - (size - 1) / 2.0
             velocity = np.zeros(2) if self.motion == "still" else rng.uniform(-2 * self.max_pan, 2 * self.max_pan, 2)
-            inside = np.argwhere(mask > 0.5)[rng.integers(len(np.argwhere(mask > 0.5)), size=n_patch)][:, ::-1]
+            pixels = np.argwhere(mask > 0.5)  # (row, col) inside the shape
+            inside = pixels[rng.integers(len(pixels), size=n_patch)][:, ::-1]
             for t in range(T):
                 offset = start + t * velocity
                 affine = np.array([[1.0, 0.0, offset[0]], [0.0, 1.0, offset[1]]])
@@ -206,9 +207,5 @@ class PhotoWarpTracks(Dataset):
         xi, yi = np.clip(np.round(x).astype(int), 0, W - 1), np.clip(np.round(y).astype(int), 0, H - 1)
         covered = cover[np.arange(T)[:, None], yi, xi] > 0.5
         visible[:, : N - n_patch] &= ~covered[:, : N - n_patch]
-        keep = visible.any(axis=0)
-        queries = _gather_queries(tracks, _first_visible(visible))
-        valid = np.broadcast_to(keep[None], (T, N)).copy()
-        return _sample(torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous(),
-                       np.where(valid[..., None], tracks, 0.0), visible & valid, valid,
-                       np.where(keep[:, None], queries, 0.0), f"photo_{self.motion}_{self.seed + index}")
+        return _sample_of_seen_points(torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous(), tracks, visible,
+                                      f"photo_{self.motion}_{self.seed + index}")

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .data import _first_visible, _gather_queries, _sample
+from .data import _sample_of_seen_points
 
 __all__ = ["SpriteTracks"]
 
@@ -236,12 +236,8 @@ class SpriteTracks(Dataset):
                 covered = covers[t, k, yi, xi] > 0.5
                 above |= covered & (owner < k)
             visible[t] = inside & ~above
-        keep = visible.any(axis=0)
-        queries = _gather_queries(tracks, _first_visible(visible))
-        valid = np.broadcast_to(keep[None], (T, N)).copy()
-        sample = _sample(torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous(),
-                         np.where(valid[..., None], tracks, 0.0), visible & valid, valid,
-                         np.where(keep[:, None], queries, 0.0), f"sprites_{self.motion}_{seed}")
+        sample = _sample_of_seen_points(torch.from_numpy(frames).permute(0, 3, 1, 2).contiguous(), tracks, visible,
+                                        f"sprites_{self.motion}_{seed}")
         if self.point_labels:
             textured = np.array([True if o < 0 else not sprites[o]["flat"] for o in owner])
             sample.update(on_background=torch.from_numpy(owner < 0), textured=torch.from_numpy(textured))
