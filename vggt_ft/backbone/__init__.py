@@ -39,13 +39,13 @@ from vggt_ft.cameras import (
     extri_intri_to_pose_encoding,
     pose_encoding_to_extri_intri,
 )
-from .images import load_and_preprocess_images
+from .images import PixelMap, load_and_preprocess_images
 from .model import VGGT
 from .module import VGGTBackbone
 from .weights import CheckpointMismatchError, load_into, read_state_dict, resolve_weights
 
 __all__ = [
     "VGGT", "VGGTBackbone", "VGGTConfig", "Aggregator", "available_presets", "CheckpointMismatchError", "load_into",
-    "read_state_dict", "resolve_weights", "load_and_preprocess_images", "extri_intri_to_pose_encoding",
+    "read_state_dict", "resolve_weights", "PixelMap", "load_and_preprocess_images", "extri_intri_to_pose_encoding",
     "pose_encoding_to_extri_intri", "depth_to_world_points",
 ]
