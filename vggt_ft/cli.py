@@ -6,6 +6,8 @@
 - ``vggt-ft export CKPT --out model.safetensors``: a plain VGGT checkpoint from a fine-tuning checkpoint.
 - ``vggt-ft infer IMAGES --out preds.npz``: run a VGGT on a folder (or list) of images; writes the arrays, a
   coloured point cloud, camera frusta, a GLB and depth / confidence PNGs (``--out FOLDER``: a scene per folder).
+- ``vggt-ft colmap PREDICTIONS --out DIR``: an ``.npz`` of ``vggt-ft infer`` as a COLMAP workspace (``images/``,
+  ``sparse/0/``), cameras in the photos' own pixels, optionally bundle-adjusted (``--ba``; :mod:`vggt_ft.colmap`).
 - ``vggt-ft view PREDICTIONS``: the reconstruction in the browser (viser): an ``.npz`` of ``vggt-ft infer`` or a
   predictions folder of ``vggt-ft predict geometry|fisheye|dynamic``.
 - ``vggt-ft cache info|clean DIR``: a feature cache folder's namespaces (what each was keyed on, entries, bytes);
@@ -21,6 +23,7 @@ import signal
 import sys
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from vggt_ft.errors import InputError
@@ -44,7 +47,13 @@ def infer(args: argparse.Namespace) -> int:
                            conf_percentile=args.conf_percentile, max_points=args.max_points)
     scenes = infer_scenes(args.images, args.out)
     # The first scene's images before the model is built: a bad file fails in seconds, not after loading VGGT-1B.
-    first = load_and_preprocess_images(scenes[0][2], mode=args.mode, target_size=args.size)
+    first = load_and_preprocess_images(scenes[0][2], mode=args.mode, target_size=args.size, return_maps=True)
+    if args.colmap is not None:
+        if len(scenes) > 1:
+            raise ValueError("--colmap writes one COLMAP workspace: give --out X.npz (one scene), not a folder")
+        from vggt_ft.colmap.export import check_out
+
+        check_out(Path(args.colmap), args.overwrite, first[1])
     if args.weights:
         model = VGGT.from_pretrained(args.weights, config=args.config, enable_track=False)
     else:
@@ -53,17 +62,76 @@ def infer(args: argparse.Namespace) -> int:
         model = VGGT(args.config, enable_track=False)
     model = model.to(args.device).eval()
     for i, (folder, name, inputs) in enumerate(scenes):
-        images = first if i == 0 else load_and_preprocess_images(inputs, mode=args.mode, target_size=args.size)
+        images, files, maps = first if i == 0 else load_and_preprocess_images(inputs, mode=args.mode,
+                                                                               target_size=args.size, return_maps=True)
         if len(scenes) > 1:
             print(f"scene {i + 1}/{len(scenes)}: {name}", file=sys.stderr)
         label = f"VGGT on {name} ({len(images)} images)"
         with torch.no_grad(), layer_progress(model, label):
             out = model(images.to(args.device))
         check_finite_outputs(out, name, args.weights)
-        written = write_inference(folder, name, images, out, outputs, args.points)
+        written = write_inference(folder, name, images, out, outputs, args.points, files=files, maps=maps)
         print_written(written)
         print(f"open it in the browser: vggt-ft view {folder / (name + '.npz')}")
+        if args.colmap is not None:
+            args.predictions, args.out = str(folder / f"{name}.npz"), args.colmap
+            colmap(args)
     return 0
+
+
+def colmap(args: argparse.Namespace) -> int:
+    """One workspace for an ``.npz``; for a predictions folder, ``OUT/<scene>/`` per ``.npz`` in it."""
+    from vggt_ft.colmap import export_colmap, read_predictions
+
+    source = Path(args.predictions)
+    if source.is_dir():
+        files = sorted(source.glob("*.npz"))
+        if not files:
+            raise InputError(f"{source}: no .npz predictions in this folder (expected `vggt-ft predict geometry|"
+                             "fisheye` outputs or `vggt-ft infer` npz files)")
+        jobs = [(f, Path(args.out) / f.stem) for f in files]
+    else:
+        jobs = [(source, Path(args.out))]
+    scenes = [(read_predictions(f), out) for f, out in jobs]  # every file checked before anything is written
+    for scene, out in scenes:
+        report = export_colmap(scene, out, camera_model=args.camera_model, shared_camera=args.shared_camera,
+                               conf_percentile=args.colmap_conf_percentile, max_points=args.colmap_max_points,
+                               mask_dir=args.mask_dir, ba=args.ba, refine_distortion=args.refine_distortion,
+                               text=args.text, overwrite=args.overwrite)
+        if report.pixels_past_85_deg:
+            print(f"vggt-ft colmap: {scene.source.name}: {report.pixels_past_85_deg} pixels see 85 degrees or more "
+                  "from the optical axis (COLMAP's OPENCV_FISHEYE has no pixel past 90, and is ill-conditioned near "
+                  "it): they give no point",
+                  file=sys.stderr)
+        if report.bundle:
+            b = report.bundle
+            print(f"bundle adjustment: reprojection error {b['error_before_px']:.3f} -> {b['error_after_px']:.3f} px; "
+                  f"kept {b['observations_after']} of {b['observations_before']} observations, {b['points_after']} "
+                  f"of {b['points_before']} points")
+        print(f"wrote {report.out}/sparse/0 ({report.num_images} images, {report.num_points} points, "
+              f"{report.num_observations} observations) and {report.out}/images/")
+    return 0
+
+
+def add_colmap_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
+    """The export's options, shared by ``vggt-ft colmap`` and ``vggt-ft infer --colmap``."""
+    from vggt_ft.colmap import CAMERA_MODELS
+
+    p.add_argument("--camera-model", default=None, choices=CAMERA_MODELS,
+                   help="COLMAP camera model (default PINHOLE, OPENCV_FISHEYE for `predict fisheye` outputs; "
+                        "SIMPLE_RADIAL and OPENCV start with zero distortion)")
+    p.add_argument("--shared-camera", action="store_true", help="one camera for every photo (photos of one size)")
+    p.add_argument(f"--{prefix}conf-percentile", dest="colmap_conf_percentile", type=float, default=50.0,
+                   help="points above this percentile of the scene's depth confidence, in [0, 100) (default 50)")
+    p.add_argument(f"--{prefix}max-points", dest="colmap_max_points", type=_positive_int_or_none, default=200_000,
+                   help="cap on the model's points without --ba, drawn uniformly ('none': no cap; default 200000)")
+    p.add_argument("--mask-dir", default=None,
+                   help="masks named <image name>.png or <image stem>.png, the photo's size; zero = no point there")
+    p.add_argument("--ba", action="store_true",
+                   help="bundle-adjust poses, focal lengths and points over tracks matched on the photos (pycolmap)")
+    p.add_argument("--refine-distortion", action="store_true",
+                   help="with --ba: fit the camera model's distortion too (SIMPLE_RADIAL, OPENCV)")
+    p.add_argument("--text", action="store_true", help="write the .txt model beside the .bin one")
 
 
 def check_finite_outputs(out: dict, scene: str, weights: str | None) -> None:
@@ -148,11 +216,13 @@ def check_outputs_outside_inputs(scenes: list[tuple[Path, str, object]], inputs:
 
 
 def write_inference(folder: Path, name: str, images: torch.Tensor, out: dict, outputs,
-                    points_from: str = "depth") -> list[Path]:
+                    points_from: str = "depth", files: list[Path] | None = None, maps: list | None = None) -> list[Path]:
     """One scene's ``vggt-ft infer`` files (:class:`~vggt_ft.scene_outputs.SceneOutputs`): ``<name>.npz`` with
     ``images [S, 3, H, W]`` (the model's input, [0, 1]), ``extrinsics [S, 3, 4]`` (OpenCV camera-from-world,
     frame 0's camera), ``intrinsics [S, 3, 3]``, ``pose_enc [S, 9]``, ``depth [S, H, W, 1]``, ``depth_conf``,
-    ``world_points [S, H, W, 3]``, ``world_points_conf``; the point cloud from depth and cameras (or the point
+    ``world_points [S, H, W, 3]``, ``world_points_conf``, and where given ``image_paths [S]`` (the photos, absolute)
+    and ``pixel_maps [S, 6]`` (:meth:`~vggt_ft.backbone.PixelMap.as_array`: each photo's pixels -> the input's);
+    the point cloud from depth and cameras (or the point
     map), frusta, GLB and depth / confidence PNGs beside it."""
     from vggt_ft.backbone import pose_encoding_to_extri_intri
     from vggt_ft.scene_outputs import depth_points, images_to_uint8
@@ -168,6 +238,9 @@ def write_inference(folder: Path, name: str, images: torch.Tensor, out: dict, ou
         "world_points": out["world_points"][0].cpu().numpy(),
         "world_points_conf": out["world_points_conf"][0].cpu().numpy(),
     }
+    if files is not None and maps is not None:
+        arrays["image_paths"] = np.array([str(Path(f).resolve()) for f in files])
+        arrays["pixel_maps"] = np.stack([m.as_array() for m in maps])
     if points_from == "depth":
         points = depth_points(arrays["depth"], arrays["extrinsics"], arrays["intrinsics"])
         conf = arrays["depth_conf"]
@@ -267,7 +340,20 @@ def build_parser() -> argparse.ArgumentParser:
     for flag, what in (("ply", "the point cloud PLY"), ("cameras", "the camera frusta PLY"), ("glb", "the GLB"),
                        ("maps", "the depth / confidence PNGs")):
         p.add_argument(f"--{flag}", action=argparse.BooleanOptionalAction, default=True, help=f"write {what}")
+    p.add_argument("--colmap", default=None, metavar="DIR",
+                   help="also write the scene as a COLMAP workspace in DIR (as `vggt-ft colmap` does)")
+    p.add_argument("--overwrite", action="store_true", help="with --colmap: replace DIR's images/ and sparse/")
+    add_colmap_arguments(p, prefix="colmap-")
     p.set_defaults(func=infer)
+    p = sub.add_parser("colmap", help="write predictions as a COLMAP workspace (optionally bundle-adjusted)",
+                       description="An .npz of `vggt-ft infer` as DIR/images/ (the photos at their own size) and "
+                                   "DIR/sparse/0/{cameras,images,points3D}.bin, cameras in the photos' pixels.")
+    p.add_argument("predictions", help="an .npz of `vggt-ft infer` or `predict geometry|fisheye`, or a folder of "
+                                       "them (one workspace per scene: OUT/<scene>/)")
+    p.add_argument("--out", required=True, help="the workspace folder")
+    p.add_argument("--overwrite", action="store_true", help="replace the folder's images/ and sparse/")
+    add_colmap_arguments(p)
+    p.set_defaults(func=colmap)
     p = sub.add_parser("view", help="open predictions in the browser (viser): points, cameras, confidence, frames",
                        description="Serve a reconstruction to the browser: an .npz of `vggt-ft infer`, or a "
                                    "predictions folder of `vggt-ft predict geometry|fisheye|dynamic`. Ctrl-C stops.")

@@ -1,0 +1,107 @@
+"""Predictions with a known truth, and the errors they are scored with: what tests/test_colmap_export.py and
+benchmarks/colmap_ba.py measure the export and its bundle adjustment on.
+
+:func:`predictions_from_truth` writes a synthetic scene's renders as photos (optionally larger than the model's
+input, so the loader's resize is in the path), reads them back through the loader as ``vggt-ft infer`` does, and
+saves an ``.npz`` of ``vggt-ft infer``'s fields holding the true depth and the true cameras with controlled noise
+on every frame but the first.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vggt_ft.backbone.images import load_and_preprocess_images
+
+__all__ = ["fisheye_predictions_from_truth", "focal_error", "predictions_from_truth", "relative_rotation_error_deg", "relative_translation_error_deg"]
+
+
+def predictions_from_truth(scene: dict, folder: str | Path, photo_scale: int = 1, pose_deg: float = 0.0,
+                           shift: float = 0.0, focal: float = 0.0, seed: int = 0) -> tuple[Path, np.ndarray, np.ndarray]:
+    """``scene``: a :func:`~vggt_ft.data.synthetic.render_scene` dict (pinhole). Frames 1.. get a rotation of
+    ``pose_deg`` degrees (normal per axis), a translation of ``shift`` scene units (normal per axis) and a focal
+    length scaled by ``1 + focal * N(0, 1)``. Returns the npz path and the noisy ``extrinsics [S, 3, 4]`` and
+    ``intrinsics [S, 3, 3]`` (input pixels) it holds."""
+    folder = Path(folder)
+    photos = folder / "photos"
+    photos.mkdir(parents=True, exist_ok=True)
+    S, _, H, W = scene["images"].shape
+    rgb = (scene["images"].permute(0, 2, 3, 1).numpy() * 255 + 0.5).astype(np.uint8)
+    for s in range(S):
+        big = cv2.resize(rgb[s], (W * photo_scale, H * photo_scale), interpolation=cv2.INTER_CUBIC)
+        cv2.imwrite(str(photos / f"{s:03d}.png"), cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
+    images, files, maps = load_and_preprocess_images(photos, mode="crop", target_size=W, return_maps=True)
+    if images.shape[-2:] != (H, W):
+        raise ValueError(f"the scene's {W}x{H} frames come back from the loader as {images.shape[-1]}x"
+                         f"{images.shape[-2]}: give a height that is a multiple of 14 and at most the width")
+    E, K, rng = _noisy_cameras(scene, pose_deg, shift, focal, seed)
+    depth = scene["depth"].numpy()
+    path = folder / "pred.npz"
+    np.savez(path, images=images.numpy(), extrinsics=E, intrinsics=K, depth=depth[..., None],
+             depth_conf=1 + rng.random(depth.shape), image_paths=np.array([str(f) for f in files]),
+             pixel_maps=np.stack([m.as_array() for m in maps]))
+    return path, E, K
+
+
+def _noisy_cameras(scene: dict, pose_deg: float, shift: float, focal: float, seed: int):
+    rng = np.random.default_rng(seed)
+    E = scene["extrinsics"].double().numpy().copy()
+    K = scene["intrinsics"].double().numpy().copy()
+    for s in range(1, len(E)):
+        E[s, :, :3] = cv2.Rodrigues(rng.normal(size=3) * np.deg2rad(pose_deg))[0] @ E[s, :, :3]
+        E[s, :, 3] += rng.normal(size=3) * shift
+        K[s, :2, :2] *= 1 + focal * rng.normal()
+    return E, K, rng
+
+
+def fisheye_predictions_from_truth(scene: dict, folder: str | Path, pose_deg: float = 0.0, shift: float = 0.0,
+                                   focal: float = 0.0, seed: int = 0) -> tuple[Path, np.ndarray, np.ndarray]:
+    """As :func:`predictions_from_truth` for a fisheye scene (``SceneConfig(camera="fisheye")``), written as
+    ``vggt-ft predict fisheye`` writes its npz (``colors``, ``ray_depth``, ``distortion``, ``ray_valid``, no photo
+    files: the input images are the photos)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    E, K, rng = _noisy_cameras(scene, pose_deg, shift, focal, seed)
+    ray_depth = scene["ray_depth"].numpy()
+    colors = (scene["images"].permute(0, 2, 3, 1).numpy() * 255 + 0.5).astype(np.uint8)
+    path = folder / "fisheye.npz"
+    np.savez(path, colors=colors, extrinsics=E, intrinsics=K, distortion=scene["distortion"].double().numpy(),
+             ray_depth=ray_depth, ray_depth_conf=1 + rng.random(ray_depth.shape), ray_valid=scene["valid"].numpy())
+    return path, E, K
+
+
+def _pairs(n: int):
+    return [(i, j) for i in range(n) for j in range(i + 1, n)]
+
+
+def relative_rotation_error_deg(extrinsics, truth) -> float:
+    """Mean over frame pairs of the angle between the predicted and the true relative rotation (degrees): free of
+    the world frame a reconstruction is in."""
+    errors = []
+    for i, j in _pairs(len(truth)):
+        Ra = extrinsics[j][:, :3] @ extrinsics[i][:, :3].T
+        Rb = truth[j][:, :3] @ truth[i][:, :3].T
+        errors.append(np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1))))
+    return float(np.mean(errors))
+
+
+def relative_translation_error_deg(extrinsics, truth) -> float:
+    """Mean over frame pairs of the angle between the predicted and the true relative translation directions
+    (degrees): free of the world frame and of scale."""
+    errors = []
+    for i, j in _pairs(len(truth)):
+        def direction(E):
+            R = E[j][:, :3] @ E[i][:, :3].T
+            t = E[j][:, 3] - R @ E[i][:, 3]
+            return t / np.linalg.norm(t)
+
+        errors.append(np.degrees(np.arccos(np.clip(direction(extrinsics) @ direction(truth), -1, 1))))
+    return float(np.mean(errors))
+
+
+def focal_error(intrinsics, truth) -> float:
+    """Mean relative error of ``fx`` (a fraction)."""
+    return float(np.mean([abs(K[0, 0] / T[0, 0] - 1) for K, T in zip(intrinsics, truth)]))
