@@ -9,7 +9,10 @@ runs from the command line; bad inputs give one line naming them.
 
 from __future__ import annotations
 
+import os
+import re
 import shutil
+import subprocess
 
 import cv2
 import numpy as np
@@ -332,3 +335,46 @@ def test_a_predictions_folder_gives_a_workspace_per_scene(tmp_path, room, capsys
     assert written == [f"frame_{s:04d}.png" for s in range(FRAMES)]
     back = cv2.cvtColor(cv2.imread(str(tmp_path / "ws" / "geometry_scene" / "images" / written[2])), cv2.COLOR_BGR2RGB)
     assert np.array_equal(back, geometry["colors"][2])
+
+
+# --------------------------------------------------------------------------------------------------------------
+# COLMAP's own command line reads what the export writes
+
+
+def _colmap_command() -> str:
+    found = shutil.which("colmap")
+    if found:
+        return found
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail("CI=true but no `colmap` command: .ci/run installs Debian's colmap package")
+    pytest.skip("no `colmap` command on this machine (apt-get install colmap); .ci/run installs it")
+
+
+def test_colmap_command_line_reads_the_export(tmp_path, room8):
+    """`colmap model_analyzer` counts what was written (cameras, images, points, the mean reprojection error of a
+    bundle-adjusted model), and `colmap model_converter` to text gives back the same cameras and poses."""
+    colmap = _colmap_command()
+    pytest.importorskip("pycolmap")
+    path, _, _ = predictions_from_truth(room8, tmp_path, photo_scale=2, pose_deg=1.0, shift=0.03, focal=0.03)
+    report = export_colmap(read_predictions(path), tmp_path / "ws", conf_percentile=0, ba=True,
+                           camera_model="OPENCV", shared_camera=True, refine_distortion=True)
+    sparse = tmp_path / "ws" / "sparse" / "0"
+    env = {**os.environ, "QT_QPA_PLATFORM": "offscreen"}
+    done = subprocess.run([colmap, "model_analyzer", "--path", str(sparse)], capture_output=True, text=True, env=env,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    text = done.stdout + done.stderr
+    counts = {k: float(v) for k, v in re.findall(r"(Cameras|Images|Points|Observations): ([\d.]+)", text)}
+    assert counts == {"Cameras": 1, "Images": 8, "Points": report.num_points, "Observations": report.num_observations}
+    error = float(re.search(r"Mean reprojection error: ([\d.]+)px", text).group(1))
+    assert abs(error - report.bundle["error_after_px"]) < 0.01, (error, report.bundle)
+    converted = tmp_path / "txt"
+    converted.mkdir()
+    done = subprocess.run([colmap, "model_converter", "--input_path", str(sparse), "--output_path", str(converted),
+                           "--output_type", "TXT"], capture_output=True, text=True, env=env, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    ours, theirs = read_model(sparse), read_model(converted)
+    assert np.allclose(theirs.cameras[1].params, ours.cameras[1].params, rtol=1e-9)
+    for image_id, image in ours.images.items():
+        assert np.allclose(theirs.images[image_id].tvec, image.tvec, atol=1e-9)
+        assert np.allclose(np.abs(theirs.images[image_id].qvec @ image.qvec), 1.0, atol=1e-9)

@@ -261,5 +261,6 @@ def export_colmap(scene: PredictedScene, out: str | Path, camera_model: str | No
         _swap_in(staging, out, ("images", "sparse"))
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    num_obs = int(sum(len(im.xys) for im in images))
+    # Observations: 2D points with a 3D point (after --ba, observations dropped as outliers stay as keypoints).
+    num_obs = int(sum((im.point3d_ids >= 0).sum() for im in images))
     return ExportReport(out, len(images), len(points.ids), num_obs, bundle, past_85)
