@@ -182,7 +182,7 @@ def _adjusted(tmp_path, scene, **noise):
 def test_bundle_adjustment_brings_noisy_cameras_back(tmp_path, room8):
     """1 degree of rotation, 0.03 units of translation and 3 % of focal noise, one shared camera, photos twice the
     model's input: after --ba the relative rotation and translation errors fall 4x and the reprojection error 5x,
-    and the focal error does not grow (benchmarks/colmap_ba.py, 2 scenes: 16x, 25x, 28x; focal 1.7 -> 1.2 %)."""
+    and the focal error does not grow (benchmarks/colmap_ba.py, 3 scenes: 19x, 25x, 26x; focal 2.1 -> 0.8 %)."""
     pytest.importorskip("pycolmap")
     before, after, b = _adjusted(tmp_path, room8, pose_deg=1.0, shift=0.03, focal=0.03)
     assert after[0] < before[0] / 4 and after[1] < before[1] / 4, (before, after)
@@ -193,7 +193,8 @@ def test_bundle_adjustment_brings_noisy_cameras_back(tmp_path, room8):
 
 def test_bundle_adjustment_of_exact_cameras_stays_at_the_matches_floor(tmp_path, room8):
     """Exact predictions: --ba can only add the matches' error (Lucas-Kanade, ~0.3 px): rotations stay within
-    0.3 degrees and focal lengths within 2 % (measured 0.21 degrees, 0.7 %), reprojection error below 0.5 px."""
+    0.3 degrees and focal lengths within 2 % (benchmark, 3 scenes: 0.17 degrees, 0.5 %), reprojection error below
+    0.5 px."""
     pytest.importorskip("pycolmap")
     before, after, b = _adjusted(tmp_path, room8)
     assert before[0] < 0.01 and after[0] < 0.3 and after[2] < 0.02, (before, after)
@@ -248,6 +249,10 @@ def test_bad_inputs_and_outputs_each_give_one_line(tmp_path, room, capsys):
     _fails(capsys, ["colmap", str(path), "--out", str(tmp_path / "c")], "--overwrite")
     assert exit_code(["colmap", str(path), "--out", str(tmp_path / "c"), "--overwrite"]) == 0
     assert not [p for p in (tmp_path / "c").iterdir() if p.name.startswith(".")]
+    # infer --colmap into that workspace: refused before the model runs, nothing written
+    _fails(capsys, ["infer", str(tmp_path / "photos"), "--out", str(tmp_path / "again.npz"), "--config", "tiny",
+                    "--colmap", str(tmp_path / "c")], "--overwrite")
+    assert not (tmp_path / "again.npz").exists()
     # Into the photos' folder: refused, nothing written
     _fails(capsys, ["colmap", str(path), "--out", str(tmp_path / "photos")], "outside the photos")
     assert sorted(p.name for p in (tmp_path / "photos").iterdir()) == [f"{s:03d}.png" for s in range(FRAMES)]

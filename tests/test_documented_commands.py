@@ -104,6 +104,9 @@ COMMANDS = readme_commands() + [c for path in HEADER_FILES for c in header_comma
 SKIP = {
     "vggt-ft predict nvs --ckpt_path CKPT ...": "its `...` stands for the recipe header's arguments: "
                                                 "recipes/nvs.yaml's predict command is run",
+    "vggt-ft colmap out/photos.npz --out out/colmap_ba/photos --ba --shared-camera":
+        "the shipped stand-in's depth on real photos matches no point across them, so there is nothing to adjust "
+        "(it says so in one line); --ba is tested on synthetic scenes with a known truth (tests/test_colmap_export.py)",
 }
 # Documented commands that fail for a reason of the code, not of the test (strict: fixed, they must leave the table).
 BROKEN = {}
@@ -118,7 +121,8 @@ def test_the_documentation_has_commands_and_the_tables_are_current():
 
 # -- what a command is -----------------------------------------------------------------------------------------------
 LIGHTNING = ("fit", "validate", "test", "predict")
-VALUELESS = {"--print_config", "--overwrite", "--dry-run", "--all", "--help", "-h"}
+VALUELESS = {"--print_config", "--overwrite", "--dry-run", "--all", "--help", "-h", "--ba", "--text", "--shared-camera",
+             "--refine-distortion"}
 
 
 def split_words(words: list[str]) -> tuple[list[str], list[tuple[str, str | None]]]:
@@ -168,7 +172,7 @@ def at(config: dict | None, key: str, default=None):
 class Described:
     """What a command is, read from its words and YAMLs (nothing run)."""
     command: Command
-    kind: str  # fit, test, predict, print_config, infer, view, export, cache warm, cache info, cache clean
+    kind: str  # fit, test, predict, print_config, infer, colmap, view, export, cache warm, cache info, cache clean
     configs: list[Path] = field(default_factory=list)  # the recipe, then the presets
     flags: list[tuple[str, str | None]] = field(default_factory=list)
     config: dict = field(default_factory=dict)  # the YAMLs merged
@@ -222,12 +226,14 @@ def describe(command: Command) -> Described:
     kind = " ".join(words[:2]) if words[0] == "cache" else words[0]
     positional, flags = split_words(words[2:] if words[0] == "cache" else words[1:])
     described = Described(command, kind, flags=flags)
-    if kind in ("infer", "export"):
+    if kind in ("infer", "export", "colmap"):
         described.makes.add(described.flag("out"))
+    if kind == "infer" and described.flag("colmap"):
+        described.makes.add(described.flag("colmap"))
     if kind == "export":
         ckpt = positional[0]
         described.needs.append((ckpt, f"runs/{EXPORTED}/checkpoints/last.ckpt" if ckpt == "CKPT" else ckpt))
-    if kind in ("view", "cache info", "cache clean"):
+    if kind in ("view", "cache info", "cache clean", "colmap"):
         described.needs.append((positional[0],) * 2)
     return described
 
@@ -716,6 +722,15 @@ def _metrics(run: Path) -> list[dict]:
     return list(csv.DictReader(files[-1].open()))
 
 
+def check_workspace(folder: Path) -> None:
+    """A COLMAP workspace: the photos in images/, a model that reads back with one image per photo."""
+    from vggt_ft.data.colmap import read_model
+
+    model = read_model(folder / "sparse" / "0")
+    photos = sorted(p.name for p in (folder / "images").iterdir())
+    assert photos and sorted(im.name for im in model.images.values()) == photos, photos
+
+
 def check_promises(described: Described, result: Result) -> None:
     folder, kind = result.folder, described.kind
     if kind == "print_config":
@@ -751,6 +766,10 @@ def check_promises(described: Described, result: Result) -> None:
         beside = [out.with_suffix(".ply"), out.with_suffix(".glb")] if kind == "infer" else \
             [out.with_name(out.stem + ".config.json")]
         assert all(p.is_file() for p in beside), sorted(p.name for p in out.parent.iterdir())
+        if described.flag("colmap"):
+            check_workspace(folder / described.flag("colmap"))
+    elif kind == "colmap":
+        check_workspace(folder / described.flag("out"))
     elif kind == "view":
         assert result.served and result.served[0] >= 1, "the viewer showed no scene"
     elif kind == "cache warm":

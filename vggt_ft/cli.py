@@ -346,7 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
     add_colmap_arguments(p, prefix="colmap-")
     p.set_defaults(func=infer)
     p = sub.add_parser("colmap", help="write predictions as a COLMAP workspace (optionally bundle-adjusted)",
-                       description="An .npz of `vggt-ft infer` as DIR/images/ (the photos at their own size) and "
+                       description="Predictions (an .npz of `vggt-ft infer` or `predict geometry|fisheye`) as "
+                                   "DIR/images/ (the photos at their own size) and "
                                    "DIR/sparse/0/{cameras,images,points3D}.bin, cameras in the photos' pixels.")
     p.add_argument("predictions", help="an .npz of `vggt-ft infer` or `predict geometry|fisheye`, or a folder of "
                                        "them (one workspace per scene: OUT/<scene>/)")
