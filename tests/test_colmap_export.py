@@ -383,3 +383,27 @@ def test_colmap_command_line_reads_the_export(tmp_path, room8):
     for image_id, image in ours.images.items():
         assert np.allclose(theirs.images[image_id].tvec, image.tvec, atol=1e-9)
         assert np.allclose(np.abs(theirs.images[image_id].qvec @ image.qvec), 1.0, atol=1e-9)
+
+
+def test_a_failed_overwrite_leaves_the_old_workspace(tmp_path, room, monkeypatch):
+    """--overwrite moves the new images/ and sparse/ in only once both are written; when a move fails, the old
+    workspace is put back as it was and no staging folder is left."""
+    path, _, _ = predictions_from_truth(room, tmp_path)
+    scene = read_predictions(path)
+    export_colmap(scene, tmp_path / "ws", max_points=100)
+    before = {p.relative_to(tmp_path / "ws"): p.read_bytes() for p in (tmp_path / "ws").rglob("*") if p.is_file()}
+    import vggt_ft.colmap.export as export_module
+
+    real_replace, calls = os.replace, []
+
+    def failing_replace(src, dst):
+        calls.append((src, dst))
+        if len(calls) == 4:  # old images and sparse aside, new images in: the new sparse fails
+            raise OSError("disk full")
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(export_module.os, "replace", failing_replace)
+    with pytest.raises(OSError, match="disk full"):
+        export_colmap(scene, tmp_path / "ws", max_points=50, overwrite=True)
+    after = {p.relative_to(tmp_path / "ws"): p.read_bytes() for p in (tmp_path / "ws").rglob("*") if p.is_file()}
+    assert after == before

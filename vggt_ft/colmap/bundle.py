@@ -6,7 +6,8 @@ with a robust (Cauchy) loss, drop observations whose reprojection error is above
 observations or too small a triangulation angle), adjust again. Points are triangulated once, from the anchor
 frame's depth, and move with every adjustment; a dropped observation is not re-added.
 
-pycolmap is an optional dependency (``pip install pycolmap``): the export without ``--ba`` does not need it.
+pycolmap (>= 4.0) is an optional dependency (``pip install vggt-ft[colmap]``): the export without ``--ba`` does
+not need it.
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def _require_pycolmap():
         import pycolmap
     except ImportError:
         raise MissingDependency("--ba needs pycolmap (COLMAP's Python bindings, whose bundle adjuster it runs): "
-                                "pip install pycolmap") from None
+                                "pip install 'pycolmap>=4.0'") from None
     return pycolmap
 
 
