@@ -54,9 +54,10 @@ def sets(scenes: int, photos: Path | None = None) -> dict[str, list[dict]]:
     } | ({"photos": list(PhotoWarpTracks(scenes, photos, num_frames=24, seed=800000))} if photos else {})
 
 
-def cli_test(ckpt: Path, tapvid: Path, run: Path) -> dict[str, float]:
+def cli_test(ckpt: Path, tapvid: Path, run: Path, eval_iters: int | None = None) -> dict[str, float]:
     """``vggt-ft test tracking --ckpt_path CKPT`` on the TAP-Vid file ``tapvid``: its test/AJ, delta_avg, OA."""
-    command = [sys.executable, "-m", "vggt_ft.cli", "test", "tracking", f"--ckpt_path={ckpt}",
+    extra = [] if eval_iters is None else [f"--model.init_args.eval_iters={eval_iters}"]
+    command = [sys.executable, "-m", "vggt_ft.cli", "test", "tracking", f"--ckpt_path={ckpt}", *extra,
                # One flag for the whole dataset: jsonargparse rejects `...init_args.resize=null` after a class_path
                "--data.init_args.test={class_path: vggt_ft.tasks.tracking.TapVidDataset, init_args: "
                f"{{path: '{tapvid}', resize: null}}}}",
@@ -123,6 +124,9 @@ def main() -> int:
     parser.add_argument("--photos", type=Path, default=None,
                         help="a folder of photos: also score PhotoWarpTracks videos of them (e.g. ../shared/images)")
     parser.add_argument("--sets", nargs="+", default=None, help="score only these sets (default: all)")
+    parser.add_argument("--eval-iters", type=int, default=None,
+                        help="tracker updates per window in evaluation (default: the recipe's eval_iters), as "
+                             "`vggt-ft test ... --model.init_args.eval_iters=N`")
     args = parser.parse_args()
     from vggt_ft.export import load_task
 
@@ -135,13 +139,14 @@ def main() -> int:
     # `vggt-ft test` evaluates as the recipe says (TrackingTask.evaluation_hparams), not as the checkpoint was fitted:
     # the per-point errors below use the same number of tracker updates.
     recipe = yaml.safe_load(resolve_recipe("tracking").read_text())["model"]["init_args"]
-    task.eval_iters = int(recipe["eval_iters"])
+    evaluation_iters = int(recipe["eval_iters"]) if args.eval_iters is None else args.eval_iters
+    task.eval_iters = evaluation_iters
     print(f"{args.checkpoint}: the recipe's evaluation (visibility threshold {recipe['visibility_threshold']}, "
           f"{task.eval_iters} tracker updates per window)")
     with tempfile.TemporaryDirectory() as tmp:
         for name, samples in data.items():
             path = write_tapvid(samples, Path(tmp) / f"{name}.pkl")
-            ours = cli_test(args.checkpoint.resolve(), path, Path(tmp) / f"run-{name}")
+            ours = cli_test(args.checkpoint.resolve(), path, Path(tmp) / f"run-{name}", args.eval_iters)
             static = static_baseline(samples)
             print(f"\n{name}: {len(samples)} videos of {samples[0]['video'].shape[0]} frames, through vggt-ft test")
             for k in ("delta_avg", "AJ", "OA"):
@@ -158,7 +163,7 @@ def main() -> int:
                 for iters in (1, 2, 4, 8):
                     task.eval_iters = iters
                     by_updates.append(f"{iters}: {np.median(point_errors(task, samples)['ours']):.2f}")
-                task.eval_iters = int(recipe["eval_iters"])
+                task.eval_iters = evaluation_iters
                 print(f"  identical frames, median drift (px) by tracker updates per window: {', '.join(by_updates)}")
     return 0
 

@@ -191,6 +191,24 @@ def test_bundle_adjustment_brings_noisy_cameras_back(tmp_path, room8):
     assert b["observations_after"] > 0.9 * b["observations_before"], b
 
 
+def test_bundle_adjustment_moves_the_dense_points_onto_the_surface(tmp_path, room8):
+    """--ba writes each photo's confident depth through the adjusted cameras as well as the tracked points: those
+    dense points lie closer to the true surface than the same points through the noisy cameras (median distance
+    to the nearest true point: 0.043 -> 0.020 measured; asserted 1.5x)."""
+    pytest.importorskip("pycolmap")
+    path, _, _ = predictions_from_truth(room8, tmp_path, photo_scale=2, pose_deg=1.0, shift=0.03, focal=0.03)
+    world = room8["world_points"].reshape(-1, 3).double()[::3]
+    distance = {}
+    for ba in (False, True):
+        report = export_colmap(read_predictions(path), tmp_path / f"ws{ba}", conf_percentile=0, ba=ba,
+                               shared_camera=True, max_points=3000)
+        _, xyz = read_model(tmp_path / f"ws{ba}" / "sparse" / "0").points3d
+        assert not ba or report.bundle["dense_points"] == 3000
+        dense = torch.from_numpy(xyz[-3000:])  # the dense points come after the tracked ones
+        distance[ba] = float(torch.cdist(dense, world).min(dim=1).values.median())
+    assert distance[True] < distance[False] / 1.5, distance
+
+
 def test_bundle_adjustment_of_exact_cameras_stays_at_the_matches_floor(tmp_path, room8):
     """Exact predictions: --ba can only add the matches' error (Lucas-Kanade, ~0.3 px): rotations stay within
     0.3 degrees and focal lengths within 2 % (benchmark, 3 scenes: 0.17 degrees, 0.5 %), reprojection error below
@@ -356,12 +374,12 @@ def _colmap_command() -> str:
 
 
 def test_colmap_command_line_reads_the_export(tmp_path, room8):
-    """`colmap model_analyzer` counts what was written (cameras, images, points, the mean reprojection error of a
-    bundle-adjusted model), and `colmap model_converter` to text gives back the same cameras and poses."""
+    """`colmap model_analyzer` counts what was written (cameras, images, points, observations, the mean of the
+    points' reprojection errors), and `colmap model_converter` to text gives back the same cameras and poses."""
     colmap = _colmap_command()
-    pytest.importorskip("pycolmap")
+    pycolmap = pytest.importorskip("pycolmap")
     path, _, _ = predictions_from_truth(room8, tmp_path, photo_scale=2, pose_deg=1.0, shift=0.03, focal=0.03)
-    report = export_colmap(read_predictions(path), tmp_path / "ws", conf_percentile=0, ba=True,
+    report = export_colmap(read_predictions(path), tmp_path / "ws", conf_percentile=0, ba=True, max_points=3000,
                            camera_model="OPENCV", shared_camera=True, refine_distortion=True)
     sparse = tmp_path / "ws" / "sparse" / "0"
     env = {**os.environ, "QT_QPA_PLATFORM": "offscreen"}
@@ -371,8 +389,10 @@ def test_colmap_command_line_reads_the_export(tmp_path, room8):
     text = done.stdout + done.stderr
     counts = {k: float(v) for k, v in re.findall(r"(Cameras|Images|Points|Observations): ([\d.]+)", text)}
     assert counts == {"Cameras": 1, "Images": 8, "Points": report.num_points, "Observations": report.num_observations}
+    # COLMAP's mean is over points: the tracked ones' errors, the dense points' (one view each) zeros.
     error = float(re.search(r"Mean reprojection error: ([\d.]+)px", text).group(1))
-    assert abs(error - report.bundle["error_after_px"]) < 0.01, (error, report.bundle)
+    stored = [point.error for point in pycolmap.Reconstruction(str(sparse)).points3D.values()]
+    assert abs(error - np.mean(stored)) < 1e-5 and 0 < error < report.bundle["error_after_px"], (error, report.bundle)
     converted = tmp_path / "txt"
     converted.mkdir()
     done = subprocess.run([colmap, "model_converter", "--input_path", str(sparse), "--output_path", str(converted),

@@ -13,7 +13,8 @@
 - Without bundle adjustment, points are the confident pixels' depth unprojected with the predicted cameras
   (above ``conf_percentile``, at most ``max_points``), each observed in its own frame; colours from the input.
 - With it, points are the tracks of :func:`~vggt_ft.colmap.tracks.match_tracks`, refined with the cameras by
-  :func:`~vggt_ft.colmap.bundle.bundle_adjust`.
+  :func:`~vggt_ft.colmap.bundle.bundle_adjust`, and the dense points as above through the adjusted cameras
+  (distortion, when fitted, inverted with ``cv2.undistortPoints`` / the Kannala-Brandt lens).
 
 Nothing is half-written: the workspace is assembled in a staging folder inside ``OUT`` and moved into place at
 the end; an ``OUT`` that holds a model or images already is refused unless ``overwrite``.
@@ -21,6 +22,7 @@ the end; an ``OUT`` that holds a model or images already is refused unless ``ove
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import uuid
@@ -32,7 +34,7 @@ import numpy as np
 import torch
 
 from vggt_ft.cameras import mat_to_quat
-from vggt_ft.data.colmap import ColmapCamera, ColmapImage
+from vggt_ft.data.colmap import ColmapCamera, ColmapImage, camera_intrinsics, fisheye_camera, image_extrinsics
 from vggt_ft.errors import InputError, OutputError
 from vggt_ft.scene_outputs import check_max_points, check_percentile, confident_mask, subsample
 
@@ -193,6 +195,47 @@ def check_out(out: Path, overwrite: bool, photos: list[Path] | None) -> None:
                               "replace its images/ and sparse/, or choose another folder")
 
 
+def adjusted_scene(scene: PredictedScene, cameras: list[ColmapCamera], images: list[ColmapImage]) -> PredictedScene:
+    """``scene`` with the cameras of a COLMAP model of it (image ``s + 1`` is frame ``s``): poses, and intrinsics
+    taken back to the input's pixels; a fitted distortion as OpenCV's coefficients (``radial``) or the lens's
+    Kannala-Brandt ones."""
+    by_id = {camera.id: camera for camera in cameras}
+    ordered = sorted(images, key=lambda image: image.id)
+    extrinsics, intrinsics, radial, fisheye = [], [], [], []
+    for frame, image in enumerate(ordered):
+        camera = by_id[image.camera_id]
+        if camera.model == "OPENCV_FISHEYE":
+            K, k = fisheye_camera(camera)
+            fisheye.append(k)
+        else:
+            K, k = camera_intrinsics(camera)  # k1 k2 p1 p2, OpenCV's order
+            radial.append(k)
+        extrinsics.append(image_extrinsics(image))
+        intrinsics.append(scene.maps[frame].matrix @ K)
+    return dataclasses.replace(scene, extrinsics=np.stack(extrinsics), intrinsics=np.stack(intrinsics),
+                               distortion=np.stack(fisheye) if fisheye else None,
+                               radial=np.stack(radial) if radial and np.any(radial) else None)
+
+
+def _merge(points: Points3D, images: list[ColmapImage], dense: Points3D,
+           observations: list[list]) -> tuple[Points3D, list[ColmapImage]]:
+    """Tracked points and their images, with dense points (ids after theirs) observed in their own frames."""
+    offset = int(points.ids.max()) if len(points.ids) else 0
+    merged_images, moved = [], {}
+    for frame, image in enumerate(sorted(images, key=lambda im: im.id)):
+        first = len(image.xys)
+        extra = observations[frame]
+        xys = np.concatenate([image.xys, np.array([xy for xy, _ in extra], np.float64).reshape(-1, 2)])
+        pids = np.concatenate([image.point3d_ids, np.array([pid + offset for _, pid in extra], np.int64)])
+        merged_images.append(dataclasses.replace(image, xys=xys, point3d_ids=pids))
+        for k, (_, pid) in enumerate(extra):
+            moved[pid] = np.array([[image.id, first + k]], np.int64)
+    tracks = points.tracks + [moved[int(pid)] for pid in dense.ids]
+    merged = Points3D(np.concatenate([points.ids, dense.ids + offset]), np.concatenate([points.xyz, dense.xyz]),
+                      np.concatenate([points.rgb, dense.rgb]), np.concatenate([points.error, dense.error]), tracks)
+    return merged, merged_images
+
+
 def _swap_in(staging: Path, out: Path, parts: tuple[str, ...]) -> None:
     """Move ``staging/<part>`` to ``out/<part>`` for every part, the old ones (``--overwrite``) aside into staging
     first; if a move fails, the old parts go back, so ``out`` holds the old workspace or the new one."""
@@ -242,6 +285,10 @@ def export_colmap(scene: PredictedScene, out: str | Path, camera_model: str | No
         tracks = match_tracks(scene, keep, corners_per_frame=corners_per_frame)
         cameras, images, points, bundle = bundle_adjust(scene, cameras, camera_ids, tracks,
                                                         refine_distortion=refine_distortion)
+        # The dense points too, through the adjusted cameras: what splatting starts from.
+        dense, observations = _dense_points(adjusted_scene(scene, cameras, images), keep, max_points)
+        points, images = _merge(points, images, dense, observations)
+        bundle["dense_points"] = len(dense.ids)
     else:
         points, observations = _dense_points(scene, keep, max_points)
         images = _images(scene, camera_ids, observations)

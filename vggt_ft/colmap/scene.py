@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -52,6 +53,8 @@ class PredictedScene:
     maps: list[PixelMap]
     distortion: np.ndarray | None = None
     valid: np.ndarray | None = None
+    # OpenCV's k1 k2 p1 p2 of pinhole frames (COLMAP's OPENCV / SIMPLE_RADIAL after --refine-distortion).
+    radial: np.ndarray | None = None
 
     @property
     def fisheye(self) -> bool:
@@ -66,7 +69,14 @@ class PredictedScene:
 
     def world_points(self, frame: int, photo_xy: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """Photo pixels ``[N, 2]`` at ``depth [N]`` (z, or range for fisheye frames) -> world points ``[N, 3]``."""
-        rays = self.lens(frame).unproject(torch.from_numpy(np.asarray(photo_xy, np.float64))).numpy()
+        photo_xy = np.asarray(photo_xy, np.float64)
+        if self.radial is not None and self.distortion is None:
+            # OpenCV's radial-tangential model is COLMAP's OPENCV (and SIMPLE_RADIAL's k1): undistortPoints inverts it.
+            normalised = cv2.undistortPoints(photo_xy.reshape(-1, 1, 2), self.photo_intrinsics(frame),
+                                             self.radial[frame]).reshape(-1, 2)
+            rays = np.concatenate([normalised, np.ones((len(normalised), 1))], 1)
+        else:
+            rays = self.lens(frame).unproject(torch.from_numpy(photo_xy)).numpy()
         if self.distortion is None:
             rays = rays / rays[:, 2:3]  # z = 1: depth is z
         camera = rays * np.asarray(depth, np.float64)[:, None]
