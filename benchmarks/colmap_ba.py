@@ -1,7 +1,7 @@
 """`vggt-ft colmap --ba` on synthetic rooms with a known truth: noise in, errors out, before and after bundle
 adjustment, per camera model; and the time of ``--ba`` per scene size.
 
-    python benchmarks/colmap_ba.py [--frames 8] [--seeds 3] [--photo-scale 2] [--timing 10,50]
+    python benchmarks/colmap_ba.py [--frames 8] [--seeds 3] [--photo-scale 2] [--timing 10,50]   # --seeds 0: timing only
 
 Predictions are the truth with noise (:func:`vggt_ft.colmap.checks.predictions_from_truth`: true depth, cameras
 perturbed on every frame but the first); photos are the renders at ``--photo-scale`` times the model's input, so
@@ -61,7 +61,7 @@ def main() -> None:
     scenes = {kind: [render_scene(SceneConfig(num_frames=args.frames, height=H, width=W, motion="static",
                                               texture_noise=0.2, seed=seed, **extra)) for seed in range(args.seeds)]
               for kind, extra in (("pinhole", {}), ("fisheye", FISHEYE))}
-    for label, (deg, shift, focal) in NOISE.items():
+    for label, (deg, shift, focal) in NOISE.items() if args.seeds else ():
         for model, shared, distortion in MODELS:
             rows = []
             fisheye = model == "OPENCV_FISHEYE"
@@ -99,10 +99,14 @@ def main() -> None:
             export_colmap(read_predictions(path), tmp / "plain", conf_percentile=0)
             plain = time.perf_counter() - start
             start = time.perf_counter()
-            report = export_colmap(read_predictions(path), tmp / "ws", conf_percentile=0, ba=True)
+            report = export_colmap(read_predictions(path), tmp / "ws", conf_percentile=0, ba=True, shared_camera=True)
             adjusted = time.perf_counter() - start
+            truth = list(scene["extrinsics"].double().numpy())
+            rotation = score(tmp / "ws", truth, list(scene["intrinsics"].double().numpy()), args.photo_scale)[0]
+            before = relative_rotation_error_deg(list(read_predictions(path).extrinsics), truth)
         print(f"{frames} photos: export {plain:.1f} s, with --ba {adjusted:.1f} s ({adjusted / plain:.1f}x); "
-              f"{report.bundle['points_after']} points, {report.bundle['observations_after']} observations")
+              f"{report.bundle['points_after']} tracked points, {report.bundle['observations_after']} observations; "
+              f"rotation error {before:.3f} -> {rotation:.3f} deg")
 
 
 if __name__ == "__main__":

@@ -259,7 +259,7 @@ def _swap_in(staging: Path, out: Path, parts: tuple[str, ...]) -> None:
 def export_colmap(scene: PredictedScene, out: str | Path, camera_model: str | None = None, shared_camera: bool = False,
                   conf_percentile: float = 50.0, max_points: int | None = 200_000, mask_dir: str | Path | None = None,
                   ba: bool = False, refine_distortion: bool = False, text: bool = False, overwrite: bool = False,
-                  corners_per_frame: int = 512) -> ExportReport:
+                  corners_per_frame: int | None = None) -> ExportReport:
     """Write ``scene`` as a COLMAP workspace in ``out`` (module doc); ``camera_model`` ``None``: PINHOLE, or
     OPENCV_FISHEYE for fisheye predictions."""
     camera_model = camera_model_for(scene, camera_model)

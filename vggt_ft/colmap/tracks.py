@@ -55,13 +55,17 @@ def _sample_nearest(values: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return values[y, x]
 
 
-def match_tracks(scene: PredictedScene, keep: np.ndarray, corners_per_frame: int = 512,
-                 depth_tolerance: float = 0.1, max_backward_px: float = 1.0, max_shift_px: float | None = None,
-                 window: int = 15, max_depth_ratio: float = 1.03) -> Tracks:
+def match_tracks(scene: PredictedScene, keep: np.ndarray, corners_per_frame: int | None = None,
+                 max_views: int = 8, depth_tolerance: float = 0.1, max_backward_px: float = 1.0,
+                 max_shift_px: float | None = None, window: int = 15, max_depth_ratio: float = 1.03) -> Tracks:
     """Tracks of corners of every frame in the others (module doc). ``keep [S, H, W]`` bool (input pixels):
-    where a corner may be (confident, unmasked, on the photo). ``max_shift_px`` defaults to 5 % of the larger
-    photo side."""
+    where a corner may be (confident, unmasked, on the photo). Each frame's corners are matched in the
+    ``max_views`` frames that see most of them (by the predicted cameras and the depth test), so observations grow
+    with the number of photos, not its square; ``corners_per_frame`` defaults to ``min(512, 8192 / S)`` (at least
+    64), so the adjustment's size stays bounded. ``max_shift_px`` defaults to 5 % of the larger photo side."""
     S = scene.num_frames
+    if corners_per_frame is None:
+        corners_per_frame = max(64, min(512, 8192 // S))
     # Depth edges out: the largest over the smallest depth of each 5 x 5 neighbourhood.
     box = np.ones((5, 5), np.uint8)
     smooth = np.stack([cv2.dilate(d, box) <= max_depth_ratio * cv2.erode(d, box)
@@ -90,6 +94,7 @@ def match_tracks(scene: PredictedScene, keep: np.ndarray, corners_per_frame: int
         corners, z = corners[good], z[good]
         points = scene.world_points(i, corners, z)
         observed = [[(i, c)] for c in corners]
+        candidates = {}
         for j in range(S):
             if j == i:
                 continue
@@ -103,6 +108,12 @@ def match_tracks(scene: PredictedScene, keep: np.ndarray, corners_per_frame: int
             with np.errstate(divide="ignore", invalid="ignore"):
                 ok &= np.abs(seen - zj) <= depth_tolerance * zj
             ok &= _sample_nearest(keep[j], scene.to_input_pixels(j, np.nan_to_num(proj)))
+            if ok.any():
+                candidates[j] = (proj, ok)
+        views = sorted(candidates, key=lambda j: -int(candidates[j][1].sum()))[:max_views]
+        for j in sorted(views):
+            proj, ok = candidates[j]
+            hj, wj = greys[j].shape
             index = np.flatnonzero(ok)
             if not len(index):
                 continue
