@@ -95,6 +95,7 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)
             path, _, _ = predictions_from_truth(scene, tmp, args.photo_scale, *NOISE["1 deg, 0.03, 3 %"])
+            export_colmap(read_predictions(path), tmp / "warm-up", conf_percentile=0)  # imports, caches: not timed
             start = time.perf_counter()
             export_colmap(read_predictions(path), tmp / "plain", conf_percentile=0)
             plain = time.perf_counter() - start
