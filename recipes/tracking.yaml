@@ -82,6 +82,11 @@
 #   another training): sprites 0.406, identical 0.725 (0.83 px), shift 0.477, photos 0.292: no better.
 #   128 still clips instead of 32: identical 0.895 (0.34 px median drift, 1.16 px 95th percentile), sprites 0.413,
 #   but photos 0.245 and its own validation 0.268 against 0.285 at step 3500: still clips trade motion for rest.
+#   8 updates per window in training (train_iters: 8, every update supervised, 60 min beside other work), so
+#     that the update learns to settle: it does not. Drift 0.46 / 0.79 / 1.08 / 1.43 px after 1 / 2 / 4 / 8
+#     updates, larger than this file's at every count; with 8 in evaluation sprites 0.332, identical 0.570, shift
+#     0.457, photos 0.283, 16 mixed videos of its own generator 0.266 / 0.205; with 4: sprites 0.357, identical
+#     0.649 (1.08 px), shift 0.461, photos 0.289. More supervised updates do not make the update a contraction.
 # Issue 13's recipe, also measured: 3000 steps (1000 + 2000) were not enough (+0.046 / +0.051); before the
 # per-phase schedule (one constant lr after 2000 feature steps, 3000 in all) +0.051 / +0.053; CoTracker2's
 # evaluation protocol (each query alone with support grids, `eval_protocol: single_point`) against the joint one
