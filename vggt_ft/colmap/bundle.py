@@ -47,7 +47,7 @@ def _require_pycolmap():
 
 
 def _as_colmap(scene: PredictedScene, camera_ids: list[int], tracks: Tracks) -> tuple[list[ColmapImage], Points3D]:
-    from .export import _qvec_tvec
+    from .export import _images
 
     observations: list[list] = [[] for _ in range(scene.num_frames)]
     point_tracks = []
@@ -57,16 +57,9 @@ def _as_colmap(scene: PredictedScene, camera_ids: list[int], tracks: Tracks) -> 
             track.append((int(frame) + 1, len(observations[frame])))
             observations[frame].append((xy + COLMAP_PIXEL_SHIFT, p + 1))
         point_tracks.append(np.array(track, dtype=np.int64))
-    images = []
-    for frame in range(scene.num_frames):
-        qvec, tvec = _qvec_tvec(scene.extrinsics[frame])
-        obs = observations[frame]
-        images.append(ColmapImage(frame + 1, qvec, tvec, camera_ids[frame], scene.names[frame],
-                                  np.array([xy for xy, _ in obs], dtype=np.float64).reshape(-1, 2),
-                                  np.array([pid for _, pid in obs], dtype=np.int64)))
     P = len(tracks.frames)
     points = Points3D(np.arange(1, P + 1, dtype=np.int64), tracks.xyz, tracks.rgb, np.zeros(P), point_tracks)
-    return images, points
+    return _images(scene, camera_ids, observations), points
 
 
 def _from_pycolmap(rec) -> tuple[list[ColmapCamera], list[ColmapImage], Points3D]:

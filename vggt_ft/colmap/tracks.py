@@ -104,10 +104,11 @@ def match_tracks(scene: PredictedScene, keep: np.ndarray, corners_per_frame: int
             ok &= np.isfinite(proj).all(1)
             ok &= (proj[:, 0] >= margin) & (proj[:, 0] < wj - margin) & (proj[:, 1] >= margin) & (proj[:, 1] < hj - margin)
             # Depth test: the other frame sees this point, not something in front of it.
-            seen = _sample_nearest(scene.depth[j], scene.to_input_pixels(j, np.nan_to_num(proj))).astype(np.float64)
+            at = scene.to_input_pixels(j, np.nan_to_num(proj))
+            seen = _sample_nearest(scene.depth[j], at).astype(np.float64)
             with np.errstate(divide="ignore", invalid="ignore"):
                 ok &= np.abs(seen - zj) <= depth_tolerance * zj
-            ok &= _sample_nearest(keep[j], scene.to_input_pixels(j, np.nan_to_num(proj)))
+            ok &= _sample_nearest(keep[j], at)
             if ok.any():
                 candidates[j] = (proj, ok)
         views = sorted(candidates, key=lambda j: -int(candidates[j][1].sum()))[:max_views]
