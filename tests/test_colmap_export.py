@@ -274,6 +274,12 @@ def test_bad_inputs_and_outputs_each_give_one_line(tmp_path, room, capsys):
     # Into the photos' folder: refused, nothing written
     _fails(capsys, ["colmap", str(path), "--out", str(tmp_path / "photos")], "outside the photos")
     assert sorted(p.name for p in (tmp_path / "photos").iterdir()) == [f"{s:03d}.png" for s in range(FRAMES)]
+    # image_paths naming something that is not a photo: refused, nothing copied
+    arrays = dict(np.load(path))
+    arrays["image_paths"] = np.array([str(tmp_path / "nocams.npz")] + list(arrays["image_paths"][1:]))
+    np.savez(tmp_path / "stranger.npz", **arrays)
+    _fails(capsys, ["colmap", str(tmp_path / "stranger.npz"), "--out", str(tmp_path / "e")], "nocams.npz")
+    assert not (tmp_path / "e").exists()
     # A photo gone since the prediction
     shutil.move(tmp_path / "photos" / "003.png", tmp_path / "003.png")
     _fails(capsys, ["colmap", str(path), "--out", str(tmp_path / "d")], "003.png")

@@ -23,7 +23,7 @@ import torch
 from vggt_ft.backbone.images import PixelMap
 from vggt_ft.cameras import KannalaBrandt, Pinhole
 from vggt_ft.errors import InputError
-from vggt_ft.images import read_rgb
+from vggt_ft.images import IMAGE_EXTENSIONS, read_rgb
 from vggt_ft.scene_outputs import drop_channel, images_to_uint8
 
 __all__ = ["COLMAP_PIXEL_SHIFT", "PredictedScene", "read_predictions"]
@@ -216,6 +216,11 @@ def read_predictions(path: str | Path) -> PredictedScene:
                              f"expected [{S}, 6] and [{S}]")
         maps = [PixelMap.from_array(row) for row in rows]
         photos = [Path(str(p)) for p in paths]
+        # A stranger's npz is data: its paths may only name image files to read, never a component that climbs.
+        odd = [str(p) for p in photos if p.suffix.lower() not in IMAGE_EXTENSIONS or ".." in p.parts]
+        if odd:
+            raise InputError(f"{source}: 'image_paths' must name image files ({', '.join(IMAGE_EXTENSIONS)}) "
+                             f"without '..', got {odd[0]!r}")
         missing = [str(p) for p in photos if not p.is_file()]
         if missing:
             raise InputError(f"{source}: {len(missing)} of the photos it was predicted from are gone, first "
