@@ -359,18 +359,26 @@ def test_batch_elements_are_independent():
     torch.testing.assert_close(both["pose_enc"][1:], one["pose_enc"], rtol=1e-5, atol=1e-6)
 
 
-def test_gradient_checkpointing_gives_the_same_gradients():
-    x = frames()
-    grads = []
+@pytest.mark.parametrize("chunk", [8, 1], ids=["one-dpt-chunk", "a-dpt-chunk-per-frame"])
+def test_gradient_checkpointing_gives_the_same_gradients(chunk):
+    x = frames(S=3)
+    grads, head_runs = [], []
     for enable in (False, True):
         model = tiny_model(enable_track=False).train()
         model.set_grad_checkpointing(enable)
+        model.set_frames_chunk_size(chunk)
+        runs = []
+        model.depth_head.scratch.output_conv2.register_forward_hook(lambda *_: runs.append(1))
         out = model(x)
-        (out["depth"].mean() + out["pose_enc"].pow(2).mean()).backward()
+        (out["depth"].mean() + out["world_points"].mean() + out["pose_enc"].pow(2).mean()).backward()
         grads.append({n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None})
+        head_runs.append(len(runs))
     assert grads[0].keys() == grads[1].keys() and len(grads[0]) > 100
+    assert any(n.startswith("depth_head.") for n in grads[0]) and any(n.startswith("point_head.") for n in grads[0])
     for name in grads[0]:
         torch.testing.assert_close(grads[1][name], grads[0][name], rtol=1e-4, atol=1e-7, msg=name)
+    # Checkpointed, each DPT chunk runs again in backward (its activations were not kept): twice the head's runs.
+    assert head_runs[0] == (1 if chunk >= 3 else 3) and head_runs[1] == 2 * head_runs[0], head_runs
 
 
 def test_bf16_autocast_runs_and_stays_close():

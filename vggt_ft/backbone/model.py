@@ -46,7 +46,12 @@ class VGGT(nn.Module):
     # ------------------------------------------------------------------------------------------------
     # timm-style contract
     def set_grad_checkpointing(self, enable: bool = True) -> None:
+        """Recompute in backward what is kept for it otherwise: each aggregator block, each DPT head's frame chunk
+        (the heads' full-resolution maps, which outgrow the heads' gradients from a few frames on)."""
         self.aggregator.set_grad_checkpointing(enable)
+        for head in (self.depth_head, self.point_head, self.track_head and self.track_head.feature_extractor):
+            if head is not None:
+                head.grad_checkpointing = enable
 
     def no_weight_decay(self) -> set[str]:
         names = {f"aggregator.{n}" for n in self.aggregator.no_weight_decay()}

@@ -49,7 +49,7 @@ class VGGTBackbone(nn.Module):
             ``last_k``, ``patterns`` (globs over the reference's parameter names, e.g. ``aggregator.global_blocks.2*``),
             ``lora``.
         train_heads: whether the VGGT heads built here train (the task's own heads always do).
-        grad_checkpointing: recompute aggregator blocks in backward (memory for compute).
+        grad_checkpointing: recompute aggregator blocks and DPT frame chunks in backward (memory for compute).
         frames_chunk_size: frames per DPT chunk (``None``: all at once).
         cache: a :class:`~vggt_ft.backbone.cache.FeatureCacheConfig` (``dir``, ``dtype``, ``max_bytes``) or a
             folder: keep the frozen aggregator's outputs on disk, computed once per distinct input (see

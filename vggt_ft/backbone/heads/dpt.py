@@ -2,7 +2,8 @@
 
 Dense mode predicts ``[B, S, H, W, C]`` values plus a ``[B, S, H, W]`` confidence; feature-only mode
 returns the fused feature map ``[B, S, features, H / down_ratio, W / down_ratio]``. Frames are processed
-in chunks so that the full-resolution activations stay bounded in the number of frames ``S``.
+in chunks so that the full-resolution activations stay bounded in the number of frames ``S``; with gradient
+checkpointing each chunk is recomputed in backward, so that only one chunk's activations exist at a time.
 """
 
 from __future__ import annotations
@@ -12,9 +13,11 @@ from collections.abc import Mapping, Sequence
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
-# Pixels per DPT chunk without autograd: one 336 x 518 frame (VGGT's inference size), 20 frames at 112 x 112.
-_NO_GRAD_CHUNK_PIXELS = 2 ** 18
+# Pixels per DPT chunk without autograd, or with each chunk recomputed in backward: one 336 x 518 frame (VGGT's
+# inference size), 20 frames at 112 x 112.
+_SMALL_CHUNK_PIXELS = 2 ** 18
 # Above this many output elements F.interpolate can overflow int32 indexing on CUDA.
 _INTERPOLATE_MAX_ELEMENTS = 1_610_612_736
 
@@ -134,6 +137,7 @@ class DPTHead(nn.Module):
         self.down_ratio = down_ratio
         self.intermediate_layer_idx = list(intermediate_layer_idx)
         self.frames_chunk_size = frames_chunk_size
+        self.grad_checkpointing = False
 
         self.norm = nn.LayerNorm(dim_in)
         self.projects = nn.ModuleList(Conv2d(dim_in, oc, 1) for oc in out_channels)
@@ -166,15 +170,23 @@ class DPTHead(nn.Module):
             raise KeyError(f"DPT head needs aggregated layers {missing}, which were not kept")
         S = layers[self.intermediate_layer_idx[0]].shape[1]
         chunk = frames_chunk_size or self.frames_chunk_size or S
-        if not torch.is_grad_enabled():
-            # Without autograd nothing is kept for a backward pass, so fewer frames per chunk lower the peak (the
-            # full-resolution maps: 0.2 GB per 336x518 frame) at no cost in speed.
-            chunk = min(chunk, max(1, _NO_GRAD_CHUNK_PIXELS // (image_hw[0] * image_hw[1])))
-        embeds: dict = {}  # position embeddings, computed once for all chunks
+        recompute = self.grad_checkpointing and torch.is_grad_enabled()
+        if not torch.is_grad_enabled() or recompute:
+            # Without autograd nothing is kept for a backward pass, and recomputed chunks keep only their outputs:
+            # then fewer frames per chunk lower the peak (the full-resolution maps: 0.2 GB per 336x518 frame) at no
+            # cost in speed.
+            chunk = min(chunk, max(1, _SMALL_CHUNK_PIXELS // (image_hw[0] * image_hw[1])))
+        embeds: dict = {}  # position embeddings, computed once for all chunks (constants: a recompute reuses them)
+
+        def run(start: int, end: int):
+            if recompute:
+                return checkpoint(self._forward_frames, layers, image_hw, patch_start_idx, start, end, embeds,
+                                  use_reentrant=False)
+            return self._forward_frames(layers, image_hw, patch_start_idx, start, end, embeds)
+
         if chunk >= S:
-            return self._forward_frames(layers, image_hw, patch_start_idx, 0, S, embeds)
-        parts = [self._forward_frames(layers, image_hw, patch_start_idx, s, min(s + chunk, S), embeds)
-                 for s in range(0, S, chunk)]
+            return run(0, S)
+        parts = [run(s, min(s + chunk, S)) for s in range(0, S, chunk)]
         if self.feature_only:
             return torch.cat(parts, dim=1)
         return torch.cat([p[0] for p in parts], dim=1), torch.cat([p[1] for p in parts], dim=1)

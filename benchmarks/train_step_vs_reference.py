@@ -1,0 +1,337 @@
+"""One training step of VGGT-1B, ours (``vggt-ft fit geometry`` with the paper preset) against the reference trainer's.
+
+Both sides train the same seeded random VGGT-1B (one safetensors file in the released names) on synthetic scenes
+of ``vggt_ft.data.SyntheticScenes`` (one scene of S frames per step, square images), CPU float32:
+
+- **reference**: facebookresearch/vggt's ``training/`` as its trainer runs a step (``trainer.py``: the model in
+  train mode, so every aggregator block goes through ``torch.utils.checkpoint``; ``freeze_modules``;
+  ``normalize_camera_extrinsics_and_points_batch``; ``loss.MultitaskLoss`` with ``default.yaml``'s camera and
+  depth terms; ``zero_grad(set_to_none=True)``, backward, ``GradientClipper`` at 1.0 per module, AdamW lr 5e-5,
+  weight decay 0.05 on every trainable parameter). Read from a checkout given on the command line, never
+  installed or vendored here (it imports ``einops``, ``wcmatch`` and ``iopath``: ``pip install einops wcmatch
+  iopath``). Its bf16 autocast is ``torch.cuda.amp``: off on a CPU, as ours is at ``precision: 32-true``.
+- **ours**: ``vggt-ft fit geometry configs/paper/geometry-finetune.yaml`` itself (LightningCLI, the task's
+  loss, parameter groups, per-module clipping), with the weights, the CPU and the data's sizes set on the
+  command line.
+
+Settings: ``frozen`` (aggregator frozen, camera + depth heads train: the reference's default fine-tuning),
+``last4`` (also the last 4 frame and 4 global aggregator blocks; the reference clips the aggregator at 1.0, so
+ours gets ``grad_clip`` for it too), ``lora`` (ours only: the reference has no LoRA; the policy's defaults, rank 8 on the qkv, proj and MLP
+linears of every aggregator block and the camera trunk, the heads training as in ``frozen``).
+
+Each (side, setting, S, size) runs in a fresh process, alternating sides with the order flipped each round.
+``--steps`` steps run; the first creates AdamW's moments. For each later step the process measures, between the
+batch in hand and the optimiser step done: wall time, and peak resident memory above the resident memory at its
+start (weights, AdamW moments, the framework; freed heap returned to the OS first, large blocks mmapped so that
+freeing returns them), which is the step's activations, gradients and workspace: "above weights + optimiser".
+The parent prints ours / reference (below 1 is better) and each side's trainable parameter count.
+
+    python benchmarks/train_step_vs_reference.py --reference /tmp/vggt-ref                  # 224 px, S = 2 4 8
+    python benchmarks/train_step_vs_reference.py --reference /tmp/vggt-ref --size 336 --frames 4 --rounds 2
+    python benchmarks/train_step_vs_reference.py --reference /tmp/vggt-ref --settings last4 --frames 2
+
+Nothing else may run on the machine meanwhile (on 2 cores a busy neighbour moves times by 10-50 %).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+SETTINGS = ("frozen", "last4", "lora")
+LAST_K = 4
+# Large blocks are mmapped (and so returned to the OS when freed) in both sides' processes: the resident set then
+# follows what is allocated, instead of keeping glibc's cached heap from the step before.
+CHILD_ENV = {"MALLOC_MMAP_THRESHOLD_": str(1 << 20), "MALLOC_TRIM_THRESHOLD_": str(1 << 20)}
+
+
+# ----------------------------------------------------------------------------------------------- measuring
+def rss_bytes(field: str = "VmRSS") -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) * 1024
+    raise RuntimeError(f"/proc/self/status has no {field}")
+
+
+class Meter:
+    """Brackets one training step: ``start()`` before the forward, ``stop()`` after the optimiser step."""
+
+    def __init__(self) -> None:
+        self.steps: list[dict] = []
+        self._libc = ctypes.CDLL("libc.so.6")
+
+    def start(self) -> None:
+        self._libc.malloc_trim(0)
+        self._base = rss_bytes()
+        Path("/proc/self/clear_refs").write_text("5")  # Linux >= 4.0: VmHWM := VmRSS
+        self._phases: dict[str, float] = {}
+        self._t0 = time.perf_counter()
+
+    def mark(self, phase: str) -> None:
+        """The peak so far of this step, above its start, as of the end of ``phase`` (printed with ``--phases``)."""
+        self._phases[phase] = (rss_bytes("VmHWM") - self._base) / 2 ** 30
+
+    def stop(self) -> None:
+        seconds = time.perf_counter() - self._t0
+        self.steps.append({"time_s": seconds, "base": self._base, "above": rss_bytes("VmHWM") - self._base,
+                           "phases": dict(self._phases)})
+
+    def report(self, trainable: int) -> None:
+        measured = self.steps[1:]  # the first step creates AdamW's moments: not a step like the others
+        print(json.dumps({"time_s": statistics.median(s["time_s"] for s in measured),
+                          "above": max(s["above"] for s in measured), "base": measured[0]["base"],
+                          "first_s": self.steps[0]["time_s"], "trainable": trainable,
+                          "phases": measured[-1]["phases"]}))
+
+
+def scene_batch(S: int, size: int) -> dict[str, torch.Tensor]:
+    """One synthetic scene of S frames, batched (B = 1), in ``render_scene``'s keys."""
+    from vggt_ft.data import SyntheticScenes
+    from vggt_ft.data.synthetic import SceneConfig
+
+    scenes = SyntheticScenes(1, SceneConfig(num_frames=S, height=size, width=size, num_objects=4, motion="static",
+                                            num_tracks=0), seed=0)
+    return {k: v[None] for k, v in scenes[0].items() if isinstance(v, torch.Tensor)}
+
+
+# ----------------------------------------------------------------------------------------------- reference
+def reference_batch(S: int, size: int) -> dict[str, torch.Tensor]:
+    """The reference trainer's batch keys from a synthetic scene (OpenCV camera-from-world, depth in z)."""
+    scene = scene_batch(S, size)
+    depth, K, E = scene["depth"], scene["intrinsics"], scene["extrinsics"]
+    H, W = depth.shape[-2:]
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    fx, fy = K[..., 0, 0, None, None], K[..., 1, 1, None, None]
+    cx, cy = K[..., 0, 2, None, None], K[..., 1, 2, None, None]
+    cam_points = torch.stack([(xs - cx) / fx * depth, (ys - cy) / fy * depth, depth], dim=-1)
+    return {"images": scene["images"], "depths": depth, "extrinsics": E, "intrinsics": K,
+            "cam_points": cam_points, "world_points": scene["world_points"], "point_masks": scene["valid"].bool()}
+
+
+def build_reference(checkout: Path, weights: Path):
+    from safetensors.torch import load_file
+    from vggt.models.vggt import VGGT as RefVGGT
+
+    # Its constructor calls .item() (so no meta device): build it with the random initialisers switched off.
+    skipped = {name: getattr(torch.nn.init, name) for name in
+               ("kaiming_uniform_", "uniform_", "normal_", "trunc_normal_", "zeros_", "ones_", "constant_")}
+    for name in skipped:
+        setattr(torch.nn.init, name, lambda tensor, *a, **k: tensor)
+    try:
+        model = RefVGGT(enable_camera=True, enable_depth=True, enable_point=False, enable_track=False)
+    finally:
+        for name, fn in skipped.items():
+            setattr(torch.nn.init, name, fn)
+    own = model.state_dict()
+    state = {k: v for k, v in load_file(str(weights)).items() if k in own}
+    missing = sorted(set(own) - set(state))
+    if missing:
+        raise RuntimeError(f"{weights} lacks {missing[:5]}...")
+    model.load_state_dict(state, strict=True)
+    return model
+
+
+def reference_child(args) -> None:
+    checkout = Path(args.reference)
+    sys.path[:0] = [str(checkout), str(checkout / "training")]
+    from loss import MultitaskLoss
+    from train_utils.freeze import freeze_modules
+    from train_utils.gradient_clip import GradientClipper
+    from train_utils.normalization import normalize_camera_extrinsics_and_points_batch
+
+    torch.manual_seed(0)
+    model = build_reference(checkout, Path(args.weights))
+    if args.setting == "frozen":
+        frozen = ["*aggregator*"]
+    elif args.setting == "last4":
+        depth = len(model.aggregator.frame_blocks)
+        frozen = ["aggregator.patch_embed"] + [
+            f"aggregator.{kind}.{i}" for kind in ("frame_blocks", "global_blocks") for i in range(depth - LAST_K)]
+    else:
+        raise SystemExit(f"the reference has no {args.setting!r} setting")
+    model = freeze_modules(model, patterns=frozen)
+    if args.setting == "last4":  # tokens are parameters, not modules: freeze_modules' globs name modules
+        model.aggregator.camera_token.requires_grad_(False)
+        model.aggregator.register_token.requires_grad_(False)
+    loss_fn = MultitaskLoss(camera={"weight": 5.0, "loss_type": "l1"},
+                            depth={"weight": 1.0, "gradient_loss_fn": "grad", "valid_range": 0.98})
+    clipper = GradientClipper([{"module_name": ["aggregator"], "max_norm": 1.0, "norm_type": 2},
+                               {"module_name": ["depth"], "max_norm": 1.0, "norm_type": 2},
+                               {"module_name": ["camera"], "max_norm": 1.0, "norm_type": 2}])
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=5e-5, weight_decay=0.05)
+    model.train()
+    clipper.setup_clipping(model)
+    meter = Meter()
+    for step in range(args.steps):
+        batch = reference_batch(args.S, args.size)
+        optimizer.zero_grad(set_to_none=True)  # as the trainer does first: the step's gradients are its own
+        meter.start()
+        e, cp, wp, d = normalize_camera_extrinsics_and_points_batch(
+            extrinsics=batch["extrinsics"], cam_points=batch["cam_points"], world_points=batch["world_points"],
+            depths=batch["depths"], point_masks=batch["point_masks"])
+        batch.update(extrinsics=e, cam_points=cp, world_points=wp, depths=d)
+        loss = loss_fn(model(images=batch["images"]), batch)["objective"]
+        if not torch.isfinite(loss):
+            raise RuntimeError(f"reference step {step}: loss {loss.item()}")
+        meter.mark("forward")
+        loss.backward()
+        meter.mark("backward")
+        clipper(model=model)
+        optimizer.step()
+        meter.stop()
+    meter.report(sum(p.numel() for p in params))
+
+
+# ----------------------------------------------------------------------------------------------- ours
+def ours_argv(args) -> list[str]:
+    backbone = "--model.init_args.backbone.init_args"
+    argv = ["fit", "geometry", str(REPO / "configs/paper/geometry-finetune.yaml"),
+            f"{backbone}.weights={args.weights}",
+            "--trainer.accelerator=cpu", "--trainer.devices=1", "--trainer.precision=32-true",
+            f"--trainer.max_steps={args.steps}", "--trainer.limit_val_batches=0", "--trainer.num_sanity_val_steps=0",
+            "--trainer.val_check_interval=null", "--trainer.check_val_every_n_epoch=null",
+            "--trainer.enable_checkpointing=false", "--trainer.logger=false", "--trainer.enable_progress_bar=false",
+            "--trainer.callbacks=[{class_path: __main__.StepCallback}]",
+            f"--trainer.default_root_dir={args.run_dir}",
+            f"--data.init_args.frames=[{args.S}, {args.S}]", f"--data.init_args.max_images={args.S}",
+            "--data.init_args.batch_size=1", "--data.init_args.num_workers=0",
+            "--data.init_args.train.init_args.num_scenes=8",
+            f"--data.init_args.train.init_args.cfg_template={{height: {args.size}, width: {args.size}, "
+            "num_objects: 4, motion: static, num_tracks: 0}"]
+    if args.setting == "last4":
+        argv += [f"{backbone}.trainable=last_k", f"{backbone}.last_k={LAST_K}",
+                 "--model.init_args.grad_clip={backbone.model.camera_head: 1.0, backbone.model.depth_head: 1.0, "
+                 "backbone.model.aggregator: 1.0}"]
+    elif args.setting == "lora":
+        argv += [f"{backbone}.trainable=lora"]
+    return argv + list(args.ours_flag)
+
+
+def ours_child(args) -> None:
+    import lightning.pytorch as L
+
+    meter = Meter()
+
+    class StepCallback(L.Callback):
+        def on_train_batch_start(self, trainer, module, batch, batch_idx):
+            module.zero_grad(set_to_none=True)  # Lightning zeroes them in its closure: the step's gradients are its own
+            meter.start()
+
+        def on_before_backward(self, trainer, module, loss):
+            meter.mark("forward")
+
+        def on_after_backward(self, trainer, module):
+            meter.mark("backward")
+
+        def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx):
+            meter.stop()
+
+        def on_train_end(self, trainer, module):
+            meter.report(sum(p.numel() for p in module.parameters() if p.requires_grad))
+
+    sys.modules["__main__"].StepCallback = StepCallback
+    from vggt_ft.cli import main as vggt_ft_main
+
+    code = vggt_ft_main(ours_argv(args))
+    if code:
+        raise SystemExit(code)
+
+
+# ----------------------------------------------------------------------------------------------- parent
+def run_child(args, side: str, setting: str, S: int, size: int, run_dir: Path) -> dict:
+    cmd = [sys.executable, __file__, "--child", side, "--setting", setting, "--S", str(S), "--size", str(size),
+           "--reference", str(args.reference), "--weights", str(args.weights), "--steps", str(args.steps),
+           "--run-dir", str(run_dir)] + [f"--ours-flag={f}" for f in args.ours_flag]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **CHILD_ENV})
+    if proc.returncode != 0:
+        raise RuntimeError(f"{side} {setting} S={S} {size}px failed:\n{proc.stderr[-4000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--reference", required=True, help="a facebookresearch/vggt checkout (holding vggt/, training/)")
+    p.add_argument("--weights", type=Path, default=None,
+                   help="VGGT-1B safetensors (reference names); seeded random weights when not given")
+    p.add_argument("--settings", nargs="+", default=["frozen", "last4", "lora"], choices=SETTINGS)
+    p.add_argument("--frames", type=int, nargs="+", default=[2, 4, 8])
+    p.add_argument("--size", type=int, nargs="+", default=[224], help="square image side, a multiple of 14")
+    p.add_argument("--steps", type=int, default=2, help="steps per process (>= 2: the first is not measured)")
+    p.add_argument("--rounds", type=int, default=1, help="fresh-process pairs, order flipped each round")
+    p.add_argument("--only", choices=["ours", "reference"])
+    p.add_argument("--phases", action="store_true",
+                   help="also print each side's peak as of the end of the forward (loss included) and the backward")
+    p.add_argument("--ours-flag", action="append", default=[],
+                   help="one more vggt-ft command-line flag for ours (e.g. a lever under test); repeatable")
+    p.add_argument("--child", dest="side", help=argparse.SUPPRESS)
+    p.add_argument("--setting", help=argparse.SUPPRESS)
+    p.add_argument("--S", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--run-dir", help=argparse.SUPPRESS)
+    args = p.parse_args()
+    if args.side is not None:
+        args.size = args.size[0]
+        (reference_child if args.side == "reference" else ours_child)(args)
+        return
+    if args.steps < 2:
+        p.error(f"--steps: the first step is not measured, so at least 2; got {args.steps}")
+    if not (Path(args.reference) / "training" / "loss.py").is_file():
+        p.error(f"--reference {args.reference}: no training/loss.py there; pass a facebookresearch/vggt checkout")
+    bad = [s for s in args.size if s % 14]
+    if bad:
+        p.error(f"--size {bad}: VGGT takes sides that are multiples of its patch size, 14")
+    sys.path.insert(0, str(HERE))
+    from backbone_vs_reference import default_weights, make_weights
+
+    if args.weights is None:
+        args.weights = default_weights()
+        if not args.weights.exists():
+            print(f"# writing seeded random VGGT-1B weights to {args.weights}", flush=True)
+            make_weights(args.weights)
+    gib = 2 ** 30
+    print(f"# VGGT-1B training step on the CPU, {torch.get_num_threads()} threads, float32; time: median of steps "
+          f"2..{args.steps}{f', median over {args.rounds} rounds' if args.rounds > 1 else ''}; memory: peak RSS "
+          "above the step's start (weights + AdamW moments), GiB, first round")
+    print(f"{'setting':>7} {'px':>4} {'S':>3} | {'ref s':>7} {'ours s':>7} {'ratio':>6} | {'ref GiB':>7} "
+          f"{'ours GiB':>8} {'ratio':>6} | trainable ref / ours")
+    with tempfile.TemporaryDirectory() as tmp:
+        for setting in args.settings:
+            sides = [args.only] if args.only else (["ours"] if setting == "lora" else ["reference", "ours"])
+            for size in args.size:
+                for S in args.frames:
+                    rounds = []
+                    for k in range(args.rounds):
+                        order = sides if k % 2 == 0 else sides[::-1]
+                        rounds.append({side: run_child(args, side, setting, S, size, Path(tmp) / f"run{k}")
+                                       for side in order})
+                    t = {side: statistics.median(r[side]["time_s"] for r in rounds) for side in sides}
+                    m = {side: rounds[0][side]["above"] / gib for side in sides}
+                    n = {side: rounds[0][side]["trainable"] for side in sides}
+                    if args.phases:
+                        print("#   peak so far, GiB: " + "; ".join(
+                            f"{side} " + ", ".join(f"{k} {v:.2f}" for k, v in rounds[0][side]["phases"].items())
+                            for side in sides))
+                    if len(sides) == 1:
+                        (side,) = sides
+                        print(f"{setting:>7} {size:>4} {S:>3} | {side}: {t[side]:.2f} s, {m[side]:.2f} GiB above, "
+                              f"{n[side]:,} trainable", flush=True)
+                        continue
+                    print(f"{setting:>7} {size:>4} {S:>3} | {t['reference']:7.2f} {t['ours']:7.2f} "
+                          f"{t['ours'] / t['reference']:6.3f} | {m['reference']:7.2f} {m['ours']:8.2f} "
+                          f"{m['ours'] / m['reference']:6.3f} | {n['reference']:,} / {n['ours']:,}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
