@@ -22,6 +22,12 @@ model:
         weights: facebook/VGGT-1B      # or a local model.safetensors
         heads: [camera, depth]
         trainable: frozen
+        # The depth head's frame chunks are recomputed in backward instead of kept: at 336 px and 8 frames a step
+        # takes 1.17 GiB above the weights and AdamW moments against the reference trainer's 3.12 (0.37x), for
+        # 1.04x its time; without it 2.31 GiB (0.74x) at 0.91x (benchmarks/train_step_vs_reference.py, 2-core CPU,
+        # float32, one round). The maps it saves grow with every frame and pixel, the heads' gradients (0.93 GiB)
+        # do not.
+        grad_checkpointing: true
     loss:
       init_args: {camera_weight: 5.0, depth_weight: 1.0, point_weight: 0.0}
     optimizer:
