@@ -1,7 +1,8 @@
 """One training step of VGGT-1B, ours (``vggt-ft fit geometry`` with the paper preset) against the reference trainer's.
 
 Both sides train the same seeded random VGGT-1B (one safetensors file in the released names) on synthetic scenes
-of ``vggt_ft.data.SyntheticScenes`` (one scene of S frames per step, square images), CPU float32:
+of ``vggt_ft.data.SyntheticScenes`` (one scene of S frames per step, square images), CPU float32 (``--device
+cuda``: bf16 autocast on both sides, the reference trainer's amp and the preset's ``bf16-mixed``):
 
 - **reference**: facebookresearch/vggt's ``training/`` as its trainer runs a step (``trainer.py``: the model in
   train mode, so every aggregator block goes through ``torch.utils.checkpoint``; ``freeze_modules``;
@@ -66,26 +67,42 @@ def rss_bytes(field: str = "VmRSS") -> int:
 
 
 class Meter:
-    """Brackets one training step: ``start()`` before the forward, ``stop()`` after the optimiser step."""
+    """Brackets one training step: ``start()`` before the forward, ``stop()`` after the optimiser step.
 
-    def __init__(self) -> None:
+    On the CPU memory is the resident set; on CUDA what PyTorch's allocator hands out (``memory_allocated``)."""
+
+    def __init__(self, device: str = "cpu") -> None:
         self.steps: list[dict] = []
-        self._libc = ctypes.CDLL("libc.so.6")
+        self.cuda = device == "cuda"
+        self._libc = None if self.cuda else ctypes.CDLL("libc.so.6")
+
+    def _now(self) -> int:
+        return torch.cuda.memory_allocated() if self.cuda else rss_bytes()
+
+    def _peak(self) -> int:
+        return torch.cuda.max_memory_allocated() if self.cuda else rss_bytes("VmHWM")
 
     def start(self) -> None:
-        self._libc.malloc_trim(0)
-        self._base = rss_bytes()
-        Path("/proc/self/clear_refs").write_text("5")  # Linux >= 4.0: VmHWM := VmRSS
+        if self.cuda:
+            torch.cuda.synchronize()
+            self._base = self._now()
+            torch.cuda.reset_peak_memory_stats()
+        else:
+            self._libc.malloc_trim(0)
+            self._base = self._now()
+            Path("/proc/self/clear_refs").write_text("5")  # Linux >= 4.0: VmHWM := VmRSS
         self._phases: dict[str, float] = {}
         self._t0 = time.perf_counter()
 
     def mark(self, phase: str) -> None:
         """The peak so far of this step, above its start, as of the end of ``phase`` (printed with ``--phases``)."""
-        self._phases[phase] = (rss_bytes("VmHWM") - self._base) / 2 ** 30
+        self._phases[phase] = (self._peak() - self._base) / 2 ** 30
 
     def stop(self) -> None:
+        if self.cuda:
+            torch.cuda.synchronize()
         seconds = time.perf_counter() - self._t0
-        self.steps.append({"time_s": seconds, "base": self._base, "above": rss_bytes("VmHWM") - self._base,
+        self.steps.append({"time_s": seconds, "base": self._base, "above": self._peak() - self._base,
                            "phases": dict(self._phases)})
 
     def report(self, trainable: int) -> None:
@@ -152,7 +169,8 @@ def reference_child(args) -> None:
     from train_utils.normalization import normalize_camera_extrinsics_and_points_batch
 
     torch.manual_seed(0)
-    model = build_reference(checkout, Path(args.weights))
+    device = args.device
+    model = build_reference(checkout, Path(args.weights)).to(device)
     if args.setting == "frozen":
         frozen = ["*aggregator*"]
     elif args.setting == "last4":
@@ -172,25 +190,32 @@ def reference_child(args) -> None:
                                {"module_name": ["camera"], "max_norm": 1.0, "norm_type": 2}])
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=5e-5, weight_decay=0.05)
+    # Its trainer's amp (default.yaml: bf16) is torch.cuda.amp: on for CUDA, a no-op on the CPU.
+    cuda = device == "cuda"
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=cuda)
+    scaler = torch.amp.GradScaler("cuda", enabled=cuda)
     model.train()
     clipper.setup_clipping(model)
-    meter = Meter()
+    meter = Meter(device)
     for step in range(args.steps):
-        batch = reference_batch(args.S, args.size)
+        batch = {k: v.to(device) for k, v in reference_batch(args.S, args.size).items()}
         optimizer.zero_grad(set_to_none=True)  # as the trainer does first: the step's gradients are its own
         meter.start()
         e, cp, wp, d = normalize_camera_extrinsics_and_points_batch(
             extrinsics=batch["extrinsics"], cam_points=batch["cam_points"], world_points=batch["world_points"],
             depths=batch["depths"], point_masks=batch["point_masks"])
         batch.update(extrinsics=e, cam_points=cp, world_points=wp, depths=d)
-        loss = loss_fn(model(images=batch["images"]), batch)["objective"]
+        with autocast:
+            loss = loss_fn(model(images=batch["images"]), batch)["objective"]
         if not torch.isfinite(loss):
             raise RuntimeError(f"reference step {step}: loss {loss.item()}")
         meter.mark("forward")
-        loss.backward()
+        scaler.scale(loss).backward()
         meter.mark("backward")
+        scaler.unscale_(optimizer)
         clipper(model=model)
-        optimizer.step()
+        scaler.step(optimizer)
+        scaler.update()
         meter.stop()
     meter.report(sum(p.numel() for p in params))
 
@@ -200,7 +225,8 @@ def ours_argv(args) -> list[str]:
     backbone = "--model.init_args.backbone.init_args"
     argv = ["fit", "geometry", str(REPO / "configs/paper/geometry-finetune.yaml"),
             f"{backbone}.weights={args.weights}",
-            "--trainer.accelerator=cpu", "--trainer.devices=1", "--trainer.precision=32-true",
+            *(["--trainer.accelerator=gpu", "--trainer.devices=1"] if args.device == "cuda" else
+              ["--trainer.accelerator=cpu", "--trainer.devices=1", "--trainer.precision=32-true"]),
             f"--trainer.max_steps={args.steps}", "--trainer.limit_val_batches=0", "--trainer.num_sanity_val_steps=0",
             "--trainer.val_check_interval=null", "--trainer.check_val_every_n_epoch=null",
             "--trainer.enable_checkpointing=false", "--trainer.logger=false", "--trainer.enable_progress_bar=false",
@@ -223,7 +249,7 @@ def ours_argv(args) -> list[str]:
 def ours_child(args) -> None:
     import lightning.pytorch as L
 
-    meter = Meter()
+    meter = Meter(args.device)
 
     class StepCallback(L.Callback):
         def on_train_batch_start(self, trainer, module, batch, batch_idx):
@@ -254,11 +280,27 @@ def ours_child(args) -> None:
 def run_child(args, side: str, setting: str, S: int, size: int, run_dir: Path) -> dict:
     cmd = [sys.executable, __file__, "--child", side, "--setting", setting, "--S", str(S), "--size", str(size),
            "--reference", str(args.reference), "--weights", str(args.weights), "--steps", str(args.steps),
-           "--run-dir", str(run_dir)] + [f"--ours-flag={f}" for f in args.ours_flag]
+           "--run-dir", str(run_dir), "--device", args.device] + [f"--ours-flag={f}" for f in args.ours_flag]
     proc = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, **CHILD_ENV})
     if proc.returncode != 0:
         raise RuntimeError(f"{side} {setting} S={S} {size}px failed:\n{proc.stderr[-4000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def measure(args, setting: str, size: int, S: int, tmp: Path) -> dict:
+    """One row: per side, the median step time (s), the first round's peak above weights + moments (GiB), trainable
+    parameters and peaks per phase. ``args``: this script's options (reference, weights, steps, rounds, only,
+    device, ours_flag)."""
+    sides = [args.only] if args.only else (["ours"] if setting == "lora" else ["reference", "ours"])
+    rounds = []
+    for k in range(args.rounds):
+        order = sides if k % 2 == 0 else sides[::-1]
+        rounds.append({side: run_child(args, side, setting, S, size, tmp / f"run{k}") for side in order})
+    return {"setting": setting, "size": size, "S": S,
+            "time_s": {side: statistics.median(r[side]["time_s"] for r in rounds) for side in sides},
+            "above_gib": {side: rounds[0][side]["above"] / 2 ** 30 for side in sides},
+            "trainable": {side: rounds[0][side]["trainable"] for side in sides},
+            "phases": {side: rounds[0][side]["phases"] for side in sides}}
 
 
 def main() -> None:
@@ -271,6 +313,9 @@ def main() -> None:
     p.add_argument("--size", type=int, nargs="+", default=[224], help="square image side, a multiple of 14")
     p.add_argument("--steps", type=int, default=2, help="steps per process (>= 2: the first is not measured)")
     p.add_argument("--rounds", type=int, default=1, help="fresh-process pairs, order flipped each round")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"],
+                   help="cuda: both sides in bf16 autocast, as the reference trainer's default.yaml and the preset's "
+                        "precision (bf16-mixed) have it; memory from PyTorch's allocator")
     p.add_argument("--only", choices=["ours", "reference"])
     p.add_argument("--phases", action="store_true",
                    help="also print each side's peak as of the end of the forward (loss included) and the backward")
@@ -300,38 +345,32 @@ def main() -> None:
         if not args.weights.exists():
             print(f"# writing seeded random VGGT-1B weights to {args.weights}", flush=True)
             make_weights(args.weights)
-    gib = 2 ** 30
-    print(f"# VGGT-1B training step on the CPU, {torch.get_num_threads()} threads, float32; time: median of steps "
-          f"2..{args.steps}{f', median over {args.rounds} rounds' if args.rounds > 1 else ''}; memory: peak RSS "
-          "above the step's start (weights + AdamW moments), GiB, first round")
+    where = (f"CUDA ({torch.cuda.get_device_name()}), bf16 autocast" if args.device == "cuda" else
+             f"the CPU, {torch.get_num_threads()} threads, float32")
+    print(f"# VGGT-1B training step on {where}; time: median of steps "
+          f"2..{args.steps}{f', median over {args.rounds} rounds' if args.rounds > 1 else ''}; memory: peak "
+          f"{'allocated' if args.device == 'cuda' else 'RSS'} above the step's start (weights + AdamW moments), GiB, "
+          "first round")
     print(f"{'setting':>7} {'px':>4} {'S':>3} | {'ref s':>7} {'ours s':>7} {'ratio':>6} | {'ref GiB':>7} "
           f"{'ours GiB':>8} {'ratio':>6} | trainable ref / ours")
     with tempfile.TemporaryDirectory() as tmp:
         for setting in args.settings:
-            sides = [args.only] if args.only else (["ours"] if setting == "lora" else ["reference", "ours"])
             for size in args.size:
                 for S in args.frames:
-                    rounds = []
-                    for k in range(args.rounds):
-                        order = sides if k % 2 == 0 else sides[::-1]
-                        rounds.append({side: run_child(args, side, setting, S, size, Path(tmp) / f"run{k}")
-                                       for side in order})
-                    t = {side: statistics.median(r[side]["time_s"] for r in rounds) for side in sides}
-                    m = {side: rounds[0][side]["above"] / gib for side in sides}
-                    n = {side: rounds[0][side]["trainable"] for side in sides}
+                    row = measure(args, setting, size, S, Path(tmp))
+                    t, m, n = row["time_s"], row["above_gib"], row["trainable"]
                     if args.phases:
                         print("#   peak so far, GiB: " + "; ".join(
-                            f"{side} " + ", ".join(f"{k} {v:.2f}" for k, v in rounds[0][side]["phases"].items())
-                            for side in sides))
-                    if len(sides) == 1:
-                        (side,) = sides
+                            f"{side} " + ", ".join(f"{k} {v:.2f}" for k, v in phases.items())
+                            for side, phases in row["phases"].items()))
+                    if len(t) == 1:
+                        (side,) = t
                         print(f"{setting:>7} {size:>4} {S:>3} | {side}: {t[side]:.2f} s, {m[side]:.2f} GiB above, "
                               f"{n[side]:,} trainable", flush=True)
                         continue
                     print(f"{setting:>7} {size:>4} {S:>3} | {t['reference']:7.2f} {t['ours']:7.2f} "
                           f"{t['ours'] / t['reference']:6.3f} | {m['reference']:7.2f} {m['ours']:8.2f} "
                           f"{m['ours'] / m['reference']:6.3f} | {n['reference']:,} / {n['ours']:,}", flush=True)
-
 
 if __name__ == "__main__":
     main()
