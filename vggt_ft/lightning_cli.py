@@ -33,6 +33,7 @@ from lightning.pytorch import LightningDataModule
 from jsonargparse import ArgumentError
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
+import vggt_ft.sharding  # noqa: F401  (registers --trainer.strategy=fsdp2)
 from vggt_ft.checkpoint_trust import (checkpoint_model_config, machine_settings, refuse_new_imports, registered_task,
                                      restore_machine_settings)
 from vggt_ft.checkpointing import (CheckpointError, check_task_matches, load_checkpoint_file, resolve_class,

@@ -268,6 +268,27 @@ class TaskModule(L.LightningModule):
                 for path in remove_stale_temporaries(folder):
                     rank_zero_warn(f"removed {path}, left by a writer that was killed mid-write")
 
+    def task_class(self) -> type:
+        """This task's class, also once FSDP2 has sharded it (``fully_shard`` swaps in ``FSDP<Task>(FSDPModule,
+        Task)``, a class of torch's making): what checkpoints record and compare."""
+        cls = type(self)
+        while cls.__module__.startswith("torch.distributed."):
+            cls = cls.__bases__[-1]
+        return cls
+
+    def configure_model(self) -> None:
+        """Under Lightning's ``ModelParallelStrategy``: FSDP2 sharding of this task (see :mod:`vggt_ft.sharding`)."""
+        trainer = self._trainer
+        if trainer is None or getattr(self, "_sharded", False):
+            return
+        from lightning.pytorch.strategies import ModelParallelStrategy
+
+        if isinstance(trainer.strategy, ModelParallelStrategy):
+            from vggt_ft.sharding import shard_task
+
+            shard_task(self, trainer.strategy.device_mesh["data_parallel"])
+            self._sharded = True
+
     def on_fit_start(self) -> None:
         self._clip_params = self._clip_groups()  # checked now so a typo fails before the first step
 
@@ -317,13 +338,13 @@ class TaskModule(L.LightningModule):
             checkpoint[SLIM_KEY] = record
         checkpoint["vggt_ft_counters"] = {"nonfinite_total": self.nonfinite_total,
                                           "nonfinite_in_row": self.nonfinite_in_row}
-        checkpoint[TASK_KEY] = {"class": task_class_path(type(self)), "recipe": list(self.recipe)}
+        checkpoint[TASK_KEY] = {"class": task_class_path(self.task_class()), "recipe": list(self.recipe)}
 
     def on_load_checkpoint(self, checkpoint: dict) -> None:
         trainer = self._trainer
         source = str((getattr(trainer, "ckpt_path", None) if trainer is not None else None) or loading_source.get()
                      or "checkpoint")
-        check_task_matches(checkpoint, type(self), source)
+        check_task_matches(checkpoint, self.task_class(), source)
         if trainer is not None and trainer.state.fn == "fit":  # only fit restores (and later removes) those paths
             confine_callback_paths(checkpoint, trainer.callbacks, source)
         fill_slim_state_dict(checkpoint, self.backbone, source=source)

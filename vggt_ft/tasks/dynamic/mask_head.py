@@ -50,9 +50,11 @@ class DynamicMaskHead(nn.Module):
         hidden = hidden or max(dim // 2, 16)
         self.norm = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, 1))
-        # Only built when it is used: DDP refuses parameters that never receive a gradient.
-        self.strength = nn.Parameter(torch.zeros(())) if self.bias_blocks else None
+        # Only built when it is used: DDP refuses parameters that never receive a gradient. Shape [1], not a
+        # scalar: FSDP2 shards no 0-d parameter (checkpoints holding a scalar still load).
+        self.strength = nn.Parameter(torch.zeros(1)) if self.bias_blocks else None
         self._logits: Tensor | None = None
+        self.register_load_state_dict_pre_hook(_scalar_strength_as_vector)
 
     def global_bias(self, block: int, tokens: Tensor) -> Tensor | None:
         """The aggregator's hook (see :meth:`~vggt_ft.backbone.aggregator.Aggregator.forward_tokens`): predicts the
@@ -74,3 +76,10 @@ class DynamicMaskHead(nn.Module):
         B, S, _ = logits.shape
         grid = logits.reshape(B * S, 1, *grid_hw)
         return F.interpolate(grid, size=image_hw, mode="bilinear", align_corners=False).reshape(B, S, *image_hw)
+
+
+def _scalar_strength_as_vector(module, state_dict, prefix, *_) -> None:
+    """Checkpoints written before ``strength`` became ``[1]`` hold it as a 0-d tensor."""
+    key = prefix + "strength"
+    if key in state_dict and state_dict[key].dim() == 0:
+        state_dict[key] = state_dict[key].reshape(1)

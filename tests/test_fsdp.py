@@ -1,0 +1,114 @@
+"""FSDP2 (``--trainer.strategy=fsdp2``, :mod:`vggt_ft.sharding`) under 2 CPU processes (gloo): it trains as DDP does,
+each rank holding half of the parameters and optimiser moments, and its checkpoint is one file that exports and
+loads like any other.
+
+Parametrized over ``recipes/*.yaml``: every task trains under it; the geometry recipe is compared with DDP.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import lightning.pytorch as L
+import pytest
+import torch
+
+from test_ddp import _run
+from test_recipes import PHASES, RECIPES, fast_overrides
+
+GEOMETRY = next(r for r in RECIPES if r.stem == "geometry")
+
+
+class ShardProbe(L.Callback):
+    """Writes, per rank, the parameter and AdamW moment elements it holds (local shards) against the totals."""
+
+    def on_train_end(self, trainer, module):
+        def local(t):
+            return t.to_local().numel() if hasattr(t, "to_local") else t.numel()
+
+        moments = [v for state in trainer.optimizers[0].state.values() for k, v in state.items()
+                   if k in ("exp_avg", "exp_avg_sq")]
+        report = {"params_local": sum(local(p) for p in module.parameters()),
+                  "params_total": sum(p.numel() for p in module.parameters()),
+                  "moments_local": sum(local(v) for v in moments), "moments_total": sum(v.numel() for v in moments)}
+        folder = Path(trainer.default_root_dir)
+        (folder / f"shards-rank{trainer.global_rank}.json").write_text(json.dumps(report))
+
+
+def _train_losses(run: Path) -> list[float]:
+    rows = [r for f in sorted(run.glob("csv/version_*/metrics.csv")) for r in csv.DictReader(f.open())]
+    return [float(r["train/loss"]) for r in rows if r.get("train/loss")]
+
+
+def _fit(recipe: Path, folder: Path, strategy: str, cwd: Path, extra: dict | None = None):
+    overrides = fast_overrides(folder, steps=3, extra={**PHASES.get(recipe.stem, {}), **(extra or {})})
+    return _run(["fit", str(recipe), overrides, f"--trainer.strategy={strategy}", "--trainer.devices=2",
+                 "--trainer.accelerator=cpu"], cwd=cwd)
+
+
+def test_fsdp2_trains_as_ddp_does_with_half_the_state_per_rank_and_one_checkpoint_file(tmp_path):
+    probe = {"trainer.callbacks": [
+        {"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+         "init_args": {"dirpath": str(tmp_path / "fsdp" / "run" / "checkpoints"), "save_last": True}},
+        {"class_path": "test_fsdp.ShardProbe"}]}
+    fsdp = _fit(GEOMETRY, tmp_path / "fsdp", "fsdp2", tmp_path, probe)
+    assert fsdp.returncode == 0, fsdp.stderr[-3000:]
+    ddp = _fit(GEOMETRY, tmp_path / "ddp", "ddp", tmp_path)
+    assert ddp.returncode == 0, ddp.stderr[-3000:]
+
+    # Same data per rank, gradients averaged alike: the losses of every step and the weights after them agree
+    # to float rounding (reduce-scatter and all-reduce sum in other orders).
+    sharded, replicated = _train_losses(tmp_path / "fsdp" / "run"), _train_losses(tmp_path / "ddp" / "run")
+    assert len(sharded) == len(replicated) == 3
+    torch.testing.assert_close(torch.tensor(sharded), torch.tensor(replicated), rtol=1e-5, atol=1e-6)
+    checkpoint = tmp_path / "fsdp" / "run" / "checkpoints" / "last.ckpt"
+    assert checkpoint.is_file(), "FSDP2's checkpoint is one file (gathered on rank 0), not a folder of shards"
+    a = torch.load(checkpoint, map_location="cpu", weights_only=False)["state_dict"]
+    b = torch.load(tmp_path / "ddp" / "run" / "checkpoints" / "last.ckpt", map_location="cpu",
+                   weights_only=False)["state_dict"]
+    assert a.keys() == b.keys() and len(a) > 100
+    for key in a:
+        assert not hasattr(a[key], "to_local"), f"{key} was saved as a shard"
+        torch.testing.assert_close(a[key], b[key], rtol=1e-4, atol=1e-6, msg=key)
+
+    # Each rank holds about half of every parameter and AdamW moment (shards are padded to equal sizes).
+    for rank in (0, 1):
+        held = json.loads((tmp_path / "fsdp" / "run" / f"shards-rank{rank}.json").read_text())
+        for kind in ("params", "moments"):
+            share = held[f"{kind}_local"] / held[f"{kind}_total"]
+            assert 0.45 < share < 0.55, (rank, kind, held)
+
+    # The gathered checkpoint exports to reference-named weights as DDP's does (slim checkpoints included: the
+    # tensors a checkpoint leaves out come from the weights it names).
+    from safetensors.torch import load_file
+
+    exports = {}
+    for run in ("fsdp", "ddp"):
+        out = tmp_path / "export" / f"{run}.safetensors"
+        exported = _run(["export", str(tmp_path / run / "run" / "checkpoints" / "last.ckpt"), "--out", str(out)],
+                        cwd=tmp_path)
+        assert exported.returncode == 0, exported.stderr[-3000:]
+        exports[run] = load_file(str(out))
+    assert exports["fsdp"].keys() == exports["ddp"].keys() and len(exports["fsdp"]) > 100
+    for key, value in exports["fsdp"].items():
+        torch.testing.assert_close(value, exports["ddp"][key], rtol=1e-4, atol=1e-6, msg=key)
+
+
+@pytest.mark.parametrize("recipe", [r for r in RECIPES if r.stem != "geometry"], ids=lambda p: p.stem)
+def test_recipe_trains_under_fsdp2(recipe, tmp_path):
+    done = _fit(recipe, tmp_path / "fsdp", "fsdp2", tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    losses = _train_losses(tmp_path / "fsdp" / "run")
+    assert len(losses) == 3 and all(torch.isfinite(torch.tensor(losses))), losses
+    assert (tmp_path / "fsdp" / "run" / "checkpoints" / "last.ckpt").is_file()
+
+
+def test_fsdp2_strategy_refuses_what_it_does_not_do():
+    from vggt_ft.sharding import FSDP2Strategy
+
+    with pytest.raises(ValueError, match="unpickles"):
+        FSDP2Strategy(save_distributed_checkpoint=True)
+    with pytest.raises(ValueError, match="tensor parallelism"):
+        FSDP2Strategy(tensor_parallel_size=2)
