@@ -49,9 +49,8 @@ class VGGT(nn.Module):
         """Recompute in backward what is kept for it otherwise: each aggregator block, each DPT head's frame chunk
         (the heads' full-resolution maps, which outgrow the heads' gradients from a few frames on)."""
         self.aggregator.set_grad_checkpointing(enable)
-        for head in (self.depth_head, self.point_head, self.track_head and self.track_head.feature_extractor):
-            if head is not None:
-                head.grad_checkpointing = enable
+        for head in self._dpt_heads():
+            head.grad_checkpointing = enable
 
     def no_weight_decay(self) -> set[str]:
         names = {f"aggregator.{n}" for n in self.aggregator.no_weight_decay()}
@@ -77,9 +76,13 @@ class VGGT(nn.Module):
 
     def set_frames_chunk_size(self, size: int | None) -> None:
         """Frames per DPT chunk (``None``: all at once); bounds head memory in the number of frames."""
-        for head in (self.depth_head, self.point_head, self.track_head and self.track_head.feature_extractor):
-            if head is not None:
-                head.frames_chunk_size = size
+        for head in self._dpt_heads():
+            head.frames_chunk_size = size
+
+    def _dpt_heads(self) -> list[DPTHead]:
+        """The DPT heads built: depth, point, and the track head's feature extractor."""
+        heads = (self.depth_head, self.point_head, self.track_head and self.track_head.feature_extractor)
+        return [head for head in heads if head is not None]
 
     def required_layers(self, with_track: bool = True) -> list[int]:
         """Aggregated layers the enabled heads read (the camera head reads the last one)."""

@@ -279,7 +279,7 @@ class TaskModule(L.LightningModule):
     def configure_model(self) -> None:
         """Under Lightning's ``ModelParallelStrategy``: FSDP2 sharding of this task (see :mod:`vggt_ft.sharding`)."""
         trainer = self._trainer
-        if trainer is None or getattr(self, "_sharded", False):
+        if trainer is None or type(self) is not self.task_class():  # no trainer, or sharded already
             return
         from lightning.pytorch.strategies import ModelParallelStrategy
 
@@ -287,7 +287,6 @@ class TaskModule(L.LightningModule):
             from vggt_ft.sharding import shard_task
 
             shard_task(self, trainer.strategy.device_mesh["data_parallel"])
-            self._sharded = True
 
     def on_fit_start(self) -> None:
         self._clip_params = self._clip_groups()  # checked now so a typo fails before the first step
