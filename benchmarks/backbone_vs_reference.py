@@ -84,9 +84,10 @@ def reset_peak_rss() -> None:
     Path("/proc/self/clear_refs").write_text("5")  # Linux >= 4.0: VmHWM := VmRSS
 
 
-def load_reference(checkout: Path, weights: Path, device: str) -> torch.nn.Module:
-    sys.path.insert(0, str(checkout))
-    from safetensors.torch import load_file
+def build_reference(checkout: Path, device: str = "cpu", **heads) -> torch.nn.Module:
+    """The reference's ``VGGT(**heads)`` from ``checkout``, its parameters left uninitialised (weights follow)."""
+    if str(checkout) not in sys.path:
+        sys.path.insert(0, str(checkout))
     from vggt.models.vggt import VGGT as RefVGGT
 
     # Its constructor calls .item() (so no meta device): build it with the random initialisers switched off.
@@ -96,10 +97,16 @@ def load_reference(checkout: Path, weights: Path, device: str) -> torch.nn.Modul
         setattr(torch.nn.init, name, lambda tensor, *a, **k: tensor)
     try:
         with torch.device(device):
-            model = RefVGGT(enable_track=False)
+            return RefVGGT(**heads)
     finally:
         for name, fn in skipped.items():
             setattr(torch.nn.init, name, fn)
+
+
+def load_reference(checkout: Path, weights: Path, device: str) -> torch.nn.Module:
+    from safetensors.torch import load_file
+
+    model = build_reference(checkout, device, enable_track=False)
     state = load_file(str(weights), device=device)
     model.load_state_dict(state, strict=True)
     del state

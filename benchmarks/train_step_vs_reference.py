@@ -50,6 +50,9 @@ from pathlib import Path
 import torch
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+import backbone_vs_reference as bvr  # noqa: E402  (its weights, reference builder and memory readers)
+
 REPO = HERE.parent
 SETTINGS = ("frozen", "last4", "lora")
 LAST_K = 4
@@ -59,13 +62,6 @@ CHILD_ENV = {"MALLOC_MMAP_THRESHOLD_": str(1 << 20), "MALLOC_TRIM_THRESHOLD_": s
 
 
 # ----------------------------------------------------------------------------------------------- measuring
-def rss_bytes(field: str = "VmRSS") -> int:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(field + ":"):
-            return int(line.split()[1]) * 1024
-    raise RuntimeError(f"/proc/self/status has no {field}")
-
-
 class Meter:
     """Brackets one training step: ``start()`` before the forward, ``stop()`` after the optimiser step.
 
@@ -77,10 +73,10 @@ class Meter:
         self._libc = None if self.cuda else ctypes.CDLL("libc.so.6")
 
     def _now(self) -> int:
-        return torch.cuda.memory_allocated() if self.cuda else rss_bytes()
+        return torch.cuda.memory_allocated() if self.cuda else bvr.rss_bytes("VmRSS")
 
     def _peak(self) -> int:
-        return torch.cuda.max_memory_allocated() if self.cuda else rss_bytes("VmHWM")
+        return torch.cuda.max_memory_allocated() if self.cuda else bvr.rss_bytes("VmHWM")
 
     def start(self) -> None:
         if self.cuda:
@@ -90,7 +86,7 @@ class Meter:
         else:
             self._libc.malloc_trim(0)
             self._base = self._now()
-            Path("/proc/self/clear_refs").write_text("5")  # Linux >= 4.0: VmHWM := VmRSS
+            bvr.reset_peak_rss()
         self._phases: dict[str, float] = {}
         self._t0 = time.perf_counter()
 
@@ -139,18 +135,9 @@ def reference_batch(S: int, size: int) -> dict[str, torch.Tensor]:
 
 def build_reference(checkout: Path, weights: Path):
     from safetensors.torch import load_file
-    from vggt.models.vggt import VGGT as RefVGGT
 
-    # Its constructor calls .item() (so no meta device): build it with the random initialisers switched off.
-    skipped = {name: getattr(torch.nn.init, name) for name in
-               ("kaiming_uniform_", "uniform_", "normal_", "trunc_normal_", "zeros_", "ones_", "constant_")}
-    for name in skipped:
-        setattr(torch.nn.init, name, lambda tensor, *a, **k: tensor)
-    try:
-        model = RefVGGT(enable_camera=True, enable_depth=True, enable_point=False, enable_track=False)
-    finally:
-        for name, fn in skipped.items():
-            setattr(torch.nn.init, name, fn)
+    model = bvr.build_reference(checkout, enable_camera=True, enable_depth=True, enable_point=False,
+                                enable_track=False)
     own = model.state_dict()
     state = {k: v for k, v in load_file(str(weights)).items() if k in own}
     missing = sorted(set(own) - set(state))
@@ -337,14 +324,11 @@ def main() -> None:
     bad = [s for s in args.size if s % 14]
     if bad:
         p.error(f"--size {bad}: VGGT takes sides that are multiples of its patch size, 14")
-    sys.path.insert(0, str(HERE))
-    from backbone_vs_reference import default_weights, make_weights
-
     if args.weights is None:
-        args.weights = default_weights()
+        args.weights = bvr.default_weights()
         if not args.weights.exists():
             print(f"# writing seeded random VGGT-1B weights to {args.weights}", flush=True)
-            make_weights(args.weights)
+            bvr.make_weights(args.weights)
     where = (f"CUDA ({torch.cuda.get_device_name()}), bf16 autocast" if args.device == "cuda" else
              f"the CPU, {torch.get_num_threads()} threads, float32")
     print(f"# VGGT-1B training step on {where}; time: median of steps "
