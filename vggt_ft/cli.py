@@ -43,6 +43,8 @@ def infer(args: argparse.Namespace) -> int:
         raise ValueError(f"--size must be a positive multiple of 14 (the patch size), got {args.size}")
     if not 0 <= args.conf_percentile < 100:
         raise ValueError(f"--conf-percentile must be in [0, 100), got {args.conf_percentile}")
+    if not 0 <= args.merge_ratio <= 1:
+        raise ValueError(f"--merge-ratio must be in [0, 1] (the share of mergeable tokens merged), got {args.merge_ratio}")
     outputs = SceneOutputs(ply=args.ply, cameras=args.cameras, glb=args.glb, maps=args.maps,
                            conf_percentile=args.conf_percentile, max_points=args.max_points)
     scenes = infer_scenes(args.images, args.out)
@@ -61,6 +63,10 @@ def infer(args: argparse.Namespace) -> int:
               file=sys.stderr)
         model = VGGT(args.config, enable_track=False)
     model = model.to(args.device).eval()
+    if args.merge_ratio > 0:
+        from vggt_ft.backbone import TokenMerging
+
+        model.set_token_merging(TokenMerging(args.merge_ratio))
     for i, (folder, name, inputs) in enumerate(scenes):
         images, files, maps = first if i == 0 else load_and_preprocess_images(inputs, mode=args.mode,
                                                                                target_size=args.size, return_maps=True)
@@ -70,7 +76,8 @@ def infer(args: argparse.Namespace) -> int:
         with torch.no_grad(), layer_progress(model, label):
             out = model(images.to(args.device))
         check_finite_outputs(out, name, args.weights)
-        written = write_inference(folder, name, images, out, outputs, args.points, files=files, maps=maps)
+        written = write_inference(folder, name, images, out, outputs, args.points, files=files, maps=maps,
+                                  merge_ratio=args.merge_ratio)
         print_written(written)
         print(f"open it in the browser: vggt-ft view {folder / (name + '.npz')}")
         if args.colmap is not None:
@@ -216,13 +223,14 @@ def check_outputs_outside_inputs(scenes: list[tuple[Path, str, object]], inputs:
 
 
 def write_inference(folder: Path, name: str, images: torch.Tensor, out: dict, outputs,
-                    points_from: str = "depth", files: list[Path] | None = None, maps: list | None = None) -> list[Path]:
+                    points_from: str = "depth", files: list[Path] | None = None, maps: list | None = None,
+                    merge_ratio: float = 0.0) -> list[Path]:
     """One scene's ``vggt-ft infer`` files (:class:`~vggt_ft.scene_outputs.SceneOutputs`): ``<name>.npz`` with
     ``images [S, 3, H, W]`` (the model's input, [0, 1]), ``extrinsics [S, 3, 4]`` (OpenCV camera-from-world,
     frame 0's camera), ``intrinsics [S, 3, 3]``, ``pose_enc [S, 9]``, ``depth [S, H, W, 1]``, ``depth_conf``,
     ``world_points [S, H, W, 3]``, ``world_points_conf``, and where given ``image_paths [S]`` (the photos, absolute)
-    and ``pixel_maps [S, 6]`` (:meth:`~vggt_ft.backbone.PixelMap.as_array`: each photo's pixels -> the input's);
-    the point cloud from depth and cameras (or the point
+    and ``pixel_maps [S, 6]`` (:meth:`~vggt_ft.backbone.PixelMap.as_array`: each photo's pixels -> the input's),
+    and ``token_merge_ratio`` (a scalar) when the predictions come from merged global attention; the point cloud from depth and cameras (or the point
     map), frusta, GLB and depth / confidence PNGs beside it."""
     from vggt_ft.backbone import pose_encoding_to_extri_intri
     from vggt_ft.scene_outputs import depth_points, images_to_uint8
@@ -241,6 +249,8 @@ def write_inference(folder: Path, name: str, images: torch.Tensor, out: dict, ou
     if files is not None and maps is not None:
         arrays["image_paths"] = np.array([str(Path(f).resolve()) for f in files])
         arrays["pixel_maps"] = np.stack([m.as_array() for m in maps])
+    if merge_ratio > 0:
+        arrays["token_merge_ratio"] = np.array(merge_ratio, dtype=np.float32)
     if points_from == "depth":
         points = depth_points(arrays["depth"], arrays["extrinsics"], arrays["intrinsics"])
         conf = arrays["depth_conf"]
@@ -337,6 +347,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cap on the point cloud's size, drawn uniformly ('none': no cap)")
     p.add_argument("--points", default="depth", choices=["depth", "point_map"],
                    help="the cloud from depth unprojected with the predicted cameras (default) or the point head")
+    p.add_argument("--merge-ratio", type=float, default=0.0,
+                   help="FastVGGT token merging in global attention for long sequences: the share in [0, 1] of "
+                        "non-reference frames' mergeable patch tokens merged (1: FastVGGT's setting; default 0: exact "
+                        "attention); written to the npz as token_merge_ratio")
     for flag, what in (("ply", "the point cloud PLY"), ("cameras", "the camera frusta PLY"), ("glb", "the GLB"),
                        ("maps", "the depth / confidence PNGs")):
         p.add_argument(f"--{flag}", action=argparse.BooleanOptionalAction, default=True, help=f"write {what}")

@@ -29,6 +29,8 @@ What downstream code consumes:
 - ``model.aggregator.embed_images`` + ``forward_tokens``: replace some frames' patch tokens with your own.
 - ``VGGTBackbone(images, global_bias=fn)``: ``fn(global block, tokens [B, S, P, C]) -> [B, S, P] or None``, an
   additive bias on the attention every query pays each token in that global block (the dynamic task's mask head).
+- ``model.set_token_merging(TokenMerging(ratio=...))``: FastVGGT's training-free token merging in global attention
+  for long sequences (inference only; exact attention is the default).
 - ``DPTHead(..., feature_only=True)``: dense feature maps ``[B, S, C, H/r, W/r]`` from chosen layers.
 """
 
@@ -42,10 +44,11 @@ from vggt_ft.cameras import (
 from .images import PixelMap, load_and_preprocess_images
 from .model import VGGT
 from .module import VGGTBackbone
+from .token_merging import TokenMerging
 from .weights import CheckpointMismatchError, load_into, read_state_dict, resolve_weights
 
 __all__ = [
     "VGGT", "VGGTBackbone", "VGGTConfig", "Aggregator", "available_presets", "CheckpointMismatchError", "load_into",
     "read_state_dict", "resolve_weights", "PixelMap", "load_and_preprocess_images", "extri_intri_to_pose_encoding",
-    "pose_encoding_to_extri_intri", "depth_to_world_points",
+    "pose_encoding_to_extri_intri", "depth_to_world_points", "TokenMerging",
 ]

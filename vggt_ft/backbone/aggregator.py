@@ -16,6 +16,7 @@ from torch.utils.checkpoint import checkpoint
 from .config import VGGTConfig
 from .layers import Block, RopeTables, rope_tables
 from .patch_embed import build_patch_embed
+from .token_merging import MergeLayout, TokenMerging
 
 # (global block index, tokens [B, S, P, C]) -> additive key bias [B, S, P], or None for no bias.
 GlobalBias = Callable[[int, Tensor], "Tensor | None"]
@@ -44,6 +45,7 @@ class Aggregator(nn.Module):
         self.head_dim = c.embed_dim // c.num_heads
         self.patch_start_idx = 1 + c.num_register_tokens
         self.grad_checkpointing = False
+        self.token_merging: TokenMerging | None = None
 
         self.patch_embed = build_patch_embed(c.patch_embed, c.img_size, c.patch_size)
         make = lambda: Block(c.embed_dim, c.num_heads, c.mlp_ratio, init_values=c.init_values, qk_norm=c.qk_norm)  # noqa: E731
@@ -59,6 +61,14 @@ class Aggregator(nn.Module):
         self.grad_checkpointing = enable
         if hasattr(self.patch_embed, "grad_checkpointing"):
             self.patch_embed.grad_checkpointing = enable
+
+    def set_token_merging(self, merging: TokenMerging | None) -> None:
+        """Merge tokens in global attention (:mod:`.token_merging`; inference only), or ``None``: exact (default).
+        A ratio of 0 merges nothing and is the exact path itself."""
+        if merging is not None and merging.start_block >= self.depth:
+            raise ValueError(f"token merging start_block={merging.start_block}, but there are only {self.depth} "
+                             f"global blocks (0..{self.depth - 1})")
+        self.token_merging = merging if merging is not None and merging.ratio > 0 else None
 
     def no_weight_decay(self) -> set[str]:
         names = {"camera_token", "register_token"}
@@ -119,6 +129,12 @@ class Aggregator(nn.Module):
         tokens = torch.cat([special.to(patch_tokens.dtype), patch_tokens], dim=2)  # [B, S, P, C]
         P = tokens.shape[2]
         rope = self._rope(gh, gw, tokens.device) if self.rope_freq > 0 else None
+        layout = None
+        if self.token_merging is not None:
+            if torch.is_grad_enabled():
+                raise RuntimeError("token merging is an inference option (training-free, FastVGGT): run the model "
+                                   "under torch.no_grad() or torch.inference_mode(), or set_token_merging(None) to train")
+            layout = self.token_merging.layout(S, self.patch_start_idx, grid_hw, tokens.device)
 
         outputs: dict[int, Tensor] = {}
         frame_idx = global_idx = 0
@@ -139,7 +155,8 @@ class Aggregator(nn.Module):
                     if kind == "global" and global_bias is not None:
                         key_bias = global_bias(i, x.reshape(B, S, P, C))
                         bias = None if key_bias is None else key_bias.reshape(B, S * P)
-                    x = self._run_block(blocks[i], x, r, bias)
+                    merge = layout if kind == "global" and layout and i >= layout.merging.start_block else None
+                    x = self._run_block(blocks[i], x, r, bias, merge)
                     states[kind].append(x.reshape(B, S, P, C))
                 tokens = states[kind][-1]
             first_layer = frame_idx - self.aa_block_size
@@ -148,10 +165,11 @@ class Aggregator(nn.Module):
                     outputs[first_layer + j] = torch.cat([states["frame"][j], states["global"][j]], dim=-1)
         return outputs, self.patch_start_idx
 
-    def _run_block(self, block: Block, x: Tensor, rope: RopeTables | None, bias: Tensor | None = None) -> Tensor:
+    def _run_block(self, block: Block, x: Tensor, rope: RopeTables | None, bias: Tensor | None = None,
+                   merge: MergeLayout | None = None) -> Tensor:
         if self.grad_checkpointing and torch.is_grad_enabled():
             return checkpoint(block, x, rope, bias, use_reentrant=False)
-        return block(x, rope, bias)
+        return block(x, rope, bias, merge)
 
     def _rope(self, gh: int, gw: int, device: torch.device) -> RopeTables:
         # Patch (y, x) positions start at 1; the camera and register tokens all sit at position 0.

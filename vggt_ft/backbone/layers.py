@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .token_merging import MergeLayout
+
 
 class Mlp(nn.Module):
     """Two-layer GELU MLP: ``[..., in] -> [..., out]``."""
@@ -144,19 +146,26 @@ class Attention(nn.Module):
         self.k_norm = nn.LayerNorm(self.head_dim) if qk_norm else nn.Identity()
         self.proj = nn.Linear(dim, dim, bias=proj_bias)
 
-    def forward(self, x: Tensor, rope: RopeTables | None = None, key_bias: Tensor | None = None) -> Tensor:
-        """``key_bias``: ``[B, N]`` added to the attention logits of every query towards each key, or ``None``."""
+    def forward(self, x: Tensor, rope: RopeTables | None = None, key_bias: Tensor | None = None,
+                merge: MergeLayout | None = None) -> Tensor:
+        """``key_bias``: ``[B, N]`` added to the attention logits of every query towards each key, or ``None``.
+        ``merge``: attend over merged tokens (:mod:`.token_merging`, inference only), or ``None`` (exact)."""
         B, N, C = x.shape
+        plan = merge.plan(x) if merge is not None else None
         qkv = self.qkv(x).reshape(B, N, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
         q, k, v = qkv.unbind(0)
         q, k = self.q_norm(q), self.k_norm(k)
         if rope is not None:
             q, k = apply_rope(q, rope), apply_rope(k, rope)
+        if plan is not None:
+            q, k, v = plan.merge(q), plan.merge(k), plan.merge(v)
+            key_bias = plan.merge_bias(key_bias)
         if key_bias is None:
             x = F.scaled_dot_product_attention(q, k, v)
         else:
             x = _attention_with_key_bias(q, k, v, key_bias)
-        return self.proj(x.transpose(1, 2).reshape(B, N, C))
+        x = self.proj(x.transpose(1, 2).reshape(B, q.shape[2], C))
+        return x if plan is None else plan.unmerge(x, N)
 
 
 class Block(nn.Module):
@@ -172,13 +181,14 @@ class Block(nn.Module):
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
         self.ls2 = LayerScale(dim, init_values) if init_values else nn.Identity()
 
-    def forward(self, x: Tensor, rope: RopeTables | None = None, key_bias: Tensor | None = None) -> Tensor:
+    def forward(self, x: Tensor, rope: RopeTables | None = None, key_bias: Tensor | None = None,
+                merge: MergeLayout | None = None) -> Tensor:
         if not torch.is_grad_enabled():
             # Without autograd the branch outputs are temporaries: scale and add into them (x + y * g computed as
             # (y * g) + x, the same bits) instead of allocating two more full-size tensors per branch.
-            x = _scale_(self.ls1, self.attn(self.norm1(x), rope, key_bias)).add_(x)
+            x = _scale_(self.ls1, self.attn(self.norm1(x), rope, key_bias, merge)).add_(x)
             return _scale_(self.ls2, self.mlp(self.norm2(x))).add_(x)
-        x = x + self.ls1(self.attn(self.norm1(x), rope, key_bias))
+        x = x + self.ls1(self.attn(self.norm1(x), rope, key_bias, merge))
         return x + self.ls2(self.mlp(self.norm2(x)))
 
 

@@ -15,6 +15,7 @@ from .heads.dpt import DPTHead
 from .heads.track import TrackHead
 from .layers import Block
 from .inputs import check_images, check_query_points
+from .token_merging import TokenMerging
 from .weights import config_for_weights, load_into, read_state_dict, resolve_weights
 
 HEADS = ("camera", "depth", "point", "track")
@@ -78,6 +79,11 @@ class VGGT(nn.Module):
         """Frames per DPT chunk (``None``: all at once); bounds head memory in the number of frames."""
         for head in self._dpt_heads():
             head.frames_chunk_size = size
+
+    def set_token_merging(self, merging: TokenMerging | None) -> None:
+        """Merge similar tokens in global attention (FastVGGT; :class:`~vggt_ft.backbone.token_merging.TokenMerging`),
+        or ``None``: exact attention (the default). Inference only: a forward with autograd on raises."""
+        self.aggregator.set_token_merging(merging)
 
     def _dpt_heads(self) -> list[DPTHead]:
         """The DPT heads built: depth, point, and the track head's feature extractor."""
