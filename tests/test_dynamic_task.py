@@ -25,7 +25,7 @@ from vggt_ft.tasks.dynamic import (
     VideoDepthMetrics,
     dynamic_pixels,
 )
-from vggt_ft.tasks.geometry.losses import regression_loss
+from vggt_ft.supervision.losses import regression_loss
 
 QUIET = dict(logger=False, enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
              accelerator="cpu", devices=1)

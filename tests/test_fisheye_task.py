@@ -185,7 +185,7 @@ class _OracleTeacher(torch.nn.Module):
     def __init__(self, scenes: list[dict]) -> None:
         super().__init__()
         from vggt_ft.cameras import extri_intri_to_pose_encoding
-        from vggt_ft.tasks.geometry.normalize import normalize_scene
+        from vggt_ft.supervision.normalize import normalize_scene
 
         batch = default_collate(scenes)
         target, _ = normalize_scene(batch)

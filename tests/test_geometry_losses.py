@@ -14,8 +14,7 @@ from vggt_ft.cameras import (
     extri_intri_to_pose_encoding,
     world_to_camera,
 )
-from vggt_ft.tasks.geometry.losses import (
-    GeometryLoss,
+from vggt_ft.supervision.losses import (
     aleatoric_loss,
     camera_loss,
     filter_by_quantile,
@@ -24,7 +23,8 @@ from vggt_ft.tasks.geometry.losses import (
     regression_loss,
     track_loss,
 )
-from vggt_ft.tasks.geometry.normalize import normalize_scene
+from vggt_ft.supervision.normalize import normalize_scene
+from vggt_ft.tasks.geometry import GeometryLoss
 
 H = W = 6
 

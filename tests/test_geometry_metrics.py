@@ -9,7 +9,7 @@ import pytest
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from vggt_ft.tasks.geometry.metrics import (
+from vggt_ft.supervision.metrics import (
     CameraPoseAUC,
     DepthMetrics,
     PointMapMetrics,

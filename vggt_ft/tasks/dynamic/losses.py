@@ -1,7 +1,7 @@
 """Losses of the dynamic task: VGGT's camera, depth and point losses on time-varying targets, with St4RTrack-style
 reweighting of moving pixels, and a dynamic-mask loss.
 
-Targets are normalised as the geometry task's (:func:`~vggt_ft.tasks.geometry.normalize.normalize_scene`: frame 0's
+Targets are normalised as every task's (:func:`~vggt_ft.supervision.normalize.normalize_scene`: frame 0's
 camera, unit mean point distance); ``world_points`` of frame ``t`` are where frame ``t``'s pixels are at time ``t``.
 """
 
@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vggt_ft.tasks.geometry.losses import _zero, camera_loss, dense_loss_terms
+from vggt_ft.supervision.losses import camera_loss, dense_loss_terms, zero_loss
 
 __all__ = ["DYNAMIC_RULES", "DynamicLoss", "dynamic_pixels"]
 
@@ -112,7 +112,7 @@ class DynamicLoss(nn.Module):
                 total = total + self.weights["point"] * parts["loss_point"]
             if self.weights["mask"] > 0 and "dynamic_logits" in predictions and "dynamic_mask" not in target:
                 # In the graph all the same: DDP needs every rank to use the mask head on every step.
-                out["loss_mask"] = _zero(predictions["dynamic_logits"])
+                out["loss_mask"] = zero_loss(predictions["dynamic_logits"])
                 total = total + out["loss_mask"]
             elif self.weights["mask"] > 0 and "dynamic_logits" in predictions:
                 known = valid
@@ -125,7 +125,7 @@ class DynamicLoss(nn.Module):
                     pos_weight = ((labels.numel() - positives) / positives).clamp(1.0, self.max_pos_weight)
                     loss = F.binary_cross_entropy_with_logits(logits[known], labels.float(), pos_weight=pos_weight)
                 else:
-                    loss = _zero(logits)
+                    loss = zero_loss(logits)
                 out["loss_mask"] = loss
                 total = total + self.weights["mask"] * loss
         if not isinstance(total, Tensor):

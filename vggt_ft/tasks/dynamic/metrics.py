@@ -20,7 +20,7 @@ from torch import Tensor
 from torchmetrics import Metric
 
 from vggt_ft.cameras import closed_form_inverse_se3, mat_to_quat
-from vggt_ft.tasks.geometry.metrics import umeyama_alignment
+from vggt_ft.supervision.metrics import umeyama_alignment
 
 __all__ = ["MaskMetrics", "RegionPointMetrics", "TrajectoryMetrics", "VideoDepthMetrics", "camera_centres"]
 

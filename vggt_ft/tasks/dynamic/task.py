@@ -24,8 +24,8 @@ from vggt_ft.backbone.module import VGGTBackbone
 from vggt_ft.cameras import pose_encoding_to_extri_intri
 from vggt_ft.loggers import colorize, log_images, to_uint8
 from vggt_ft.tasks.base import TaskModule
-from vggt_ft.tasks.geometry.metrics import CameraPoseAUC
-from vggt_ft.tasks.geometry.normalize import normalize_scene
+from vggt_ft.supervision.metrics import CameraPoseAUC
+from vggt_ft.supervision.normalize import normalize_scene
 
 from .losses import DynamicLoss, dynamic_pixels
 from .mask_head import DynamicMaskHead

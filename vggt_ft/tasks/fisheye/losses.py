@@ -14,7 +14,7 @@ import torch
 from torch import Tensor, nn
 
 from vggt_ft.cameras import PINHOLE_AS_KANNALA_BRANDT, KannalaBrandt, camera_model_id, ray_angle
-from vggt_ft.tasks.geometry.losses import _zero, camera_loss, dense_loss_terms
+from vggt_ft.supervision.losses import camera_loss, dense_loss_terms, zero_loss
 
 __all__ = ["FisheyeLoss", "ray_angle_error", "ray_loss"]
 
@@ -57,21 +57,21 @@ def ray_loss(pred_params: Tensor, gt_rays: Tensor, mask: Tensor) -> Tensor:
         slope = KannalaBrandt.distort_slope(theta[:, None] * steps, k[:, None, :])
         terms.append(torch.relu(-slope).mean(-1))
     if not terms:
-        return _zero(pred_params)
+        return zero_loss(pred_params)
     return torch.cat(terms).mean()
 
 
 class FisheyeLoss(nn.Module):
     """``loss = w_c L_camera + w_k L_distortion + w_r L_ray + w_d L_range + w_p L_point``.
 
-    - ``L_camera``: VGGT's pose-encoding loss (:func:`~vggt_ft.tasks.geometry.losses.camera_loss`) over the
+    - ``L_camera``: VGGT's pose-encoding loss (:func:`~vggt_ft.supervision.losses.camera_loss`) over the
       refinement iterations; the FoV entries encode the focal length (``2 atan(W / 2 / fx)``) whatever the lens.
     - ``L_distortion``: L1 between predicted and true k1..k4 on Kannala-Brandt frames; pinhole frames target the
       coefficients that imitate a pinhole (:data:`~vggt_ft.cameras.PINHOLE_AS_KANNALA_BRANDT`); panoramas none.
     - ``L_ray``: :func:`ray_loss`, the mean angle between predicted and true per-pixel rays (radians), on
       Kannala-Brandt and pinhole frames (a panorama's rays are known, nothing to predict).
     - ``L_range``, ``L_point``: VGGT's aleatoric regression (confidence, plain, gradient terms) of range (distance
-      along the ray) and of frame-0 point maps (:func:`~vggt_ft.tasks.geometry.losses.regression_loss`).
+      along the ray) and of frame-0 point maps (:func:`~vggt_ft.supervision.losses.regression_loss`).
 
     ``forward(predictions, target)``: predictions with ``pose_enc_list``, ``distortion [B, S, 4]``,
     ``ray_depth [B, S, H, W]`` + ``ray_depth_conf``, ``world_points`` + ``world_points_conf``; the normalised
@@ -127,7 +127,7 @@ class FisheyeLoss(nn.Module):
                 pinhole_k = torch.tensor(PINHOLE_AS_KANNALA_BRANDT, dtype=pred_k.dtype, device=pred_k.device)
                 gt_k = torch.where((model == PINHOLE)[..., None], pinhole_k, target["distortion"].float())
                 frames = model != PANORAMA
-                loss = (pred_k - gt_k).abs().sum(-1)[frames].mean() if bool(frames.any()) else _zero(pred_k)
+                loss = (pred_k - gt_k).abs().sum(-1)[frames].mean() if bool(frames.any()) else zero_loss(pred_k)
                 out["loss_distortion"] = loss
                 total = total + self.weights["distortion"] * loss
 

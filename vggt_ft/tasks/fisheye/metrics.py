@@ -4,7 +4,7 @@
   share of pixels the predicted lens cannot unproject.
 - :class:`RangeMetrics`: AbsRel and ``delta < 1.25`` of range (distance along the ray) on the native fisheye grid.
 
-Pose AUC@30 comes from the geometry task's :class:`~vggt_ft.tasks.geometry.metrics.CameraPoseAUC`. States are sums
+Pose AUC@30 comes from the shared :class:`~vggt_ft.supervision.metrics.CameraPoseAUC`. States are sums
 and histograms (reduced by summation), so DDP ranks combine losslessly: counts exactly, float64 sums to rounding.
 """
 

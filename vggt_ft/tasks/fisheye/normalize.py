@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from vggt_ft.cameras import camera_to_world, frame_rays
-from vggt_ft.tasks.geometry.normalize import normalize_scene
+from vggt_ft.supervision.normalize import normalize_scene
 
 __all__ = ["normalize_wide_scene"]
 
@@ -18,7 +18,7 @@ _REQUIRED = {"images": "[B, S, 3, H, W]", "extrinsics": "[B, S, 3, 4]", "intrins
 
 
 def normalize_wide_scene(batch: Mapping[str, Tensor]) -> tuple[dict[str, Tensor], Tensor]:
-    """Add the true unit rays and normalise as :func:`~vggt_ft.tasks.geometry.normalize.normalize_scene` does.
+    """Add the true unit rays and normalise as :func:`~vggt_ft.supervision.normalize.normalize_scene` does.
 
     Args:
         batch: ``images``, ``extrinsics`` (OpenCV camera-from-world), ``intrinsics``, ``distortion`` (k1..k4),

@@ -38,7 +38,7 @@ from vggt_ft.cameras import (
 )
 from vggt_ft.loggers import colorize, log_images, to_uint8
 from vggt_ft.tasks.base import TaskModule
-from vggt_ft.tasks.geometry.metrics import CameraPoseAUC
+from vggt_ft.supervision.metrics import CameraPoseAUC
 
 from .losses import FisheyeLoss, ray_angle_error
 from .metrics import RangeMetrics, RayErrorMetrics

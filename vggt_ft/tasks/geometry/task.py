@@ -22,11 +22,11 @@ from vggt_ft.backbone.module import VGGTBackbone
 from vggt_ft.loggers import colorize, log_images, to_uint8
 from vggt_ft.scene_outputs import (ScenePredictionWriter, SceneOutputs, as_numpy, depth_points,
                                    images_to_uint8)
+from vggt_ft.supervision.metrics import CameraPoseAUC, DepthMetrics, PointMapMetrics
+from vggt_ft.supervision.normalize import normalize_scene
 from vggt_ft.tasks.base import TaskModule
 
 from .losses import GeometryLoss
-from .metrics import CameraPoseAUC, DepthMetrics, PointMapMetrics
-from .normalize import normalize_scene
 
 # Where a scene's point cloud comes from: depth unprojected with the predicted cameras, or the point head.
 PLY_SOURCES = ("depth", "point_map")
@@ -114,11 +114,15 @@ class GeometryTask(TaskModule):
         if len(images) > 1:
             log_images(self, "val/cameras", images[1:], caption="camera centres from above: gt green, predicted red")
 
+    def predict_outputs(self, batch: dict) -> dict:
+        """VGGT's predictions for a predict batch (a task that feeds more than the images overrides this)."""
+        return self(batch["images"])
+
     def predict_step(self, batch: dict, batch_idx: int) -> dict:
         """Cameras, depth and points of each scene, its ``images`` and ``names`` (the batch's ``name``, else
         ``scene<batch>_<i>``)."""
         images = batch["images"]
-        pred = self(images)
+        pred = self.predict_outputs(batch)
         out = {k: v for k, v in pred.items() if isinstance(v, Tensor) and k != "images"}
         out["images"] = images  # the writer's point colours
         if "pose_enc" in pred:

@@ -1,4 +1,5 @@
-"""Evaluation metrics of the geometry task: camera pose AUC, depth AbsRel / delta, point-map Chamfer after Umeyama.
+"""Evaluation metrics of VGGT's outputs, shared by the tasks: camera pose AUC, depth AbsRel / delta, point-map Chamfer
+after Umeyama.
 
 Every metric is a ``torchmetrics.Metric`` whose states are sums (``dist_reduce_fx="sum"``; int64 counts and float32
 values, which every device holds), so they merge across ``update`` calls and DDP ranks; computation follows the
