@@ -20,7 +20,7 @@ from pathlib import Path
 
 import yaml
 
-RECIPES = ("geometry", "nvs", "tracking", "fisheye", "dynamic")
+RECIPES = ("geometry", "nvs", "tracking", "fisheye", "dynamic", "priors")
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -138,7 +138,7 @@ def _recipe_weights(stem: str):
 #: AbsRel 0.133 vs 0.373, dynamic moving-point error 0.171 vs 0.364, fisheye range AbsRel 0.296 vs 0.326 (the
 #: stand-in saw pinhole lenses only, so fisheye gains least).
 LEARNING_CHECK = {"geometry": ("val/abs_rel", 0.8), "fisheye": ("val/abs_rel", 0.95),
-                  "dynamic": ("val/point_error_dynamic", 0.8)}
+                  "dynamic": ("val/point_error_dynamic", 0.8), "priors": ("val/abs_rel", 0.8)}
 
 
 def _stems_from_shipped_weights() -> list[str]:

@@ -29,6 +29,7 @@ EVALUATION = {
     "dynamic": {"auc_thresholds": [5, 30], "video_depth_align": "scale_shift", "log_images_every_n_epochs": 2},
     "fisheye": {"auc_thresholds": [5, 30], "log_images_every_n_epochs": 2},
     "geometry": {"auc_thresholds": [5, 30], "log_images_every_n_epochs": 2},
+    "priors": {"eval_priors": ["intrinsics"], "auc_thresholds": [5, 30], "log_images_every_n_epochs": 2},
     "nvs": {"target_chunk_size": 1, "max_logged_scenes": 1, "log_images_every_n_epochs": 2},
     "tracking": {"eval_iters": 2, "visibility_threshold": 0.7, "eval_protocol": "single_point", "support_grid": 3,
                  "max_frames_per_chunk": 4, "num_example_frames": 2, "log_images_every_n_epochs": 2},

@@ -43,7 +43,7 @@ from vggt_ft.tasks.base import TaskModule
 
 # Imported so that recipes may name their classes briefly (``class_path: GeometryTask``).
 TASK_PACKAGES = ("vggt_ft.tasks.geometry", "vggt_ft.tasks.nvs", "vggt_ft.tasks.tracking", "vggt_ft.tasks.fisheye",
-                 "vggt_ft.tasks.dynamic")
+                 "vggt_ft.tasks.dynamic", "vggt_ft.tasks.priors")
 
 TRAINER_DEFAULTS: dict[str, Any] = {
     "use_distributed_sampler": False,  # SceneDataModule shards every split across ranks itself
