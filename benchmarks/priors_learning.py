@@ -50,13 +50,16 @@ def last_scores(folder: Path) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--priors-flags", nargs="*", default=[],
+                        help="more flags for the priors fit, e.g. --model.init_args.backbone.init_args.trainable=full")
     args = parser.parse_args()
     steps = [f"--trainer.max_steps={args.steps}", f"--trainer.val_check_interval={args.steps}"]
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         seconds = {}
         for recipe in ("priors", "geometry"):
-            seconds[recipe] = run(["fit", recipe, *steps, f"--trainer.default_root_dir={tmp / recipe}", CSV])
+            flags = args.priors_flags if recipe == "priors" else []
+            seconds[recipe] = run(["fit", recipe, *steps, f"--trainer.default_root_dir={tmp / recipe}", CSV, *flags])
         scores = {"geometry": last_scores(tmp / "geometry")}
         ckpt = tmp / "priors" / "checkpoints" / "last.ckpt"
         for name, given in SETTINGS.items():
@@ -64,6 +67,7 @@ def main() -> None:
             run(["validate", "priors", f"--ckpt_path={ckpt}", f"--model.init_args.eval_priors={given}",
                  f"--trainer.default_root_dir={folder}", CSV])
             scores[name] = last_scores(folder)
+    print(" ".join(["priors flags:", *args.priors_flags]) if args.priors_flags else "priors as shipped")
     print(f"{args.steps} steps: priors fit {seconds['priors']:.0f} s, geometry fit {seconds['geometry']:.0f} s")
     print("| given | AbsRel | AUC@30 |")
     print("| --- | --- | --- |")

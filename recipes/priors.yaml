@@ -3,13 +3,26 @@
 # VGGT's outputs are unchanged). The geometry task's losses and metrics on the same outputs.
 #
 # As it is, this runs on a fresh machine in a few minutes on a CPU: synthetic scenes whose cameras and depth are
-# known, the `tiny` backbone from the shipped `tiny-synthetic` weights (VGGT-1B's stand-in: README) with its
-# aggregator frozen, so the adapters and the heads learn. In training each prior of each frame is withheld with
-# probability drop_probability and depth is thinned to depth_density of its pixels (a sparse sensor);
-# validation gives every frame eval_priors (set `--model.init_args.eval_priors=[]` to score the same checkpoint
-# without them). Outputs stay in VGGT's normalised scale: no encoding here carries a metric scale.
+# known, the `tiny` backbone from the shipped `tiny-synthetic` weights (VGGT-1B's stand-in: README), trained fully
+# with the adapters, as the geometry recipe trains it. In training each prior of each frame is withheld with
+# probability drop_probability and depth is thinned to depth_density of its pixels (a sparse sensor); validation
+# gives every frame eval_priors (set `--model.init_args.eval_priors=[]` to score the same checkpoint without them).
+# Outputs stay in VGGT's normalised scale: no encoding here carries a metric scale.
 #
 #   vggt-ft fit priors
+#
+# Measured (python benchmarks/priors_learning.py --steps 300, its margins stated in it before the run): one
+# checkpoint of this recipe on its 8 held-out scenes, each prior given to every frame, against none given and
+# against the geometry recipe (the same model, data and steps, no adapters):
+#                         AbsRel   AUC@30
+#   geometry recipe       0.1055   0.0819
+#   none given            0.1071   0.0611
+#   intrinsics            0.1066   0.0639     above none: PASS
+#   pose                  0.1071   0.2812     above none by >= 0.05: PASS
+#   depth (1 % of pixels) 0.1173   0.1333     AbsRel below 0.9x none's: FAIL (worse)
+#   all                   0.1169   0.2778     AUC above geometry's: PASS; AbsRel below geometry's: FAIL
+# With the aggregator frozen (trainable: frozen, adapters and heads only) no prior helped in 300 steps (pose:
+# AUC@30 0.044 against 0.086 with none).
 
 seed_everything: 0
 
@@ -26,7 +39,7 @@ model:
         config: tiny               # a preset (tiny, small, vggt-1b) or a config file
         weights: tiny-synthetic    # shipped, VGGT-1B's stand-in; or a file, a folder, a Hub id (facebook/VGGT-1B), null
         heads: [camera, depth, point]
-        trainable: frozen          # the adapters and the heads train; lora or full train the aggregator too
+        trainable: full            # frozen: only the adapters and the heads train (not enough here: see above)
         grad_checkpointing: false
     loss:
       class_path: vggt_ft.tasks.geometry.GeometryLoss
