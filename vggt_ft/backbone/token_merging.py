@@ -134,7 +134,7 @@ class MergePlan:
         """``[B, heads, N, D]`` -> ``[B, heads, length, D]``: kept tokens averaged with the tokens merged into them,
         then the unmerged ones."""
         B, H, _, D = x.shape
-        kept = x[:, :, self.layout.kept].clone()
+        kept = x[:, :, self.layout.kept]  # advanced indexing copies: safe to add into
         mergeable = x[:, :, self.layout.mergeable]
         sources = mergeable.gather(2, self.merged[:, None, :, None].expand(B, H, -1, D))
         kept.scatter_add_(2, self.target[:, None, :, None].expand(B, H, -1, D), sources)
