@@ -19,10 +19,13 @@
 #   none given            0.1071   0.0611
 #   intrinsics            0.1066   0.0639     above none: PASS
 #   pose                  0.1071   0.2812     above none by >= 0.05: PASS
-#   depth (1 % of pixels) 0.1173   0.1333     AbsRel below 0.9x none's: FAIL (worse)
-#   all                   0.1169   0.2778     AUC above geometry's: PASS; AbsRel below geometry's: FAIL
+#   depth (dense, below)  0.1173   0.1333     AbsRel below 0.9x none's: FAIL (worse)
+#   all (depth dense)     0.1169   0.2778     AUC above geometry's: PASS; AbsRel below geometry's: FAIL
 # With the aggregator frozen (trainable: frozen, adapters and heads only) no prior helped in 300 steps (pose:
-# AUC@30 0.044 against 0.086 with none).
+# AUC@30 0.044 against 0.086 with none). At 1000 steps: none 0.0860 / 0.1472, pose 0.0899 / 0.7431, intrinsics
+# 0.0856 / 0.1583, geometry recipe 0.0858 / 0.1444. The depth and all rows (1000 steps: depth AbsRel 0.1695)
+# were measured while validation gave depth dense, where training gives 1 % of the pixels; validation now gives
+# the training density (at fixed pixels), and those rows are not yet measured again.
 
 seed_everything: 0
 

@@ -152,8 +152,13 @@ def test_training_withholds_priors_per_frame_and_thins_depth(task):
     share = priors["prior_depth_valid"].sum() / valid.sum()
     assert 0.02 < float(share) < 0.09
     assert not (priors["prior_depth_valid"] & ~valid).any()
+    # Evaluation gives depth at the density the adapter learnt, at the same pixels every time; density 1 is dense.
+    first, again = (task.batch_priors(batch, ("depth",), drop=False) for _ in range(2))
+    assert first["has_depth"].all() and torch.equal(first["prior_depth_valid"], again["prior_depth_valid"])
+    assert 0.02 < float(first["prior_depth_valid"].sum() / valid.sum()) < 0.09
+    task.depth_density = 1.0
     dense = task.batch_priors(batch, ("depth",), drop=False)
-    assert torch.equal(dense["prior_depth_valid"], valid & (batch["depth"] > 0)) and dense["has_depth"].all()
+    assert torch.equal(dense["prior_depth_valid"], valid & (batch["depth"] > 0))
 
 
 def test_one_training_step_reaches_every_adapter(task):

@@ -3,8 +3,8 @@
 A :class:`~vggt_ft.tasks.geometry.GeometryTask` (same losses on the same outputs, same metrics) whose forward adds
 a :class:`~vggt_ft.tasks.priors.encoder.PriorEncoder`'s offsets to the patch tokens. In training each prior of
 each frame is dropped with ``drop_probability`` (MapAnything trains with random subsets of its inputs), and depth
-is thinned to ``depth_density`` of its valid pixels (a sparse sensor); validation and test give ``eval_priors``
-to every frame, so their metrics say what the priors bring (compare with ``eval_priors: []``).
+is thinned to ``depth_density`` of its valid pixels (a sparse sensor; in evaluation too, at fixed pixels); validation
+and test give ``eval_priors`` to every frame, so their metrics say what the priors bring (compare with ``eval_priors: []``).
 """
 
 from __future__ import annotations
@@ -74,7 +74,9 @@ class PriorsTask(GeometryTask):
     def batch_priors(self, batch: dict, given: Sequence[str], drop: bool, generator: torch.Generator | None = None
                      ) -> dict:
         """The priors of ``batch`` (its own cameras and depth) that every frame gets for ``given``, minus those
-        dropped when ``drop``; depth thinned to ``depth_density`` in training, given dense otherwise."""
+        dropped when ``drop``; depth thinned to ``depth_density`` of its valid pixels, in evaluation too (the
+        density the adapter learnt; there with a generator seeded 0 unless one is given, so every run gives the
+        same pixels)."""
         images = batch["images"]
         B, S = images.shape[:2]
         out: dict = {}
@@ -92,7 +94,9 @@ class PriorsTask(GeometryTask):
                 out[key] = batch[key]
         if "has_depth" in out:
             valid = batch["valid"].bool() & (batch["depth"] > 0)
-            if drop and self.depth_density < 1.0:
+            if self.depth_density < 1.0:
+                if generator is None and not drop:
+                    generator = torch.Generator().manual_seed(0)
                 sample = torch.rand(valid.shape, generator=generator, device="cpu").to(valid.device)
                 valid = valid & (sample < self.depth_density)
             out["prior_depth"], out["prior_depth_valid"] = batch["depth"], valid
