@@ -156,6 +156,8 @@ def test_training_withholds_priors_per_frame_and_thins_depth(task):
     first, again = (task.batch_priors(batch, ("depth",), drop=False) for _ in range(2))
     assert first["has_depth"].all() and torch.equal(first["prior_depth_valid"], again["prior_depth_valid"])
     assert 0.02 < float(first["prior_depth_valid"].sum() / valid.sum()) < 0.09
+    second = task.batch_priors({k: v[1:] for k, v in batch.items()}, ("depth",), drop=False)
+    assert torch.equal(second["prior_depth_valid"][0], first["prior_depth_valid"][1]), "independent of the batching"
     task.depth_density = 1.0
     dense = task.batch_priors(batch, ("depth",), drop=False)
     assert torch.equal(dense["prior_depth_valid"], valid & (batch["depth"] > 0))

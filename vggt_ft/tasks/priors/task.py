@@ -75,8 +75,8 @@ class PriorsTask(GeometryTask):
                      ) -> dict:
         """The priors of ``batch`` (its own cameras and depth) that every frame gets for ``given``, minus those
         dropped when ``drop``; depth thinned to ``depth_density`` of its valid pixels, in evaluation too (the
-        density the adapter learnt; there with a generator seeded 0 unless one is given, so every run gives the
-        same pixels)."""
+        density the adapter learnt; there one pattern per frame size from a generator seeded 0 unless one is given,
+        so a scene gets the same pixels in every run and under any batching)."""
         images = batch["images"]
         B, S = images.shape[:2]
         out: dict = {}
@@ -95,9 +95,14 @@ class PriorsTask(GeometryTask):
         if "has_depth" in out:
             valid = batch["valid"].bool() & (batch["depth"] > 0)
             if self.depth_density < 1.0:
-                if generator is None and not drop:
-                    generator = torch.Generator().manual_seed(0)
-                sample = torch.rand(valid.shape, generator=generator, device="cpu").to(valid.device)
+                if drop:
+                    sample = torch.rand(valid.shape, generator=generator, device="cpu")
+                else:
+                    # One pattern per frame size, the same for every scene: a scene's pixels do not depend on which
+                    # scenes share its batch (DDP shards batches differently).
+                    g = generator if generator is not None else torch.Generator().manual_seed(0)
+                    sample = torch.rand(valid.shape[1:], generator=g, device="cpu").expand(valid.shape)
+                sample = sample.to(valid.device)
                 valid = valid & (sample < self.depth_density)
             out["prior_depth"], out["prior_depth_valid"] = batch["depth"], valid
         return out
