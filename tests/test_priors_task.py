@@ -135,11 +135,29 @@ def test_pose_features_do_not_depend_on_the_world_frame_or_its_scale(posed):
 def test_depth_encoding_does_not_depend_on_the_depth_unit():
     batch = _batch()
     valid = batch["valid"].bool()
-    encoded = depth_map(batch["depth"], valid)
-    torch.testing.assert_close(depth_map(batch["depth"] * 1000.0, valid), encoded, atol=1e-5, rtol=0)
+    encoded = depth_map(batch["depth"], valid, 14)
+    assert encoded.shape == (*valid.shape[:2], 4, *valid.shape[2:])
+    torch.testing.assert_close(depth_map(batch["depth"] * 1000.0, valid, 14), encoded, atol=1e-5, rtol=0)
     assert torch.equal(encoded[:, :, 1].bool(), valid & (batch["depth"] > 0))
     assert encoded[:, :, 0][~valid].eq(0).all()
     assert math.isclose(float(encoded[0, :, 0][valid[0]].median()), 0.0, abs_tol=1e-6)
+
+
+def test_depth_encodings_patch_mean_does_not_depend_on_the_density():
+    # A fronto-parallel plane per patch: every pixel of a patch has one depth, so 2 of its pixels or all 196 give
+    # the same patch mean; the per-pixel channel differs only in where it is set.
+    patches = torch.rand(1, 2, 4, 4) * 5 + 1
+    depth = patches.repeat_interleave(14, dim=2).repeat_interleave(14, dim=3)
+    dense = torch.ones_like(depth, dtype=torch.bool)
+    sparse = torch.rand(depth.shape, generator=torch.Generator().manual_seed(0)) < 0.01
+    sparse[..., ::14, ::14] = True  # every patch keeps at least one pixel
+    a, b = depth_map(depth, dense, 14), depth_map(depth, sparse, 14)
+    # Both logs are relative to their own scene median (of the pixels given), so compare up to that offset.
+    offset = (a[:, :, 2] - b[:, :, 2]).mean()
+    torch.testing.assert_close(a[:, :, 2] - offset, b[:, :, 2], atol=1e-5, rtol=0)
+    assert a[:, :, 3].eq(1).all() and b[:, :, 3].eq(1).all()
+    empty = depth_map(depth, torch.zeros_like(dense), 14)
+    assert empty.eq(0).all(), "no depth given: every channel zero"
 
 
 def test_training_withholds_priors_per_frame_and_thins_depth(task):
@@ -194,3 +212,4 @@ def test_a_prior_the_dataset_does_not_give_is_an_error_naming_it(task):
     batch = {k: v for k, v in _batch().items() if k != "depth"}
     with pytest.raises(KeyError, match="depth prior .* 'depth'"):
         task.batch_priors(batch, PRIORS, drop=False)
+

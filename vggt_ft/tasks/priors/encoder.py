@@ -14,7 +14,11 @@ Encodings (each invariant to what the user cannot know; shapes per scene ``[S, .
   camera centres from the reference's, so poses given in any world frame and at any scale encode the same; plus
   a flag marking the reference (8 values, through an MLP, added to every patch token of the frame);
 - depth (z-depth, dense or sparse, with a validity mask) becomes ``log(d / m)`` where valid, ``m`` the median of
-  the scene's valid prior depth, so depth in any unit encodes the same, and the mask itself: ``[2, H, W]``.
+  the scene's valid prior depth, so depth in any unit encodes the same, the mask itself, and per patch the mean of
+  ``log(d / m)`` over its valid pixels and whether it has any (broadcast over the patch): ``[4, H, W]``. The patch
+  mean is what makes the encoding density-invariant (Uhrig et al., "Sparsity Invariant CNNs", 2017): a patch with
+  2 valid pixels and one with 196 of the same surface give it the same value, where a convolution alone sums
+  ``value x weight`` over however many pixels are there.
 
 Outputs stay in VGGT's normalised scale (frame 0's camera, unit mean point distance): none of these encodings
 carries a metric scale.
@@ -88,7 +92,7 @@ class PriorEncoder(nn.Module):
         self.priors = check_priors(priors)
         self.patch_size = int(patch_size)
         self.rays = PatchAdapter(3, embed_dim, patch_size) if "intrinsics" in self.priors else None
-        self.depth = PatchAdapter(2, embed_dim, patch_size) if "depth" in self.priors else None
+        self.depth = PatchAdapter(4, embed_dim, patch_size) if "depth" in self.priors else None
         self.pose = (nn.Sequential(nn.Linear(8, embed_dim), nn.GELU(), _ZeroLinear(embed_dim, embed_dim))
                      if "pose" in self.priors else None)
 
@@ -116,13 +120,28 @@ class PriorEncoder(nn.Module):
             if prior == "intrinsics":
                 term = self.rays(ray_map(batch, (H, W)).to(images.dtype))
             elif prior == "depth":
-                term = self.depth(depth_map(batch["prior_depth"], batch["prior_depth_valid"] & flag[..., None, None]
-                                            ).to(images.dtype))
+                term = self.depth(depth_map(batch["prior_depth"], batch["prior_depth_valid"] & flag[..., None, None],
+                                            self.patch_size).to(images.dtype))
             else:
                 term = self.pose(pose_features(batch["extrinsics"], flag).to(images.dtype))[:, :, None, :]
             term = term * flag[..., None, None].to(term.dtype)
             offset = term if offset is None else offset + term
         return offset
+
+
+def vggt_with_priors(model, encoder: PriorEncoder, images: Tensor, priors: Mapping[str, Tensor] | None,
+                     query_points: Tensor | None = None) -> dict:
+    """A :class:`~vggt_ft.backbone.VGGT`'s predictions for ``images`` ``[B, S, 3, H, W]`` in [0, 1] with
+    ``encoder``'s offsets for ``priors`` (:meth:`PriorEncoder.forward`'s keys, ``images`` added here) on the patch
+    tokens; with no prior (``None``, or no frame with one) the model's own forward, bit for bit."""
+    p = encoder.patch_size
+    grid_hw = (images.shape[-2] // p, images.shape[-1] // p)
+    offset = None if priors is None else encoder({**priors, "images": images}, grid_hw)
+    if offset is None:
+        return model(images, query_points)
+    tokens = model.aggregator.embed_images(images) + offset
+    aggregated = model.aggregator.forward_tokens(tokens, grid_hw, layers=model.layers_for(query_points is not None))
+    return model(images, query_points, aggregated=aggregated)
 
 
 def ray_map(batch: Mapping[str, Tensor], image_hw: tuple[int, int]) -> Tensor:
@@ -137,15 +156,24 @@ def ray_map(batch: Mapping[str, Tensor], image_hw: tuple[int, int]) -> Tensor:
     return rays.permute(0, 1, 4, 2, 3)
 
 
-def depth_map(depth: Tensor, valid: Tensor) -> Tensor:
-    """``[B, S, H, W]`` depth and validity -> ``[B, S, 2, H, W]``: ``log(d / median)`` where valid (the median of
-    each scene's valid depth), 0 elsewhere, and the mask."""
+def depth_map(depth: Tensor, valid: Tensor, patch_size: int) -> Tensor:
+    """``[B, S, H, W]`` depth and validity -> ``[B, S, 4, H, W]``: ``log(d / median)`` where valid (the median of
+    each scene's valid depth), 0 elsewhere; the mask; each ``patch_size`` patch's mean of that log over its valid
+    pixels (0 where it has none) and 1 where it has any, both broadcast over the patch's pixels."""
     valid = valid & torch.isfinite(depth) & (depth > 0)
     logs = []
     for d, v in zip(depth.float(), valid):
         m = d[v].median() if bool(v.any()) else d.new_ones(())
         logs.append(torch.where(v, torch.log(d.clamp_min(1e-12) / m), torch.zeros_like(d)))
-    return torch.stack([torch.stack(logs), valid.float()], dim=2)
+    log_depth, mask = torch.stack(logs), valid.float()
+    B, S, H, W = log_depth.shape
+    # torch has no masked pooling: the sum of the valid pixels' logs over their count, per patch.
+    total = torch.nn.functional.avg_pool2d(log_depth.reshape(B * S, 1, H, W), patch_size)
+    count = torch.nn.functional.avg_pool2d(mask.reshape(B * S, 1, H, W), patch_size)
+    mean = torch.where(count > 0, total / count.clamp_min(1e-12), torch.zeros_like(total))
+    pooled = torch.cat([mean, (count > 0).float()], dim=1).repeat_interleave(patch_size, dim=2)
+    pooled = pooled.repeat_interleave(patch_size, dim=3).reshape(B, S, 2, H, W)
+    return torch.cat([log_depth[:, :, None], mask[:, :, None], pooled], dim=2)
 
 
 def pose_features(extrinsics: Tensor, has_pose: Tensor) -> Tensor:
