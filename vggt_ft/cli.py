@@ -50,6 +50,17 @@ def infer(args: argparse.Namespace) -> int:
     scenes = infer_scenes(args.images, args.out)
     # The first scene's images before the model is built: a bad file fails in seconds, not after loading VGGT-1B.
     first = load_and_preprocess_images(scenes[0][2], mode=args.mode, target_size=args.size, return_maps=True)
+    given = {"intrinsics": args.intrinsics, "poses": args.poses, "depth": args.depth}
+    scene_priors = None
+    if any(v is not None for v in given.values()) or args.depth_scale is not None:
+        from vggt_ft.tasks.priors.inference import read_scene_priors
+
+        if len(scenes) > 1:
+            raise ValueError("--intrinsics / --poses / --depth name one scene's images: give --out X.npz (one scene)")
+        if args.prior_encoder is None and (args.weights is None or not Path(args.weights).is_file()):
+            raise ValueError("priors need the prior encoder of a `vggt-ft fit priors` checkpoint: give --weights the "
+                             "file `vggt-ft export` wrote (its <stem>.task.safetensors beside it), or --prior-encoder")
+        scene_priors = read_scene_priors(first[1], **given, depth_scale=args.depth_scale)
     if args.colmap is not None:
         if len(scenes) > 1:
             raise ValueError("--colmap writes one COLMAP workspace: give --out X.npz (one scene), not a folder")
@@ -67,17 +78,35 @@ def infer(args: argparse.Namespace) -> int:
         from vggt_ft.backbone import TokenMerging
 
         model.set_token_merging(TokenMerging(args.merge_ratio))
+    encoder = None
+    if scene_priors is not None:
+        from vggt_ft.tasks.priors.inference import load_prior_encoder, prior_encoder_path, priors_batch
+
+        source = args.prior_encoder or prior_encoder_path(args.weights)
+        encoder, density = load_prior_encoder(source, model.config.embed_dim, model.config.patch_size)
+        missing = [p for p in scene_priors if p not in encoder.priors]
+        if missing:
+            raise InputError(f"{source}: this prior encoder was trained on {list(encoder.priors)}, not {missing}")
+        encoder = encoder.to(args.device)
+        prior_batch = priors_batch(first[1], first[2], tuple(first[0].shape[-2:]), scene_priors.get("intrinsics"),
+                                   scene_priors.get("pose"), scene_priors.get("depth"), density)
     for i, (folder, name, inputs) in enumerate(scenes):
         images, files, maps = first if i == 0 else load_and_preprocess_images(inputs, mode=args.mode,
                                                                                target_size=args.size, return_maps=True)
         if len(scenes) > 1:
             print(f"scene {i + 1}/{len(scenes)}: {name}", file=sys.stderr)
         label = f"VGGT on {name} ({len(images)} images)"
+        extra = None
         with torch.no_grad(), layer_progress(model, label):
-            out = model(images.to(args.device))
+            if encoder is None:
+                out = model(images.to(args.device))
+            else:
+                from vggt_ft.tasks.priors.inference import predict_with_priors
+
+                out, extra = predict_with_priors(model, encoder, images.to(args.device), prior_batch)
         check_finite_outputs(out, name, args.weights)
         written = write_inference(folder, name, images, out, outputs, args.points, files=files, maps=maps,
-                                  merge_ratio=args.merge_ratio)
+                                  merge_ratio=args.merge_ratio, extra=extra)
         print_written(written)
         print(f"open it in the browser: vggt-ft view {folder / (name + '.npz')}")
         if args.colmap is not None:
@@ -224,14 +253,17 @@ def check_outputs_outside_inputs(scenes: list[tuple[Path, str, object]], inputs:
 
 def write_inference(folder: Path, name: str, images: torch.Tensor, out: dict, outputs,
                     points_from: str = "depth", files: list[Path] | None = None, maps: list | None = None,
-                    merge_ratio: float = 0.0) -> list[Path]:
+                    merge_ratio: float = 0.0, extra: dict[str, np.ndarray] | None = None) -> list[Path]:
     """One scene's ``vggt-ft infer`` files (:class:`~vggt_ft.scene_outputs.SceneOutputs`): ``<name>.npz`` with
     ``images [S, 3, H, W]`` (the model's input, [0, 1]), ``extrinsics [S, 3, 4]`` (OpenCV camera-from-world,
     frame 0's camera), ``intrinsics [S, 3, 3]``, ``pose_enc [S, 9]``, ``depth [S, H, W, 1]``, ``depth_conf``,
     ``world_points [S, H, W, 3]``, ``world_points_conf``, and where given ``image_paths [S]`` (the photos, absolute)
     and ``pixel_maps [S, 6]`` (:meth:`~vggt_ft.backbone.PixelMap.as_array`: each photo's pixels -> the input's),
-    and ``token_merge_ratio`` (a scalar) when the predictions come from merged global attention; the point cloud from depth and cameras (or the point
-    map), frusta, GLB and depth / confidence PNGs beside it."""
+    and ``token_merge_ratio`` (a scalar) when the predictions come from merged global attention; ``extra``'s arrays
+    (what priors were given, each output's unit: :mod:`vggt_ft.tasks.priors.inference`; without, the units are
+    ``normalised`` and the frame ``first camera``); the point cloud from depth and cameras (or the point map),
+    frusta, GLB and depth / confidence PNGs beside it."""
+    from vggt_ft.tasks.priors.inference import unit_arrays
     from vggt_ft.backbone import pose_encoding_to_extri_intri
     from vggt_ft.scene_outputs import depth_points, images_to_uint8
 
@@ -251,6 +283,7 @@ def write_inference(folder: Path, name: str, images: torch.Tensor, out: dict, ou
         arrays["pixel_maps"] = np.stack([m.as_array() for m in maps])
     if merge_ratio > 0:
         arrays["token_merge_ratio"] = np.array(merge_ratio, dtype=np.float32)
+    arrays.update(extra if extra is not None else unit_arrays(None))
     if points_from == "depth":
         points = depth_points(arrays["depth"], arrays["extrinsics"], arrays["intrinsics"])
         conf = arrays["depth_conf"]
@@ -351,6 +384,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="FastVGGT token merging in global attention for long sequences: the share in [0, 1] of "
                         "non-reference frames' mergeable patch tokens merged (1: FastVGGT's setting; default 0: exact "
                         "attention); written to the npz as token_merge_ratio")
+    p.add_argument("--intrinsics", default=None, metavar="FILE",
+                   help="known cameras of some or all images, in the photos' pixels: a COLMAP model folder, a JSON "
+                        "(one 3x3 matrix, a list, or an object by image name) or a text file of 3x3 rows; needs "
+                        "--weights from `vggt-ft export` of a priors checkpoint (vggt_ft.tasks.priors.files)")
+    p.add_argument("--poses", default=None, metavar="FILE",
+                   help="known poses: a COLMAP model folder, a TUM trajectory (name tx ty tz qx qy qz qw, "
+                        "world-from-camera) or a JSON of OpenCV camera-from-world 3x4 / 4x4 matrices; the outputs "
+                        "are then in the poses' world frame")
+    p.add_argument("--depth", default=None, metavar="DIR",
+                   help="known z-depth: <image stem>.npy (float) or .png (16-bit, with --depth-scale) per image; "
+                        "given at the pixel density the encoder was trained at, and the outputs are then in its unit")
+    p.add_argument("--depth-scale", type=float, default=None,
+                   help="metres per unit of --depth's files (0.001 for millimetre PNGs; .npy default 1)")
+    p.add_argument("--prior-encoder", default=None, metavar="FILE",
+                   help="the prior encoder (default: <weights stem>.task.safetensors beside --weights)")
     for flag, what in (("ply", "the point cloud PLY"), ("cameras", "the camera frusta PLY"), ("glb", "the GLB"),
                        ("maps", "the depth / confidence PNGs")):
         p.add_argument(f"--{flag}", action=argparse.BooleanOptionalAction, default=True, help=f"write {what}")

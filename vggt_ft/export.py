@@ -164,5 +164,6 @@ def export_task(task, out: str | Path, source: str = "", overwrite: bool = False
     written["config"] = write_text_atomic(paths["config"], json.dumps(dataclasses.asdict(backbone.config), indent=2))
     if task_tensors:
         written["task"] = save_safetensors_atomic(paths["task"], task_tensors,
-                                                  {"format": "pt", "task": type(task).__qualname__})
+                                                  {**task.export_metadata(), "format": "pt",
+                                                   "task": type(task).__qualname__})
     return written

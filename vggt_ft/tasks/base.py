@@ -133,6 +133,11 @@ class TaskModule(L.LightningModule):
         """Tensors of the task's own heads (not VGGT's), for ``vggt-ft export`` to save beside the backbone."""
         return {k: v for k, v in self.state_dict().items() if not k.startswith("backbone.")}
 
+    def export_metadata(self) -> dict[str, str]:
+        """Strings ``vggt-ft export`` writes into the task file's metadata beside :meth:`task_state_dict` (what a
+        reader needs to rebuild the heads); none by default."""
+        return {}
+
     # -- training loop ----------------------------------------------------------------------------------
     def _batch_size(self, batch: dict) -> int:
         for value in batch.values():

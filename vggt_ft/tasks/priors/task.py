@@ -18,7 +18,8 @@ from vggt_ft.backbone.module import VGGTBackbone
 from vggt_ft.supervision.normalize import normalize_scene
 from vggt_ft.tasks.geometry import GeometryLoss, GeometryTask
 
-from .encoder import PRIORS, PriorEncoder, check_priors
+from .encoder import PRIORS, PriorEncoder, check_priors, vggt_with_priors
+from .inference import evaluation_depth_pixels
 
 # The batch key each prior is taken from (the dataset's own ground truth, as a user's known values would be).
 SOURCES = {"intrinsics": "intrinsics", "pose": "extrinsics", "depth": "depth"}
@@ -58,18 +59,12 @@ class PriorsTask(GeometryTask):
     def forward(self, images: Tensor, query_points: Tensor | None = None, priors: dict | None = None) -> dict:
         """VGGT's predictions for ``images`` ``[B, S, 3, H, W]`` given ``priors`` (see :class:`PriorEncoder`; the
         ``images`` key is added here). Without priors (``None``, or no frame with one): VGGT itself."""
-        p = self.backbone.patch_size
-        grid_hw = (images.shape[-2] // p, images.shape[-1] // p)
-        offset = None if priors is None else self.prior_encoder({**priors, "images": images}, grid_hw)
-        if offset is None:
+        if priors is None or all(self.prior_encoder.present(priors, p) is None for p in self.priors):
             return self.backbone(images, query_points)
         if self.backbone.feature_cache is not None:
             raise ValueError("feature cache: the priors change the aggregator's inputs, so its outputs cannot be "
                              "cached; drop backbone.cache")
-        model = self.backbone.model
-        tokens = self.backbone.embed_images(images) + offset
-        aggregated = model.aggregator.forward_tokens(tokens, grid_hw, layers=model.layers_for(query_points is not None))
-        return model(images, query_points, aggregated=aggregated)
+        return vggt_with_priors(self.backbone.model, self.prior_encoder, images, priors, query_points)
 
     def batch_priors(self, batch: dict, given: Sequence[str], drop: bool, generator: torch.Generator | None = None
                      ) -> dict:
@@ -97,15 +92,17 @@ class PriorsTask(GeometryTask):
             if self.depth_density < 1.0:
                 if drop:
                     sample = torch.rand(valid.shape, generator=generator, device="cpu")
+                    valid = valid & (sample.to(valid.device) < self.depth_density)
                 else:
-                    # One pattern per frame size, the same for every scene: a scene's pixels do not depend on which
-                    # scenes share its batch (DDP shards batches differently).
-                    g = generator if generator is not None else torch.Generator().manual_seed(0)
-                    sample = torch.rand(valid.shape[1:], generator=g, device="cpu").expand(valid.shape)
-                sample = sample.to(valid.device)
-                valid = valid & (sample < self.depth_density)
+                    # The same pixels for every scene (DDP shards batches differently), and as `vggt-ft infer` gives.
+                    pixels = evaluation_depth_pixels(tuple(valid.shape), self.depth_density, generator)
+                    valid = valid & pixels.to(valid.device)
             out["prior_depth"], out["prior_depth_valid"] = batch["depth"], valid
         return out
+
+    def export_metadata(self) -> dict[str, str]:
+        """What `vggt-ft infer` needs to rebuild the prior encoder from the exported file and feed it as trained."""
+        return {"priors": ",".join(self.priors), "depth_density": repr(self.depth_density)}
 
     def compute_loss(self, batch: dict, stage: str) -> tuple[dict[str, Tensor], dict]:
         query_points, batch = self._queries(batch)
