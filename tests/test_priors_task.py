@@ -213,3 +213,22 @@ def test_a_prior_the_dataset_does_not_give_is_an_error_naming_it(task):
     with pytest.raises(KeyError, match="depth prior .* 'depth'"):
         task.batch_priors(batch, PRIORS, drop=False)
 
+
+@pytest.mark.parametrize("trainable", ["frozen", "lora"])
+def test_the_adapters_train_under_the_policies_a_vggt_1b_run_uses(trainable):
+    # frozen: the adapters (and heads) alone; lora: the adapters and the aggregator's LoRA factors, its own weights
+    # untouched (configs/paper/priors-co3d.yaml).
+    torch.manual_seed(0)
+    task = PriorsTask(VGGTBackbone("tiny", weights="tiny-synthetic", heads=["camera", "depth"], trainable=trainable,
+                                   verbose=False), drop_probability=0.0).train()
+    losses, _ = task.compute_loss(_batch(), "train")
+    losses["loss"].backward()
+    for name in ("rays.out.weight", "depth.out.weight", "pose.2.weight"):
+        grad = dict(task.prior_encoder.named_parameters())[name].grad
+        assert grad is not None and grad.abs().sum() > 0, name
+    aggregator = dict(task.backbone.model.aggregator.named_parameters())
+    lora = [n for n in aggregator if "lora" in n]
+    assert bool(lora) == (trainable == "lora")
+    # B starts at zero (so A's first gradient is zero too): every B has a gradient after one step's backward.
+    assert all(aggregator[n].grad is not None and aggregator[n].grad.abs().sum() > 0 for n in lora if n.endswith("lora_B"))
+    assert all(p.grad is None for n, p in aggregator.items() if n not in lora), "the aggregator's own weights stay"
