@@ -155,7 +155,8 @@ class Aggregator(nn.Module):
                     if kind == "global" and global_bias is not None:
                         key_bias = global_bias(i, x.reshape(B, S, P, C))
                         bias = None if key_bias is None else key_bias.reshape(B, S * P)
-                    merge = layout if kind == "global" and layout and i >= layout.merging.start_block else None
+                    merge = (layout if kind == "global" and layout is not None and i >= layout.merging.start_block
+                             else None)
                     x = self._run_block(blocks[i], x, r, bias, merge)
                     states[kind].append(x.reshape(B, S, P, C))
                 tokens = states[kind][-1]

@@ -41,6 +41,7 @@ __all__ = [
     "PointMapMetrics",
     "nearest_neighbor_distances",
     "relative_pose_errors",
+    "check_depth_align",
     "umeyama_alignment",
 ]
 
@@ -156,6 +157,13 @@ class CameraPoseAUC(Metric):
 
 # ----------------------------------------------------------------------------------------------------------------
 # depth
+def check_depth_align(align: str) -> str:
+    """``align`` of a depth metric (``median`` or ``none``), else a ValueError naming the choices."""
+    if align not in ("median", "none"):
+        raise ValueError(f"align must be 'median' or 'none', got {align!r}")
+    return align
+
+
 class DepthMetrics(Metric):
     """AbsRel and ``delta < 1.25`` of depth maps over valid pixels, per frame, averaged over frames.
 
@@ -171,9 +179,7 @@ class DepthMetrics(Metric):
 
     def __init__(self, align: str = "median", delta_threshold: float = 1.25, **kwargs) -> None:
         super().__init__(**kwargs)
-        if align not in ("median", "none"):
-            raise ValueError(f"align must be 'median' or 'none', got {align!r}")
-        self.align = align
+        self.align = check_depth_align(align)
         self.delta_threshold = float(delta_threshold)
         self.add_state("abs_rel_sum", torch.zeros((), dtype=torch.float32), dist_reduce_fx="sum")
         self.add_state("delta_sum", torch.zeros((), dtype=torch.float32), dist_reduce_fx="sum")

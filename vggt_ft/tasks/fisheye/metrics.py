@@ -14,6 +14,8 @@ import torch
 from torch import Tensor
 from torchmetrics import Metric
 
+from vggt_ft.supervision.metrics import check_depth_align
+
 from .losses import ray_angle_error
 
 __all__ = ["ANGLE_BANDS", "RangeMetrics", "RayErrorMetrics", "angle_band"]
@@ -107,9 +109,7 @@ class RangeMetrics(Metric):
 
     def __init__(self, align: str = "median", delta_threshold: float = 1.25, **kwargs) -> None:
         super().__init__(**kwargs)
-        if align not in ("median", "none"):
-            raise ValueError(f"align must be 'median' or 'none', got {align!r}")
-        self.align = align
+        self.align = check_depth_align(align)
         self.delta_threshold = float(delta_threshold)
         n = len(_BAND_NAMES)
         self.add_state("abs_rel_sum", torch.zeros(n, dtype=torch.float64), dist_reduce_fx="sum")
