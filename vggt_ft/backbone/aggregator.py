@@ -95,15 +95,20 @@ class Aggregator(nn.Module):
         return tokens.reshape(B, S, tokens.shape[1], tokens.shape[2])
 
     def forward(self, images: Tensor, layers: Iterable[int] | None = None,
-                global_bias: GlobalBias | None = None) -> tuple[dict[int, Tensor], int]:
+                global_bias: GlobalBias | None = None, patch_offset: Tensor | None = None
+                ) -> tuple[dict[int, Tensor], int]:
         """``[B, S, 3, H, W]`` in [0, 1] -> (``{layer: [B, S, P, 2C]}``, ``patch_start_idx``).
 
         ``layers``: which aggregated layers to return (default: all, like the reference).
         ``global_bias``: see :meth:`forward_tokens`.
+        ``patch_offset``: ``[B, S, (H/p)(W/p), C]`` (or broadcastable) added to the patch tokens before the first
+        block: how a task feeds in what it knows per patch (the priors task's adapters). ``None``: VGGT's own.
         """
         _, _, _, H, W = images.shape
-        return self.forward_tokens(self.embed_images(images), (H // self.patch_size, W // self.patch_size), layers,
-                                   global_bias)
+        tokens = self.embed_images(images)
+        if patch_offset is not None:
+            tokens = tokens + patch_offset.to(tokens.dtype)
+        return self.forward_tokens(tokens, (H // self.patch_size, W // self.patch_size), layers, global_bias)
 
     def forward_tokens(self, patch_tokens: Tensor, grid_hw: tuple[int, int],
                        layers: Iterable[int] | None = None,

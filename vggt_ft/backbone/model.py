@@ -106,7 +106,7 @@ class VGGT(nn.Module):
     # ------------------------------------------------------------------------------------------------
     def forward(self, images: Tensor, query_points: Tensor | None = None, *,
                 extra_layers: Iterable[int] = (), global_bias: GlobalBias | None = None,
-                aggregated: tuple[dict[int, Tensor], int] | None = None) -> dict:
+                aggregated: tuple[dict[int, Tensor], int] | None = None, patch_offset: Tensor | None = None) -> dict:
         """Predict cameras, depth, points and (with queries) tracks.
 
         Returns a dict with
@@ -120,6 +120,7 @@ class VGGT(nn.Module):
         ``global_bias``: a bias on global attention, see :meth:`Aggregator.forward_tokens` (``None``: VGGT's own).
         ``aggregated``: the aggregator's ``(tokens, patch_start_idx)`` for these images, computed elsewhere (the
         feature cache): the heads run on them and the aggregator does not; they must hold :meth:`layers_for`'s layers.
+        ``patch_offset``: added to the patch tokens before the first block (:meth:`Aggregator.forward`).
         """
         images = check_images(images, self.config.patch_size)
         if query_points is not None:
@@ -130,10 +131,12 @@ class VGGT(nn.Module):
         extra = sorted(set(extra_layers))
         layers = self.layers_for(query_points is not None, extra)
         if aggregated is None:
-            tokens, patch_start_idx = self.aggregator(images, layers=layers, global_bias=global_bias)
+            tokens, patch_start_idx = self.aggregator(images, layers=layers, global_bias=global_bias,
+                                                      patch_offset=patch_offset)
         else:
-            if global_bias is not None:
-                raise ValueError("VGGT.forward: global_bias changes the aggregator, which `aggregated` replaces")
+            if global_bias is not None or patch_offset is not None:
+                raise ValueError("VGGT.forward: global_bias and patch_offset change the aggregator, which `aggregated` "
+                                 "replaces")
             tokens, patch_start_idx = aggregated
             missing = sorted(set(layers) - set(tokens))
             if missing:

@@ -148,16 +148,19 @@ class VGGTBackbone(nn.Module):
         return 2 * self.config.embed_dim
 
     def forward(self, images: Tensor, query_points: Tensor | None = None, *, extra_layers: Iterable[int] = (),
-                global_bias: GlobalBias | None = None) -> dict:
+                global_bias: GlobalBias | None = None, patch_offset: Tensor | None = None) -> dict:
         """VGGT's prediction dict for the heads built here (see :meth:`VGGT.forward`): cameras, depth, points,
         tracks. ``global_bias``: an additive bias on global attention (see
-        :meth:`~vggt_ft.backbone.aggregator.Aggregator.forward_tokens`). Tasks that read VGGT's representations
+        :meth:`~vggt_ft.backbone.aggregator.Aggregator.forward_tokens`); ``patch_offset``: added to the patch
+        tokens before the first block (the priors' adapters). Tasks that read VGGT's representations
         instead use :meth:`forward_features`. With a feature cache the aggregator's layers come from it."""
         if self.feature_cache is None:
-            return self.model(images, query_points, extra_layers=extra_layers, global_bias=global_bias)
-        if global_bias is not None:
-            raise ValueError("feature cache: global_bias (e.g. the dynamic task's mask head) changes the aggregator's "
-                             "outputs as its module trains, so they cannot be cached; drop backbone.cache")
+            return self.model(images, query_points, extra_layers=extra_layers, global_bias=global_bias,
+                              patch_offset=patch_offset)
+        if global_bias is not None or patch_offset is not None:
+            raise ValueError("feature cache: global_bias (the dynamic task's mask head) and patch_offset (the priors' "
+                             "adapters) change the aggregator's outputs as their modules train, so they cannot be "
+                             "cached; drop backbone.cache")
         images = check_images(images, self.patch_size)
         layers = self.model.layers_for(query_points is not None, extra_layers)
         tokens = self._cached(images, "tokens", layers,

@@ -137,11 +137,7 @@ def vggt_with_priors(model, encoder: PriorEncoder, images: Tensor, priors: Mappi
     p = encoder.patch_size
     grid_hw = (images.shape[-2] // p, images.shape[-1] // p)
     offset = None if priors is None else encoder({**priors, "images": images}, grid_hw)
-    if offset is None:
-        return model(images, query_points)
-    tokens = model.aggregator.embed_images(images) + offset
-    aggregated = model.aggregator.forward_tokens(tokens, grid_hw, layers=model.layers_for(query_points is not None))
-    return model(images, query_points, aggregated=aggregated)
+    return model(images, query_points, patch_offset=offset)
 
 
 def ray_map(batch: Mapping[str, Tensor], image_hw: tuple[int, int]) -> Tensor:

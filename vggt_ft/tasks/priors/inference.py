@@ -30,6 +30,7 @@ from vggt_ft.errors import InputError
 
 from .encoder import PRIORS, PriorEncoder, check_priors
 from .files import Lens
+from .inputs import evaluation_depth_pixels
 
 TASK_NAME = "PriorsTask"
 
@@ -74,16 +75,6 @@ def load_prior_encoder(path: str | Path, embed_dim: int, patch_size: int) -> tup
         if not torch.isfinite(value).all():
             raise InputError(f"{path}: {prefix}{name} has non-finite values")
     return encoder.eval(), density
-
-
-def evaluation_depth_pixels(shape: tuple[int, ...], density: float, generator: torch.Generator | None = None) -> Tensor:
-    """``[..., H, W]`` bool: the pixels evaluation gives depth at, ``density`` of them. One pattern per frame size
-    (from a generator seeded 0 unless one is given), the same for every scene and frame of a batch, so a scene's
-    prior depends on nothing else in its batch."""
-    if density >= 1.0:
-        return torch.ones(shape, dtype=torch.bool)
-    g = generator if generator is not None else torch.Generator().manual_seed(0)
-    return (torch.rand(shape[-3:] if len(shape) >= 3 else shape, generator=g) < density).expand(shape)
 
 
 def priors_batch(files: list[Path], maps: list, image_hw: tuple[int, int], lenses: dict[int, Lens] | None = None,

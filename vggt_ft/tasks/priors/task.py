@@ -18,11 +18,8 @@ from vggt_ft.backbone.module import VGGTBackbone
 from vggt_ft.supervision.normalize import normalize_scene
 from vggt_ft.tasks.geometry import GeometryLoss, GeometryTask
 
-from .encoder import PRIORS, PriorEncoder, check_priors, vggt_with_priors
-from .inference import evaluation_depth_pixels
-
-# The batch key each prior is taken from (the dataset's own ground truth, as a user's known values would be).
-SOURCES = {"intrinsics": "intrinsics", "pose": "extrinsics", "depth": "depth"}
+from .encoder import PRIORS, PriorEncoder, check_priors
+from .inputs import batch_priors
 
 
 class PriorsTask(GeometryTask):
@@ -59,46 +56,15 @@ class PriorsTask(GeometryTask):
     def forward(self, images: Tensor, query_points: Tensor | None = None, priors: dict | None = None) -> dict:
         """VGGT's predictions for ``images`` ``[B, S, 3, H, W]`` given ``priors`` (see :class:`PriorEncoder`; the
         ``images`` key is added here). Without priors (``None``, or no frame with one): VGGT itself."""
-        if priors is None or all(self.prior_encoder.present(priors, p) is None for p in self.priors):
-            return self.backbone(images, query_points)
-        if self.backbone.feature_cache is not None:
-            raise ValueError("feature cache: the priors change the aggregator's inputs, so its outputs cannot be "
-                             "cached; drop backbone.cache")
-        return vggt_with_priors(self.backbone.model, self.prior_encoder, images, priors, query_points)
+        p = self.backbone.patch_size
+        grid_hw = (images.shape[-2] // p, images.shape[-1] // p)
+        offset = None if priors is None else self.prior_encoder({**priors, "images": images}, grid_hw)
+        return self.backbone(images, query_points, patch_offset=offset)
 
     def batch_priors(self, batch: dict, given: Sequence[str], drop: bool, generator: torch.Generator | None = None
                      ) -> dict:
-        """The priors of ``batch`` (its own cameras and depth) that every frame gets for ``given``, minus those
-        dropped when ``drop``; depth thinned to ``depth_density`` of its valid pixels, in evaluation too (the
-        density the adapter learnt; there one pattern per frame size from a generator seeded 0 unless one is given,
-        so a scene gets the same pixels in every run and under any batching)."""
-        images = batch["images"]
-        B, S = images.shape[:2]
-        out: dict = {}
-        for prior in given:
-            if SOURCES[prior] not in batch:
-                raise KeyError(f"the {prior} prior is read from the batch's {SOURCES[prior]!r}, which this dataset does "
-                               f"not give (it gives {sorted(batch)}); leave {prior} out of priors / eval_priors")
-            flag = torch.ones(B, S, dtype=torch.bool, device=images.device)
-            if drop:
-                keep = torch.rand(B, S, generator=generator, device="cpu") >= self.drop_probability
-                flag = keep.to(images.device)
-            out[f"has_{prior}"] = flag
-        for key in ("intrinsics", "camera_model", "distortion", "extrinsics"):
-            if key in batch:
-                out[key] = batch[key]
-        if "has_depth" in out:
-            valid = batch["valid"].bool() & (batch["depth"] > 0)
-            if self.depth_density < 1.0:
-                if drop:
-                    sample = torch.rand(valid.shape, generator=generator, device="cpu")
-                    valid = valid & (sample.to(valid.device) < self.depth_density)
-                else:
-                    # The same pixels for every scene (DDP shards batches differently), and as `vggt-ft infer` gives.
-                    pixels = evaluation_depth_pixels(tuple(valid.shape), self.depth_density, generator)
-                    valid = valid & pixels.to(valid.device)
-            out["prior_depth"], out["prior_depth_valid"] = batch["depth"], valid
-        return out
+        """:func:`~vggt_ft.tasks.priors.inputs.batch_priors` with this task's drop probability and depth density."""
+        return batch_priors(batch, given, drop, self.drop_probability, self.depth_density, generator)
 
     def export_metadata(self) -> dict[str, str]:
         """What `vggt-ft infer` needs to rebuild the prior encoder from the exported file and feed it as trained."""
