@@ -110,6 +110,29 @@ def test_loss_terms_and_gradients_reach_the_distortion_head():
         FisheyeLoss(0, 0, 0, 0, 0)({}, normalize_wide_scene(_batch(1))[0])
 
 
+def test_known_lenses_enter_through_zero_initialised_adapters():
+    """With priors the task starts as without them, bit for bit; one training step reaches the adapters; depth,
+    which fisheye scenes give as range, is refused."""
+    torch.manual_seed(0)
+    plain = _task().eval()
+    torch.manual_seed(0)
+    known = _task(priors=["intrinsics", "pose"]).eval()
+    known.load_state_dict(plain.state_dict(), strict=False)
+    batch = _batch()
+    with torch.no_grad():
+        a, _ = plain.compute_loss(batch, "val")
+        b, _ = known.compute_loss(batch, "val")
+    assert all(torch.equal(a[k], b[k]) for k in a), "zero adapters change nothing"
+    known.train()
+    losses, _ = known.compute_loss(batch, "train")
+    losses["loss"].backward()
+    assert known.prior_encoder.rays.out.weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="range, not z-depth"):
+        _task(priors=["depth"])
+    with pytest.raises(ValueError, match="eval_priors among priors"):
+        _task(priors=["intrinsics"], eval_priors=["pose"])
+
+
 def test_panoramas_go_through_the_same_losses_and_metrics():
     """Equirectangular frames: their rays are known, so the ray and distortion terms leave them out; range, points
     and pose are supervised as for any lens."""

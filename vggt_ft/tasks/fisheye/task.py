@@ -23,6 +23,7 @@ lens gives the rays).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -38,6 +39,8 @@ from vggt_ft.cameras import (
 )
 from vggt_ft.loggers import colorize, log_images, to_uint8
 from vggt_ft.tasks.base import TaskModule
+from vggt_ft.tasks.priors.encoder import PriorEncoder, check_priors
+from vggt_ft.tasks.priors.inputs import batch_priors
 from vggt_ft.supervision.metrics import CameraPoseAUC
 
 from .losses import FisheyeLoss, ray_angle_error
@@ -105,14 +108,22 @@ class FisheyeTask(TaskModule):
         teacher: the frozen pinhole VGGT for ``"teacher"`` supervision (usually the released weights). It is not
             part of the checkpoint: the recipe rebuilds it from its weights.
         auc_thresholds: pose AUC thresholds in degrees.
+        priors: known lenses and poses fed in (``intrinsics``, ``pose``: the scenes' own, as the priors task feeds
+            them, :class:`~vggt_ft.tasks.priors.PriorEncoder`; zero-initialised, so ``[]`` and the untrained
+            adapters leave the task as it is). Fisheye scenes give range, not z-depth: no ``depth``. ``vggt-ft
+            predict`` runs without them (photo folders carry no lens).
+        eval_priors: the priors every frame gets in validation and test (``None``: ``priors``; ``[]``: none).
+        prior_drop_probability: in training, the chance that a frame's prior is withheld (each prior, each frame).
         **kwargs: :class:`TaskModule`'s optimiser, schedule, clipping and logging options.
     """
 
-    evaluation_hparams = TaskModule.evaluation_hparams + ("auc_thresholds",)
+    evaluation_hparams = TaskModule.evaluation_hparams + ("auc_thresholds", "eval_priors")
 
     def __init__(self, backbone: VGGTBackbone, loss: FisheyeLoss | None = None, distortion_hidden: int | None = None,
                  distortion_gain: float = 10.0, supervision: str = "ground_truth",
-                 teacher: VGGTBackbone | None = None, auc_thresholds: tuple[int, ...] = (30,), **kwargs) -> None:
+                 teacher: VGGTBackbone | None = None, auc_thresholds: tuple[int, ...] = (30,),
+                 priors: Sequence[str] = (), eval_priors: Sequence[str] | None = None,
+                 prior_drop_probability: float = 0.5, **kwargs) -> None:
         super().__init__(backbone, **kwargs)
         missing = [h for h in ("camera", "depth", "point") if h not in backbone.heads]
         if missing:
@@ -122,6 +133,16 @@ class FisheyeTask(TaskModule):
             raise ValueError(f"supervision must be one of {_SUPERVISION}, got {supervision!r}")
         if supervision == "teacher" and teacher is None:
             raise ValueError("supervision 'teacher' needs a teacher backbone (the frozen pinhole VGGT)")
+        self.priors = check_priors(priors, "priors")
+        self.eval_priors = self.priors if eval_priors is None else check_priors(eval_priors, "eval_priors")
+        if "depth" in self.priors or not set(self.eval_priors) <= set(self.priors):
+            raise ValueError(f"priors {list(self.priors)} / eval_priors {list(self.eval_priors)}: the fisheye task takes "
+                             "intrinsics and pose (its scenes give range, not z-depth), eval_priors among priors")
+        if not 0.0 <= prior_drop_probability <= 1.0:
+            raise ValueError(f"prior_drop_probability must be in [0, 1], got {prior_drop_probability}")
+        self.prior_drop_probability = float(prior_drop_probability)
+        self.prior_encoder = (PriorEncoder(backbone.config.embed_dim, backbone.patch_size, self.priors)
+                              if self.priors else None)
         self.loss = loss if loss is not None else FisheyeLoss()
         self.distortion_head = DistortionHead(backbone.token_dim, distortion_hidden, distortion_gain)
         self.supervision = supervision
@@ -137,12 +158,17 @@ class FisheyeTask(TaskModule):
         return self._teacher[0] if self._teacher else None
 
     # ------------------------------------------------------------------------------------------------
-    def forward(self, images: Tensor) -> dict:
+    def forward(self, images: Tensor, priors: dict | None = None) -> dict:
         """``images [B, S, 3, H, W]`` in [0, 1] -> VGGT's predictions plus ``distortion [B, S, 4]``, ``kb_params
         [B, S, 8]`` (the predicted lens), ``ray_depth [B, S, H, W]`` and ``ray_depth_conf`` (the depth head's
-        outputs read as range)."""
+        outputs read as range). ``priors``: known lenses / poses (:class:`~vggt_ft.tasks.priors.PriorEncoder`'s
+        keys), when the task takes them."""
         last = self.backbone.config.num_layers - 1
-        pred = self.backbone(images, extra_layers=[last])
+        offset = None
+        if priors is not None and self.prior_encoder is not None:
+            p = self.backbone.patch_size
+            offset = self.prior_encoder({**priors, "images": images}, (images.shape[-2] // p, images.shape[-1] // p))
+        pred = self.backbone(images, extra_layers=[last], patch_offset=offset)
         tokens = pred.pop("aggregated_tokens")[last][:, :, 0]
         with torch.autocast(device_type=images.device.type, enabled=False):
             pred["distortion"] = self.distortion_head(tokens.float())
@@ -190,7 +216,11 @@ class FisheyeTask(TaskModule):
         use_teacher = self.supervision == "teacher" and "ray_depth" not in batch
         source = self._teacher_target(batch) if use_teacher else batch
         target, _ = normalize_wide_scene(source)
-        predictions = self(batch["images"])
+        training = stage == "train"
+        given = self.priors if training else self.eval_priors
+        priors = batch_priors(batch, given, drop=training, drop_probability=self.prior_drop_probability) if given \
+            else None
+        predictions = self(batch["images"], priors)
         losses = self.loss(predictions, target)
         return losses, {"predictions": predictions, "target": target}
 
