@@ -9,9 +9,13 @@ Stated before the run (printed PASS / FAIL per row, on the same checkpoint, "non
 - intrinsics given: pose AUC@30 above none's;
 - poses given: pose AUC@30 above none's by at least 0.05;
 - depth given (1 % of the pixels): depth AbsRel below 0.9x none's;
-- all given: AbsRel below and AUC@30 above the geometry recipe's.
+- all given: AbsRel below and AUC@30 above the geometry recipe's;
+- metric scale (the outputs moved to the priors' unit as ``vggt-ft infer`` moves them, scenes given in metres x 2.5):
+  with depth given, the median of output / true depth over every valid pixel within 5 % of 1; with poses alone
+  (the scale from the camera centres), within 10 %.
 
-Scores are the last validation of each run (8 scenes of 4 frames, 112 px), through ``vggt-ft validate``.
+Scores are the last validation of each run (8 scenes of 4 frames, 112 px), through ``vggt-ft validate``; the scale
+errors are the median over the same scenes, in this process.
 """
 
 from __future__ import annotations
@@ -47,6 +51,49 @@ def last_scores(folder: Path) -> dict[str, float]:
     return out
 
 
+# The recipe's validation scenes (recipes/priors.yaml: data.val: 8 scenes, seed 100000).
+NUM_SCALE_SCENES = 8
+SCALE_SCENES = dict(num_frames=4, height=112, width=112, num_objects=4, motion="static", num_tracks=0)
+
+
+def scale_errors(checkpoint: Path, metres: float = 2.5) -> dict[str, float]:
+    """The median over the recipe's validation scenes of ``|median(output depth / true depth) - 1|`` after
+    :func:`~vggt_ft.tasks.priors.inference.fit_similarity`, per set of priors that fixes a scale."""
+    import torch
+
+    from vggt_ft.cameras import pose_encoding_to_extri_intri
+    from vggt_ft.data import SyntheticScenes
+    from vggt_ft.data.synthetic import SceneConfig
+    from vggt_ft.export import load_task
+    from vggt_ft.tasks.priors.inference import apply_similarity, fit_similarity
+
+    task = load_task(checkpoint).eval()
+    scenes = SyntheticScenes(NUM_SCALE_SCENES, SceneConfig(**SCALE_SCENES), seed=100000)
+    errors: dict[str, list[float]] = {"depth": [], "pose": []}
+    for i in range(len(scenes)):
+        batch = {k: v[None] for k, v in scenes[i].items() if isinstance(v, torch.Tensor)}
+        batch["depth"] = batch["depth"] * metres
+        batch["extrinsics"] = torch.cat([batch["extrinsics"][..., :3], batch["extrinsics"][..., 3:] * metres], -1)
+        valid = batch["valid"][0].bool() & (batch["depth"][0] > 0)
+        for name, given in (("depth", ("intrinsics", "pose", "depth")), ("pose", ("intrinsics", "pose"))):
+            priors = task.batch_priors(batch, given, drop=False)
+            with torch.no_grad():
+                out = task(batch["images"], None, priors)
+            extrinsics, _ = pose_encoding_to_extri_intri(out["pose_enc"], batch["images"].shape[-2:])
+            similarity = fit_similarity(extrinsics[0], out["depth"][0, ..., 0], priors)
+            if similarity.unit != ("metre" if name == "depth" else "poses"):
+                # No scale from the poses: the predicted centres do not line up with the given ones (a negative
+                # least-squares scale). Counted as a failure of that scene.
+                errors[name].append(float("inf"))
+                continue
+            _, depth, _ = apply_similarity(similarity, extrinsics[0].double(), out["depth"][0, ..., 0].double(),
+                                           torch.zeros(1, 3, dtype=torch.float64))
+            ratio = depth[valid] / batch["depth"][0][valid].double()
+            errors[name].append(abs(float(ratio.median()) - 1.0))
+    return {name: float(torch.tensor(e).median()) for name, e in errors.items()} | {
+        f"{name} scenes without a scale": sum(v == float("inf") for v in e) for name, e in errors.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=300)
@@ -67,12 +114,16 @@ def main() -> None:
             run(["validate", "priors", f"--ckpt_path={ckpt}", f"--model.init_args.eval_priors={given}",
                  f"--trainer.default_root_dir={folder}", CSV])
             scores[name] = last_scores(folder)
+        scale = scale_errors(ckpt)
     print(" ".join(["priors flags:", *args.priors_flags]) if args.priors_flags else "priors as shipped")
     print(f"{args.steps} steps: priors fit {seconds['priors']:.0f} s, geometry fit {seconds['geometry']:.0f} s")
     print("| given | AbsRel | AUC@30 |")
     print("| --- | --- | --- |")
     for name, s in scores.items():
         print(f"| {name} | {s['val/abs_rel']:.4f} | {s['val/auc@30']:.4f} |")
+    print(f"median scale error over {NUM_SCALE_SCENES} scenes: depth given {scale['depth']:.4f}, poses alone "
+          f"{scale['pose']:.4f} (scenes whose poses gave no scale, counted as failures: "
+          f"{scale['pose scenes without a scale']})")
     none, geometry = scores["none"], scores["geometry"]
     checks = {
         "intrinsics: AUC@30 above none's": scores["intrinsics"]["val/auc@30"] > none["val/auc@30"],
@@ -80,6 +131,8 @@ def main() -> None:
         "depth: AbsRel below 0.9x none's": scores["depth"]["val/abs_rel"] < 0.9 * none["val/abs_rel"],
         "all: AbsRel below geometry's": scores["all"]["val/abs_rel"] < geometry["val/abs_rel"],
         "all: AUC@30 above geometry's": scores["all"]["val/auc@30"] > geometry["val/auc@30"],
+        "metric, depth given: scale error below 5 %": scale["depth"] < 0.05,
+        "metric, poses alone: scale error below 10 %": scale["pose"] < 0.10,
     }
     for what, ok in checks.items():
         print(f"{'PASS' if ok else 'FAIL'}  {what}")

@@ -7,25 +7,30 @@
 # with the adapters, as the geometry recipe trains it. In training each prior of each frame is withheld with
 # probability drop_probability and depth is thinned to depth_density of its pixels (a sparse sensor); validation
 # gives every frame eval_priors (set `--model.init_args.eval_priors=[]` to score the same checkpoint without them).
-# Outputs stay in VGGT's normalised scale: no encoding here carries a metric scale.
+# The network's outputs stay in VGGT's normalised scale (no encoding carries a metric scale); `vggt-ft infer` moves
+# them to the priors' unit and world frame afterwards.
 #
 #   vggt-ft fit priors
 #
-# Measured (python benchmarks/priors_learning.py --steps 300, its margins stated in it before the run): one
-# checkpoint of this recipe on its 8 held-out scenes, each prior given to every frame, against none given and
-# against the geometry recipe (the same model, data and steps, no adapters):
-#                         AbsRel   AUC@30
-#   geometry recipe       0.1055   0.0819
-#   none given            0.1071   0.0611
-#   intrinsics            0.1066   0.0639     above none: PASS
-#   pose                  0.1071   0.2812     above none by >= 0.05: PASS
-#   depth (dense, below)  0.1173   0.1333     AbsRel below 0.9x none's: FAIL (worse)
-#   all (depth dense)     0.1169   0.2778     AUC above geometry's: PASS; AbsRel below geometry's: FAIL
-# With the aggregator frozen (trainable: frozen, adapters and heads only) no prior helped in 300 steps (pose:
-# AUC@30 0.044 against 0.086 with none). At 1000 steps: none 0.0860 / 0.1472, pose 0.0899 / 0.7431, intrinsics
-# 0.0856 / 0.1583, geometry recipe 0.0858 / 0.1444. The depth and all rows (1000 steps: depth AbsRel 0.1695)
-# were measured while validation gave depth dense, where training gives 1 % of the pixels; validation now gives
-# the training density (at fixed pixels), and those rows are not yet measured again.
+# Measured (python benchmarks/priors_learning.py --steps N, its margins stated in it before the run): one
+# checkpoint of this recipe on its 8 held-out scenes, each prior given to every frame (depth at 1 % of the pixels,
+# as in training), against none given and against the geometry recipe (the same model, data and steps, no
+# adapters). AbsRel / AUC@30:
+#                         300 steps          1000 steps
+#   geometry recipe       0.1039 / 0.0326    0.0899 / 0.2035
+#   none given            0.1055 / 0.1229    0.0958 / 0.1819
+#   intrinsics            0.1053 / 0.1201    0.0957 / 0.1847    AUC above none's: FAIL at 300, PASS at 1000
+#   pose                  0.1055 / 0.1424    0.0974 / 0.7521    AUC above none's by >= 0.05: FAIL, PASS
+#   depth (1 %)           0.0833 / 0.1049    0.0688 / 0.1264    AbsRel below 0.9x none's: PASS, PASS
+#   all                   0.0828 / 0.1431    0.0693 / 0.7493    both better than the geometry recipe: PASS, PASS
+# AUC@30 at 300 steps swings with small changes (the geometry recipe, unchanged, gave 0.082 in an earlier
+# session's run); one with depth encoded without the patch mean gave pose 0.281 against 0.061. Metric scale
+# (300 steps, scenes in metres x 2.5, the outputs moved as `vggt-ft infer` moves them): depth given, median
+# scale error 0.0007: PASS (< 5 %); poses alone, 5 of 8 scenes give no scale: FAIL (< 10 %). With the aggregator frozen
+# (trainable: frozen, adapters and heads only) no prior helped in 300 steps (pose: AUC@30 0.044 against 0.086;
+# measured before the patch mean).
+# `vggt-ft infer --intrinsics / --poses / --depth` takes this recipe's export and answers in the priors' unit
+# (README: Known intrinsics, poses and depth).
 
 seed_everything: 0
 

@@ -22,6 +22,7 @@ import contextlib
 import copy
 import csv
 import io
+import json
 import os
 import re
 import shlex
@@ -30,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 import yaml
 
@@ -230,6 +232,9 @@ def describe(command: Command) -> Described:
         described.makes.add(described.flag("out"))
     if kind == "infer" and described.flag("colmap"):
         described.makes.add(described.flag("colmap"))
+    weights = described.flag("weights")
+    if kind == "infer" and weights and weights.endswith(".safetensors"):  # an earlier export's file
+        described.needs.append((weights, weights))
     if kind == "export":
         ckpt = positional[0]
         described.needs.append((ckpt, f"runs/{EXPORTED}/checkpoints/last.ckpt" if ckpt == "CKPT" else ckpt))
@@ -617,7 +622,7 @@ class Runner:
         words = [SUBSTITUTIONS[w](w, ctx) if w in SUBSTITUTIONS and not w.startswith("-") else w
                  for w in described.command.words]
         if described.kind == "infer":
-            if WEIGHTS == "null":  # random init: of the tiny VGGT
+            if WEIGHTS == "null" and "facebook/VGGT-1B" in described.command.words:  # random init: of the tiny VGGT
                 i = words.index("--weights")
                 words[i:i + 2] = ["--config", "tiny"]
             return [*words, "--size", "112"]  # at the size the recipes' predict commands use
@@ -647,6 +652,11 @@ class Runner:
                 assert before.code == 0, before.report()
             elif word == path:  # at the documented path in this command's folder
                 _link_tree(produced.folder / path, folder / path)
+                if path.endswith(".safetensors"):  # an export: its config and task heads beside it go with it
+                    stem = Path(path).name.removesuffix(".safetensors")
+                    for name in (f"{stem}.config.json", f"{stem}.task.safetensors"):
+                        if (produced.folder / path).with_name(name).is_file():
+                            _link_tree((produced.folder / path).with_name(name), (folder / path).with_name(name))
             else:  # a placeholder (CKPT, ...): the producer's file
                 ctx.checkpoint = str(produced.folder / path)
         self._write_inputs(described, folder)
@@ -691,6 +701,8 @@ class Runner:
             for name in ("photos/", "DIR"):
                 if re.search(rf"(^|[=\[]){name}($|[],])", word):
                     _link_tree(need_shared("images", PHOTOS), folder / name.rstrip("/"))
+        if described.kind == "infer":
+            _write_priors(described, folder)
         for name, value in described.flags:
             if name == "data.init_args.predict.init_args.paths":
                 from test_tracking_predict import H, W, _frames
@@ -703,6 +715,24 @@ class Runner:
                 from test_tracking_predict import QUERY_ROWS
 
                 (folder / value).write_text("# t x y\n" + "".join(f"{t} {x} {y}\n" for t, x, y in QUERY_ROWS))
+
+
+def _write_priors(described: Described, folder: Path) -> None:
+    """The prior files an infer command names, for the photos of :data:`PHOTOS` (one camera for all, a TUM
+    trajectory along a line, a plane 2 m away as millimetre PNGs at half the photos' size)."""
+    photos = sorted(p for p in need_shared("images", PHOTOS).iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+    h, w = cv2.imread(str(photos[0])).shape[:2]
+    if described.flag("intrinsics"):
+        K = [[1.2 * w, 0.0, (w - 1) / 2], [0.0, 1.2 * w, (h - 1) / 2], [0.0, 0.0, 1.0]]
+        (folder / described.flag("intrinsics")).write_text(json.dumps(K))
+    if described.flag("poses"):
+        rows = [f"{p.stem} {0.2 * i} 0 0 0 0 0 1" for i, p in enumerate(photos)]
+        (folder / described.flag("poses")).write_text("# name tx ty tz qx qy qz qw\n" + "\n".join(rows) + "\n")
+    if described.flag("depth"):
+        depth = folder / described.flag("depth")
+        depth.mkdir(parents=True, exist_ok=True)
+        for p in photos:
+            cv2.imwrite(str(depth / f"{p.stem}.png"), np.full((h // 2, w // 2), 2000, np.uint16))
 
 
 @pytest.fixture(scope="module")
@@ -766,6 +796,9 @@ def check_promises(described: Described, result: Result) -> None:
         beside = [out.with_suffix(".ply"), out.with_suffix(".glb")] if kind == "infer" else \
             [out.with_name(out.stem + ".config.json")]
         assert all(p.is_file() for p in beside), sorted(p.name for p in out.parent.iterdir())
+        if kind == "infer" and described.flag("depth"):  # the priors' unit, as the README says
+            predictions = np.load(out)
+            assert str(predictions["depth_unit"]) == "metre" and predictions["priors_given"].all(), dict(predictions)
         if described.flag("colmap"):
             check_workspace(folder / described.flag("colmap"))
     elif kind == "colmap":
