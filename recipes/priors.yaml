@@ -110,3 +110,6 @@ trainer:
       init_args: {save_last: true, save_top_k: 0, every_n_train_steps: 100}
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}
+    - class_path: vggt_ft.tasks.geometry.GeometryPredictionWriter   # acts in `predict` only: npz, PLY, GLB, PNGs
+      init_args: {conf_percentile: 50.0}   # (photo folders carry no priors: predict them with eval_priors=[], or
+                                           # give calibration files to `vggt-ft infer`)

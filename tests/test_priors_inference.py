@@ -320,3 +320,20 @@ def test_bad_prior_inputs_are_one_line_errors_before_the_model(case, needle, exp
     assert code != 0
     assert_one_line_error(capsys.readouterr().err, needle)
     assert not (tmp_path / "o.npz").exists()
+
+
+def test_predict_priors_on_photo_folders_says_what_is_missing_and_where_to_give_it(tmp_path, capsys):
+    from test_hostile_inputs import tiny_fit
+
+    ckpt = tiny_fit(tmp_path, "priors", "fit")
+    folder, _ = _photos(tmp_path, _scene(frames=2))
+    argv = ["predict", "priors", f"--ckpt_path={ckpt}", f"--trainer.default_root_dir={tmp_path / 'predict'}",
+            "--data.init_args.predict=vggt_ft.data.ImageFolders", f"--data.init_args.predict.init_args.folders=[{folder}]",
+            "--data.init_args.predict.init_args.size=112", "--trainer.enable_progress_bar=false"]
+    capsys.readouterr()
+    assert exit_code(argv) != 0
+    assert_one_line_error(capsys.readouterr().err, "intrinsics", "eval_priors=[]", "vggt-ft infer --intrinsics")
+    assert not list((tmp_path / "predict").rglob("*.npz"))
+    # Without priors the recipe's writer writes the predictions, as the geometry recipe's does.
+    assert exit_code([*argv, "--model.init_args.eval_priors=[]"]) == 0
+    assert [p.name for p in (tmp_path / "predict" / "predictions").glob("*.npz")] == [f"{folder.name}.npz"]

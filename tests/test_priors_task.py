@@ -12,6 +12,7 @@ from vggt_ft.backbone import VGGTBackbone
 from vggt_ft.cameras import KannalaBrandt, closed_form_inverse_se3, frame_rays
 from vggt_ft.data import SyntheticScenes
 from vggt_ft.data.synthetic import SceneConfig
+from vggt_ft.errors import InputError
 from vggt_ft.tasks.priors import PRIORS, PriorsTask
 from vggt_ft.tasks.priors.encoder import depth_map, pose_features, ray_map
 
@@ -210,7 +211,7 @@ def test_bad_settings_are_errors_that_name_them(kwargs, match):
 
 def test_a_prior_the_dataset_does_not_give_is_an_error_naming_it(task):
     batch = {k: v for k, v in _batch().items() if k != "depth"}
-    with pytest.raises(KeyError, match="depth prior .* 'depth'"):
+    with pytest.raises(InputError, match="depth prior .* 'depth'"):
         task.batch_priors(batch, PRIORS, drop=False)
 
 

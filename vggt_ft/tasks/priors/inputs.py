@@ -13,6 +13,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
+from vggt_ft.errors import InputError
+
 # The batch key each prior is taken from (the dataset's own ground truth, as a user's known values would be).
 SOURCES = {"intrinsics": "intrinsics", "pose": "extrinsics", "depth": "depth"}
 
@@ -37,8 +39,10 @@ def batch_priors(batch: dict, given: Sequence[str], drop: bool, drop_probability
     out: dict = {}
     for prior in given:
         if SOURCES[prior] not in batch:
-            raise KeyError(f"the {prior} prior is read from the batch's {SOURCES[prior]!r}, which this dataset does "
-                           f"not give (it gives {sorted(batch)}); leave {prior} out of priors / eval_priors")
+            raise InputError(f"the {prior} prior is read from the batch's {SOURCES[prior]!r}, which this dataset does "
+                             f"not give (it gives {sorted(k for k in batch if isinstance(k, str))}): leave {prior} out "
+                             "of priors / eval_priors (--model.init_args.eval_priors=[] predicts without any); for "
+                             "photos with calibration files use `vggt-ft infer --intrinsics / --poses / --depth`")
         flag = torch.ones(B, S, dtype=torch.bool, device=images.device)
         if drop:
             keep = torch.rand(B, S, generator=generator, device="cpu") >= drop_probability
