@@ -21,6 +21,13 @@
 #     --data.init_args.predict=vggt_ft.data.ImageFolders --data.init_args.predict.init_args.folders='[DIR]' \
 #     --data.init_args.predict.init_args.size=112
 
+# Known lenses as priors (the scenes' Kannala-Brandt intrinsics as ray maps through zero-initialised adapters,
+# each withheld per frame with probability 0.5): add --model.init_args.priors=[intrinsics]. Measured
+# (python benchmarks/fisheye_priors.py --steps 300, one checkpoint, validated with the lens given and without;
+# median ray error deg / AUC@30 / range AbsRel): given 1.675 / 0.0049 / 0.1064, none 2.815 / 0.0028 / 0.1012,
+# this recipe without adapters 2.715 / 0.0111 / 0.1011. Ray error below 0.5x none's: FAIL (0.60x); AUC@30 above
+# none's: PASS; range AbsRel at most 1.05x none's: FAIL (1.051x).
+
 seed_everything: 0
 
 model:
