@@ -164,10 +164,7 @@ class FisheyeTask(TaskModule):
         outputs read as range). ``priors``: known lenses / poses (:class:`~vggt_ft.tasks.priors.PriorEncoder`'s
         keys), when the task takes them."""
         last = self.backbone.config.num_layers - 1
-        offset = None
-        if priors is not None and self.prior_encoder is not None:
-            p = self.backbone.patch_size
-            offset = self.prior_encoder({**priors, "images": images}, (images.shape[-2] // p, images.shape[-1] // p))
+        offset = None if self.prior_encoder is None else self.prior_encoder.offset(images, priors)
         pred = self.backbone(images, extra_layers=[last], patch_offset=offset)
         tokens = pred.pop("aggregated_tokens")[last][:, :, 0]
         with torch.autocast(device_type=images.device.type, enabled=False):

@@ -128,16 +128,21 @@ class PriorEncoder(nn.Module):
             offset = term if offset is None else offset + term
         return offset
 
+    def offset(self, images: Tensor, priors: Mapping[str, Tensor] | None) -> Tensor | None:
+        """:meth:`forward` for ``images [B, S, 3, H, W]`` on their own patch grid: the ``patch_offset`` a backbone
+        takes, ``None`` without priors (``None``, or no frame with one)."""
+        if priors is None:
+            return None
+        p = self.patch_size
+        return self({**priors, "images": images}, (images.shape[-2] // p, images.shape[-1] // p))
+
 
 def vggt_with_priors(model, encoder: PriorEncoder, images: Tensor, priors: Mapping[str, Tensor] | None,
                      query_points: Tensor | None = None) -> dict:
     """A :class:`~vggt_ft.backbone.VGGT`'s predictions for ``images`` ``[B, S, 3, H, W]`` in [0, 1] with
     ``encoder``'s offsets for ``priors`` (:meth:`PriorEncoder.forward`'s keys, ``images`` added here) on the patch
     tokens; with no prior (``None``, or no frame with one) the model's own forward, bit for bit."""
-    p = encoder.patch_size
-    grid_hw = (images.shape[-2] // p, images.shape[-1] // p)
-    offset = None if priors is None else encoder({**priors, "images": images}, grid_hw)
-    return model(images, query_points, patch_offset=offset)
+    return model(images, query_points, patch_offset=encoder.offset(images, priors))
 
 
 def ray_map(batch: Mapping[str, Tensor], image_hw: tuple[int, int]) -> Tensor:

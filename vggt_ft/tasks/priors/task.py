@@ -56,10 +56,7 @@ class PriorsTask(GeometryTask):
     def forward(self, images: Tensor, query_points: Tensor | None = None, priors: dict | None = None) -> dict:
         """VGGT's predictions for ``images`` ``[B, S, 3, H, W]`` given ``priors`` (see :class:`PriorEncoder`; the
         ``images`` key is added here). Without priors (``None``, or no frame with one): VGGT itself."""
-        p = self.backbone.patch_size
-        grid_hw = (images.shape[-2] // p, images.shape[-1] // p)
-        offset = None if priors is None else self.prior_encoder({**priors, "images": images}, grid_hw)
-        return self.backbone(images, query_points, patch_offset=offset)
+        return self.backbone(images, query_points, patch_offset=self.prior_encoder.offset(images, priors))
 
     def batch_priors(self, batch: dict, given: Sequence[str], drop: bool, generator: torch.Generator | None = None
                      ) -> dict:
