@@ -415,12 +415,13 @@ def _model_file(sparse_dir: Path, stem: str) -> Path:
     raise FileNotFoundError(f"{sparse_dir}: missing {stem}.bin or {stem}.txt")
 
 
-def read_model(sparse_dir: str | os.PathLike) -> ColmapModel:
-    """Read the cameras and images of a sparse model (points are read when first needed)."""
+def read_model(sparse_dir: str | os.PathLike, with_points: bool = True) -> ColmapModel:
+    """Read the cameras and images of a sparse model (points are read when first needed); ``with_points=False``
+    skips the images' 2D observations (:func:`read_images`)."""
     sparse_dir = Path(sparse_dir)
     cameras = read_cameras(_model_file(sparse_dir, "cameras"))
     images_file = _model_file(sparse_dir, "images")
-    images = read_images(images_file)
+    images = read_images(images_file, with_points=with_points)
     for image in images.values():
         if image.camera_id not in cameras:
             raise InputError(f"{images_file}: image {image.name!r} uses camera {image.camera_id}, not in the model")

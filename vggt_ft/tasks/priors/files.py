@@ -89,32 +89,19 @@ def _pinhole(source: Path, K: np.ndarray, what: str) -> np.ndarray:
     return K
 
 
-def _colmap_model(path: Path) -> Path:
-    from vggt_ft.data.colmap import find_sparse_dir
-
-    if any((path / f"cameras{ext}").is_file() for ext in (".bin", ".txt")):
-        return path
-    return find_sparse_dir(path)
-
-
-def _colmap_file(folder: Path, stem: str) -> Path:
-    for ext in (".bin", ".txt"):
-        if (folder / f"{stem}{ext}").is_file():
-            return folder / f"{stem}{ext}"
-    raise InputError(f"{folder}: a COLMAP model needs {stem}.bin or {stem}.txt")
-
-
 def _colmap_images(path: Path, files: list[Path]):
-    from vggt_ft.data.colmap import read_images
+    """The COLMAP model in ``path`` (the model folder, or a scene folder holding ``sparse/``) and its images that
+    are images of this scene, with their positions."""
+    from vggt_ft.data.colmap import find_sparse_dir, read_model
 
-    folder = _colmap_model(path)
-    images = list(read_images(_colmap_file(folder, "images"), with_points=False).values())
+    has_model = any((path / f"cameras{ext}").is_file() for ext in (".bin", ".txt"))
+    model = read_model(path if has_model else find_sparse_dir(path), with_points=False)
     index = _index(files)
-    covered = [im for im in images if Path(im.name).name in index]
+    covered = [im for im in model.images.values() if Path(im.name).name in index]
     if not covered:
-        raise InputError(f"{folder}: none of its {len(images)} images is an image of this scene "
+        raise InputError(f"{model.path}: none of its {len(model.images)} images is an image of this scene "
                          f"({[f.name for f in files[:5]]})")
-    return folder, [(index[Path(im.name).name], im) for im in covered]
+    return model, [(index[Path(im.name).name], im) for im in covered]
 
 
 def read_intrinsics(path: str | Path, files: list[Path]) -> dict[int, Lens]:
@@ -123,13 +110,13 @@ def read_intrinsics(path: str | Path, files: list[Path]) -> dict[int, Lens]:
     if not path.exists():
         raise InputError(f"--intrinsics {path}: no such file or folder")
     if path.is_dir():
-        from vggt_ft.data.colmap import FISHEYE_MODELS, camera_intrinsics, fisheye_camera, read_cameras
+        from vggt_ft.data.colmap import FISHEYE_MODELS, camera_intrinsics, fisheye_camera
 
-        folder, images = _colmap_images(path, files)
-        cameras = read_cameras(_colmap_file(folder, "cameras"))
+        model, images = _colmap_images(path, files)
+        folder = model.path
         out = {}
         for i, im in images:
-            camera = cameras[im.camera_id]
+            camera = model.cameras[im.camera_id]
             if camera.model == "OPENCV_FISHEYE":
                 K, k = fisheye_camera(camera, folder)
                 out[i] = Lens(camera_model_id("kannala_brandt"), K, k)
@@ -210,8 +197,8 @@ def _read_table(path: Path, columns: int) -> np.ndarray:
 
 def read_poses(path: str | Path, files: list[Path]) -> dict[int, np.ndarray]:
     """Known OpenCV camera-from-world ``[3, 4]`` float64 poses of ``files`` from ``path``, by image position."""
-    from vggt_ft.cameras import quat_to_mat
     from vggt_ft.data.colmap import image_extrinsics
+    from vggt_ft.data.tum_dynamic import invert_pose, tum_pose_matrix
 
     path = Path(path)
     if not path.exists():
@@ -228,9 +215,7 @@ def read_poses(path: str | Path, files: list[Path]) -> dict[int, np.ndarray]:
         if isinstance(data, dict):
             return dict(zip(_match(path, list(data), files), poses))
         return _in_order(path, poses, files)
-    import torch
-
-    names, rows = [], []
+    names, rows, numbers = [], [], []
     try:
         lines = path.read_text().splitlines()
     except (OSError, UnicodeDecodeError) as err:
@@ -247,16 +232,17 @@ def read_poses(path: str | Path, files: list[Path]) -> dict[int, np.ndarray]:
             raise InputError(f"{path}:{number}: expected a TUM pose 'name tx ty tz qx qy qz qw', got {line.strip()!r}")
         names.append(fields[0])
         rows.append(values)
+        numbers.append(number)
     if not rows:
         raise InputError(f"{path}: no poses in it")
-    table = torch.tensor(rows, dtype=torch.float64)
-    q = table[:, 3:]
-    if bool((q.norm(dim=1) < 1e-6).any()):
-        raise InputError(f"{path}: a quaternion is zero")
-    rotation = quat_to_mat(q / q.norm(dim=1, keepdim=True)).numpy()  # world-from-camera
     out = {}
-    for i, R, t in zip(_match(path, names, files), rotation, table[:, :3].numpy()):
-        out[i] = np.concatenate([R.T, -(R.T @ t)[:, None]], axis=1)
+    for i, (number, values) in zip(_match(path, names, files), zip(numbers, rows)):
+        q = np.asarray(values[3:])
+        if np.linalg.norm(q) < 1e-6:
+            raise InputError(f"{path}:{number}: the quaternion is zero")
+        # Any non-zero quaternion is taken, normalised (tum_pose_matrix itself wants one of unit norm).
+        world_from_camera = tum_pose_matrix([*values[:3], *(q / np.linalg.norm(q))], f"{path}:{number}")
+        out[i] = invert_pose(world_from_camera)
     return out
 
 
