@@ -19,24 +19,9 @@ import argparse
 import tempfile
 from pathlib import Path
 
-from priors_learning import CSV, run
+from priors_learning import CSV, last_scores, run
 
 KEYS = ("val/ray_error_median", "val/auc@30", "val/abs_rel")
-
-
-def last_scores(folder: Path) -> dict[str, float]:
-    import csv
-
-    rows = list(csv.DictReader(next(folder.glob("csv/version_*/metrics.csv")).open()))
-    out: dict[str, float] = {}
-    for row in rows:
-        for key in KEYS:
-            if row.get(key):
-                out[key] = float(row[key])
-    missing = [k for k in KEYS if k not in out]
-    if missing:
-        raise SystemExit(f"{folder}: no {missing} in the metrics (keys: {sorted(rows[-1])})")
-    return out
 
 
 def main() -> None:
@@ -51,13 +36,13 @@ def main() -> None:
                               "--model.init_args.priors=[intrinsics]"]),
             "shipped": run(["fit", "fisheye", *steps, f"--trainer.default_root_dir={tmp / 'plain'}", CSV]),
         }
-        scores = {"fisheye recipe": last_scores(tmp / "plain")}
+        scores = {"fisheye recipe": last_scores(tmp / "plain", KEYS)}
         ckpt = tmp / "priors" / "checkpoints" / "last.ckpt"
         for name, given in (("none", "[]"), ("lens given", "[intrinsics]")):
             folder = tmp / f"validate-{name.replace(' ', '-')}"
             run(["validate", "fisheye", f"--ckpt_path={ckpt}", f"--model.init_args.eval_priors={given}",
                  f"--trainer.default_root_dir={folder}", CSV])
-            scores[name] = last_scores(folder)
+            scores[name] = last_scores(folder, KEYS)
     print(f"{args.steps} steps: fit with lens priors {seconds['with lens']:.0f} s, shipped {seconds['shipped']:.0f} s")
     print("| given | median ray error (deg) | AUC@30 | range AbsRel |")
     print("| --- | --- | --- | --- |")

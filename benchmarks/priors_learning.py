@@ -41,13 +41,17 @@ def run(command: list[str]) -> float:
     return time.perf_counter() - start
 
 
-def last_scores(folder: Path) -> dict[str, float]:
+def last_scores(folder: Path, keys: tuple[str, ...] = ("val/abs_rel", "val/auc@30")) -> dict[str, float]:
+    """The last logged value of each of ``keys`` in a run folder's CSV log; an error naming the ones never logged."""
     rows = list(csv.DictReader(next(folder.glob("csv/version_*/metrics.csv")).open()))
     out: dict[str, float] = {}
     for row in rows:
-        for key in ("val/abs_rel", "val/auc@30"):
+        for key in keys:
             if row.get(key):
                 out[key] = float(row[key])
+    missing = [k for k in keys if k not in out]
+    if missing:
+        raise SystemExit(f"{folder}: no {missing} in the metrics (keys: {sorted(rows[-1])})")
     return out
 
 
