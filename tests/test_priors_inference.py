@@ -271,6 +271,22 @@ def test_the_exported_encoder_is_read_back_as_trained(exported):
     assert any(p.abs().sum() > 0 for n, p in encoder.named_parameters() if ".out." in n)
 
 
+@pytest.mark.parametrize("density", ["nan", "0", "2", "many"])
+def test_an_encoder_files_metadata_is_checked_as_data(density, exported, tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    source = exported.with_name(exported.stem + ".task.safetensors")
+    bad = tmp_path / "bad.task.safetensors"
+    save_file(load_file(str(source)), str(bad), {"task": "PriorsTask", "priors": "intrinsics,pose,depth",
+                                                 "depth_density": density})
+    from vggt_ft.backbone.config import VGGTConfig
+    from vggt_ft.errors import InputError
+
+    config = VGGTConfig.resolve("tiny")
+    with pytest.raises(InputError, match=str(bad)):
+        load_prior_encoder(bad, config.embed_dim, config.patch_size)
+
+
 @pytest.mark.parametrize("case, needle", [
     ("unknown image", "name no image"),
     ("bad matrix", "expected [3, 3]"),

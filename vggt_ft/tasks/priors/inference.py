@@ -61,9 +61,14 @@ def load_prior_encoder(path: str | Path, embed_dim: int, patch_size: int) -> tup
                          "encoder")
     try:
         priors = check_priors([p for p in metadata.get("priors", "").split(",") if p], f"{path}: metadata priors")
-        density = float(metadata.get("depth_density", "1"))
     except ValueError as err:
         raise InputError(str(err)) from None
+    try:
+        density = float(metadata.get("depth_density", "1"))
+    except ValueError:
+        density = math.nan
+    if not 0.0 < density <= 1.0:  # NaN too
+        raise InputError(f"{path}: metadata depth_density {metadata.get('depth_density')!r} is not in (0, 1]")
     encoder = PriorEncoder(embed_dim, patch_size, priors)
     prefix = "prior_encoder."
     missing, unexpected = encoder.load_state_dict({k[len(prefix):]: v for k, v in state.items()
