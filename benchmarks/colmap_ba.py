@@ -7,7 +7,10 @@ Predictions are the truth with noise (:func:`vggt_ft.colmap.checks.predictions_f
 perturbed on every frame but the first); photos are the renders at ``--photo-scale`` times the model's input, so
 matches and cameras live at the photos' size as they do for real photos. Prints, per noise level and camera
 model, the mean over seeds of: relative rotation error (deg), relative translation direction error (deg), focal
-error (%), reprojection error (px of the photo), observations kept, and the ratios before / after. OPENCV_FISHEYE
+error (%), reprojection error (px of the photo), observations kept, and the ratios before / after; then the
+same adjustment without re-triangulation between rounds (``retriangulate=False``, same run): its rotation error
+and observations kept. The depth-scale noise (each frame's depth off by its own factor, as a feed-forward
+model's per-frame depth is) is pinhole only: the fisheye writer's ray depth takes no such noise. OPENCV_FISHEYE
 rows are fisheye rooms (200 degrees) written as `vggt-ft predict fisheye` writes them (input-size images).
 """
 
@@ -26,7 +29,9 @@ from vggt_ft.colmap.checks import (fisheye_predictions_from_truth, focal_error, 
 from vggt_ft.data.colmap import camera_intrinsics, fisheye_camera, image_extrinsics, read_model
 from vggt_ft.data.synthetic import SceneConfig, render_scene
 
-NOISE = {"none": (0.0, 0.0, 0.0), "1 deg, 0.03, 3 %": (1.0, 0.03, 0.03), "2 deg, 0.06, 5 %": (2.0, 0.06, 0.05)}
+# (rotation deg, translation units, focal fraction, each frame's depth scale fraction)
+NOISE = {"none": (0.0, 0.0, 0.0, 0.0), "1 deg, 0.03, 3 %": (1.0, 0.03, 0.03, 0.0),
+         "2 deg, 0.06, 5 %": (2.0, 0.06, 0.05, 0.0), "2 deg, 0.06, 5 %, depth 10 %": (2.0, 0.06, 0.05, 0.1)}
 # (camera model, shared camera, refine distortion)
 MODELS = [("PINHOLE", False, False), ("SIMPLE_PINHOLE", False, False), ("PINHOLE", True, False),
           ("SIMPLE_RADIAL", True, True), ("OPENCV", True, True), ("OPENCV_FISHEYE", True, False)]
@@ -55,16 +60,19 @@ def main() -> None:
     H, W = 224, 294
     print(f"{args.frames} frames of {W * args.photo_scale}x{H * args.photo_scale} photos (model input {W}x{H}), "
           f"{args.seeds} scenes; mean over scenes")
-    print("| noise (rotation, translation, focal) | camera | rotation deg before -> after | translation deg "
-          "before -> after | focal % before -> after | reprojection px before -> after | observations kept |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+    print("| noise (rotation, translation, focal, depth) | camera | rotation deg before -> after | translation deg "
+          "before -> after | focal % before -> after | reprojection px before -> after | observations kept | "
+          "without re-triangulation: rotation deg, kept |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     scenes = {kind: [render_scene(SceneConfig(num_frames=args.frames, height=H, width=W, motion="static",
                                               texture_noise=0.2, seed=seed, **extra)) for seed in range(args.seeds)]
               for kind, extra in (("pinhole", {}), ("fisheye", FISHEYE))}
-    for label, (deg, shift, focal) in NOISE.items() if args.seeds else ():
+    for label, (deg, shift, focal, depth_scale) in NOISE.items() if args.seeds else ():
         for model, shared, distortion in MODELS:
             rows = []
             fisheye = model == "OPENCV_FISHEYE"
+            if fisheye and depth_scale:
+                continue
             scale = 1 if fisheye else args.photo_scale  # the fisheye writer keeps no photos: input-size images
             for seed, scene in enumerate(scenes["fisheye" if fisheye else "pinhole"]):
                 with tempfile.TemporaryDirectory() as tmp:
@@ -72,7 +80,7 @@ def main() -> None:
                     if fisheye:
                         path, E, K = fisheye_predictions_from_truth(scene, tmp, deg, shift, focal, seed)
                     else:
-                        path, E, K = predictions_from_truth(scene, tmp, scale, deg, shift, focal, seed)
+                        path, E, K = predictions_from_truth(scene, tmp, scale, deg, shift, focal, seed, depth_scale)
                     truth_E = list(scene["extrinsics"].double().numpy())
                     truth_K = list(scene["intrinsics"].double().numpy())
                     zoom = np.diag([scale, scale, 1.0])
@@ -81,20 +89,26 @@ def main() -> None:
                     report = export_colmap(read_predictions(path), tmp / "ws", camera_model=model, shared_camera=shared,
                                            conf_percentile=0, ba=True, refine_distortion=distortion)
                     after = score(tmp / "ws", truth_E, truth_K, scale)
-                    b = report.bundle
+                    plain = export_colmap(read_predictions(path), tmp / "plain", camera_model=model,
+                                          shared_camera=shared, conf_percentile=0, ba=True,
+                                          refine_distortion=distortion, retriangulate=False)
+                    plain_rotation = score(tmp / "plain", truth_E, truth_K, scale)[0]
+                    b, p = report.bundle, plain.bundle
                     rows.append([*before, *after, b["error_before_px"], b["error_after_px"],
-                                 b["observations_after"] / b["observations_before"]])
+                                 b["observations_after"] / b["observations_before"], plain_rotation,
+                                 p["observations_after"] / p["observations_before"]])
             m = np.mean(rows, axis=0)
             name = model + (" shared" if shared else "") + (" +distortion" if distortion else "")
             print(f"| {label} | {name} | {m[0]:.3f} -> {m[3]:.3f} ({m[0] / max(m[3], 1e-9):.1f}x) | {m[1]:.2f} -> "
                   f"{m[4]:.2f} ({m[1] / max(m[4], 1e-9):.1f}x) | {m[2]:.2f} -> {m[5]:.2f} | {m[6]:.2f} -> {m[7]:.3f} "
-                  f"({m[6] / max(m[7], 1e-9):.1f}x) | {100 * m[8]:.0f} % |", flush=True)
+                  f"({m[6] / max(m[7], 1e-9):.1f}x) | {100 * m[8]:.1f} % | {m[9]:.3f}, {100 * m[10]:.1f} % |",
+                  flush=True)
     for frames in (int(f) for f in args.timing.split(",") if f):
         scene = render_scene(SceneConfig(num_frames=frames, height=H, width=W, motion="static", texture_noise=0.2,
                                          seed=0))
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)
-            path, _, _ = predictions_from_truth(scene, tmp, args.photo_scale, *NOISE["1 deg, 0.03, 3 %"])
+            path, _, _ = predictions_from_truth(scene, tmp, args.photo_scale, *NOISE["1 deg, 0.03, 3 %"][:3])
             export_colmap(read_predictions(path), tmp / "warm-up", conf_percentile=0)  # imports, caches: not timed
             start = time.perf_counter()
             export_colmap(read_predictions(path), tmp / "plain", conf_percentile=0)

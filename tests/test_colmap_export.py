@@ -219,6 +219,115 @@ def test_bundle_adjustment_of_exact_cameras_stays_at_the_matches_floor(tmp_path,
     assert b["error_after_px"] < 0.5, b
 
 
+def test_depth_maps_out_of_scale_with_each_other_still_match(tmp_path, room8):
+    """Each frame's depth 10 % out of scale with the others' (as a feed-forward model's per-frame depth is), with
+    2 degrees of rotation noise: the depth test divides each pair's depth ratio out, so no photo loses its matches
+    and --ba still brings the cameras back (before the ratio, the depth test failed every match of a frame whose
+    scale was off by more than its 10 % tolerance: frame 5 of this scene kept none, and rotations got worse,
+    3.4 -> 4.8 degrees)."""
+    pytest.importorskip("pycolmap")
+    from vggt_ft.colmap.tracks import match_tracks
+
+    noise = dict(pose_deg=2.0, shift=0.06, focal=0.05, depth_scale=0.1)
+    path, _, _ = predictions_from_truth(room8, tmp_path / "p", photo_scale=2, **noise)
+    scene = read_predictions(path)
+    tracks = match_tracks(scene, np.isfinite(scene.depth) & (scene.depth > 0) & scene.inside_photo())
+    per_frame = np.bincount(np.concatenate(tracks.frames), minlength=8)
+    assert per_frame.min() > 100, per_frame
+    before, after, b = _adjusted(tmp_path, room8, **noise)
+    assert after[0] < before[0] / 10 and after[1] < before[1] / 4, (before, after)
+    assert not b["photos_not_adjusted"], b
+
+
+def test_retriangulation_between_rounds_brings_observations_back(tmp_path, room8):
+    """Between rounds the adjusted cameras re-triangulate (COLMAP's IncrementalTriangulator on the tracks'
+    correspondence graph): observations dropped while the cameras were the prediction's come back where they now
+    reproject within the round's threshold, so more are kept than without, and none above the last threshold."""
+    pycolmap = pytest.importorskip("pycolmap")
+    from vggt_ft.colmap import bundle
+    from vggt_ft.colmap.export import colmap_cameras
+    from vggt_ft.colmap.tracks import match_tracks
+
+    path, _, _ = predictions_from_truth(room8, tmp_path, photo_scale=2, pose_deg=2.0, shift=0.06, focal=0.05,
+                                        depth_scale=0.1)
+    scene = read_predictions(path)
+    tracks = match_tracks(scene, np.isfinite(scene.depth) & (scene.depth > 0) & scene.inside_photo())
+    cameras, camera_ids = colmap_cameras(scene, "PINHOLE", True)
+    reports = {}
+    for retriangulate in (False, True):
+        cams, images, points, reports[retriangulate] = bundle.bundle_adjust(scene, cameras, camera_ids, tracks,
+                                                                            retriangulate=retriangulate)
+    assert reports[False]["observations_retriangulated"] == 0
+    assert reports[True]["observations_retriangulated"] > 0, reports
+    assert reports[True]["observations_after"] > reports[False]["observations_after"], reports
+    # What is written holds only observations within the last round's threshold.
+    write_model(tmp_path / "m", cams, images, points)
+    rec = pycolmap.Reconstruction(str(tmp_path / "m"))
+    worst = 0.0
+    for point in rec.points3D.values():
+        for element in point.track.elements:
+            image = rec.images[element.image_id]
+            projected = image.project_point(point.xyz)
+            worst = max(worst, float(np.linalg.norm(projected - image.points2D[element.point2D_idx].xy)))
+    assert worst <= bundle.ROUNDS_PX[-1] + 1e-6, worst
+
+
+def test_a_photo_with_too_few_observations_keeps_its_predicted_pose(tmp_path, room8):
+    """A photo left with fewer than 30 observations would be a free direction of the adjustment (a singular
+    system, a pose anywhere): it keeps its predicted pose, exactly, the report names it, and its observations
+    leave the problem, so the others are adjusted as well as without it (rotation error 1.67 -> 0.14 degrees
+    measured; asserted 4x); with at most one photo adjustable the export says so in one line."""
+    pytest.importorskip("pycolmap")
+    from vggt_ft.colmap import bundle
+    from vggt_ft.colmap.export import colmap_cameras
+    from vggt_ft.colmap.tracks import Tracks, match_tracks
+
+    path, E, _ = predictions_from_truth(room8, tmp_path, photo_scale=2, pose_deg=1.0, shift=0.03, focal=0.03)
+    scene = read_predictions(path)
+    tracks = match_tracks(scene, np.isfinite(scene.depth) & (scene.depth > 0) & scene.inside_photo())
+
+    def without(frames_out: set[int], keep: int = 0) -> Tracks:
+        kept = {f: 0 for f in frames_out}
+        frames, xys, xyz, rgb = [], [], [], []
+        for p, (f, xy) in enumerate(zip(tracks.frames, tracks.xy)):
+            mask = np.ones(len(f), bool)
+            for k, frame in enumerate(f):
+                if frame in kept:
+                    mask[k] = kept[frame] < keep
+                    kept[frame] += int(mask[k])
+            if mask[0] and mask.sum() >= 2:  # the anchor's observation stays first
+                frames.append(f[mask]), xys.append(xy[mask]), xyz.append(tracks.xyz[p]), rgb.append(tracks.rgb[p])
+        return Tracks(np.array(xyz), np.array(rgb), frames, xys)
+
+    cameras, camera_ids = colmap_cameras(scene, "PINHOLE", True)
+    _, images, _, report = bundle.bundle_adjust(scene, cameras, camera_ids, without({5}, keep=10), retriangulate=False)
+    assert report["photos_not_adjusted"] == ["005.png"], report
+    extrinsics = [image_extrinsics(im) for im in images]
+    assert np.allclose(extrinsics[5], E[5], atol=1e-9)
+    truth = list(room8["extrinsics"].double().numpy())
+    others = [s for s in range(8) if s != 5]
+    assert (relative_rotation_error_deg([extrinsics[s] for s in others], [truth[s] for s in others])
+            < relative_rotation_error_deg([E[s] for s in others], [truth[s] for s in others]) / 4)
+    with pytest.raises(bundle.BundleAdjustmentFailed, match="at most one photo keeps 30 observations"):
+        bundle.bundle_adjust(scene, cameras, camera_ids, without(set(range(1, 8)), keep=10), retriangulate=False)
+
+
+def test_the_command_line_reports_retriangulation_and_refuses_an_adjustment_with_nothing_to_adjust(
+        tmp_path, room8, capsys, monkeypatch):
+    pytest.importorskip("pycolmap")
+    from vggt_ft.colmap import bundle
+
+    path, _, _ = predictions_from_truth(room8, tmp_path, photo_scale=2, pose_deg=1.0, shift=0.03, focal=0.03)
+    assert exit_code(["colmap", str(path), "--out", str(tmp_path / "ws"), "--ba", "--shared-camera"]) == 0
+    out = capsys.readouterr().out
+    assert re.search(r"kept \d+ of \d+ observations, \d+ of \d+ points \(\d+ observations re-triangulated\)", out), out
+    # Every photo below the observations a pose needs: one line naming the file, and no workspace.
+    monkeypatch.setattr(bundle, "MIN_FRAME_OBSERVATIONS", 10**6)
+    _fails(capsys, ["colmap", str(path), "--out", str(tmp_path / "none"), "--ba"], "pred.npz",
+           "leave --ba off")
+    assert not (tmp_path / "none").exists()
+
+
 # --------------------------------------------------------------------------------------------------------------
 # The command line
 

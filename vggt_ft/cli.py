@@ -143,7 +143,11 @@ def colmap(args: argparse.Namespace) -> int:
             b = report.bundle
             print(f"bundle adjustment: reprojection error {b['error_before_px']:.3f} -> {b['error_after_px']:.3f} px; "
                   f"kept {b['observations_after']} of {b['observations_before']} observations, {b['points_after']} "
-                  f"of {b['points_before']} points")
+                  f"of {b['points_before']} points ({b['observations_retriangulated']} observations re-triangulated)")
+            if b["photos_not_adjusted"]:
+                print(f"vggt-ft colmap: {scene.source.name}: {len(b['photos_not_adjusted'])} photos kept too few "
+                      f"observations to adjust and keep their predicted pose: {', '.join(b['photos_not_adjusted'])}",
+                      file=sys.stderr)
         print(f"wrote {report.out}/sparse/0 ({report.num_images} images, {report.num_points} points, "
               f"{report.num_observations} observations) and {report.out}/images/")
     return 0

@@ -20,11 +20,13 @@ __all__ = ["fisheye_predictions_from_truth", "focal_error", "predictions_from_tr
 
 
 def predictions_from_truth(scene: dict, folder: str | Path, photo_scale: int = 1, pose_deg: float = 0.0,
-                           shift: float = 0.0, focal: float = 0.0, seed: int = 0) -> tuple[Path, np.ndarray, np.ndarray]:
+                           shift: float = 0.0, focal: float = 0.0, seed: int = 0,
+                           depth_scale: float = 0.0) -> tuple[Path, np.ndarray, np.ndarray]:
     """``scene``: a :func:`~vggt_ft.data.synthetic.render_scene` dict (pinhole). Frames 1.. get a rotation of
-    ``pose_deg`` degrees (normal per axis), a translation of ``shift`` scene units (normal per axis) and a focal
-    length scaled by ``1 + focal * N(0, 1)``. Returns the npz path and the noisy ``extrinsics [S, 3, 4]`` and
-    ``intrinsics [S, 3, 3]`` (input pixels) it holds."""
+    ``pose_deg`` degrees (normal per axis), a translation of ``shift`` scene units (normal per axis), a focal
+    length scaled by ``1 + focal * N(0, 1)`` and a depth map scaled by ``1 + depth_scale * N(0, 1)`` (each frame's
+    depth out of scale with the others', as a feed-forward model's per-frame depth is). Returns the npz path and
+    the noisy ``extrinsics [S, 3, 4]`` and ``intrinsics [S, 3, 3]`` (input pixels) it holds."""
     folder = Path(folder)
     photos = folder / "photos"
     photos.mkdir(parents=True, exist_ok=True)
@@ -38,10 +40,13 @@ def predictions_from_truth(scene: dict, folder: str | Path, photo_scale: int = 1
         raise ValueError(f"the scene's {W}x{H} frames come back from the loader as {images.shape[-1]}x"
                          f"{images.shape[-2]}: give a height that is a multiple of 14 and at most the width")
     E, K, rng = _noisy_cameras(scene, pose_deg, shift, focal, seed)
-    depth = scene["depth"].numpy()
+    depth = scene["depth"].numpy().copy()
+    conf = 1 + rng.random(depth.shape)
+    # Drawn last, so a scene's cameras and confidences do not change with ``depth_scale``.
+    depth[1:] *= (1 + depth_scale * rng.normal(size=S - 1))[:, None, None]
     path = folder / "pred.npz"
     np.savez(path, images=images.numpy(), extrinsics=E, intrinsics=K, depth=depth[..., None],
-             depth_conf=1 + rng.random(depth.shape), image_paths=np.array([str(f) for f in files]),
+             depth_conf=conf, image_paths=np.array([str(f) for f in files]),
              pixel_maps=np.stack([m.as_array() for m in maps]))
     return path, E, K
 

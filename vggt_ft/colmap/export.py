@@ -259,9 +259,10 @@ def _swap_in(staging: Path, out: Path, parts: tuple[str, ...]) -> None:
 def export_colmap(scene: PredictedScene, out: str | Path, camera_model: str | None = None, shared_camera: bool = False,
                   conf_percentile: float = 50.0, max_points: int | None = 200_000, mask_dir: str | Path | None = None,
                   ba: bool = False, refine_distortion: bool = False, text: bool = False, overwrite: bool = False,
-                  corners_per_frame: int | None = None) -> ExportReport:
+                  corners_per_frame: int | None = None, retriangulate: bool = True) -> ExportReport:
     """Write ``scene`` as a COLMAP workspace in ``out`` (module doc); ``camera_model`` ``None``: PINHOLE, or
-    OPENCV_FISHEYE for fisheye predictions."""
+    OPENCV_FISHEYE for fisheye predictions; ``retriangulate``: between bundle adjustment's rounds (on by
+    default; off only to measure what it brings)."""
     camera_model = camera_model_for(scene, camera_model)
     check_percentile(conf_percentile, "--conf-percentile")
     check_max_points(max_points, "--max-points")
@@ -284,7 +285,8 @@ def export_colmap(scene: PredictedScene, out: str | Path, camera_model: str | No
 
         tracks = match_tracks(scene, keep, corners_per_frame=corners_per_frame)
         cameras, images, points, bundle = bundle_adjust(scene, cameras, camera_ids, tracks,
-                                                        refine_distortion=refine_distortion)
+                                                        refine_distortion=refine_distortion,
+                                                        retriangulate=retriangulate)
         # The dense points too, through the adjusted cameras: what splatting starts from.
         dense, observations = _dense_points(adjusted_scene(scene, cameras, images), keep, max_points)
         points, images = _merge(points, images, dense, observations)

@@ -5,7 +5,8 @@ cameras into the ``max_views`` other frames that see most of them, and the repro
 
 - the reprojection is in front of the camera and inside the photo,
 - it passes a depth test (the other frame's predicted depth (z, or range on a fisheye frame) there within
-  ``depth_tolerance`` of the point's: the point is not hidden there),
+  ``depth_tolerance`` of the point's, after the pair's median depth ratio is divided out: the point is not
+  hidden there, whatever the two depth maps' scales),
 - Lucas-Kanade converges, back again lands within ``max_backward_px`` of the corner (forward-backward check),
 - and the refined position is within ``max_shift_px`` of the reprojection (a match, not another corner).
 
@@ -53,6 +54,14 @@ def _sample_nearest(values: np.ndarray, xy: np.ndarray) -> np.ndarray:
     x = np.clip(np.rint(xy[:, 0]).astype(int), 0, W - 1)
     y = np.clip(np.rint(xy[:, 1]).astype(int), 0, H - 1)
     return values[y, x]
+
+
+def _pair_depth_ratio(seen: np.ndarray, z: np.ndarray, min_points: int = 16) -> float:
+    """The median of another frame's depth over the projected points' (each within 1.5x of 1: the points that
+    frame sees, not those it sees something in front of), or 1 with fewer than ``min_points`` such points."""
+    ratio = seen / z
+    ratio = ratio[np.isfinite(ratio) & (ratio > 1 / 1.5) & (ratio < 1.5)]
+    return float(np.median(ratio)) if len(ratio) >= min_points else 1.0
 
 
 def match_tracks(scene: PredictedScene, keep: np.ndarray, corners_per_frame: int | None = None,
@@ -103,11 +112,14 @@ def match_tracks(scene: PredictedScene, keep: np.ndarray, corners_per_frame: int
             margin = window // 2
             ok &= np.isfinite(proj).all(1)
             ok &= (proj[:, 0] >= margin) & (proj[:, 0] < wj - margin) & (proj[:, 1] >= margin) & (proj[:, 1] < hj - margin)
-            # Depth test: the other frame sees this point, not something in front of it.
+            # Depth test: the other frame sees this point, not something in front of it. Up to the pair's depth
+            # ratio: a feed-forward model's depth maps are each a little out of scale with the others, and that
+            # offset would fail every point of a frame, hidden or not.
             at = scene.to_input_pixels(j, np.nan_to_num(proj))
             seen = _sample_nearest(scene.depth[j], at).astype(np.float64)
             with np.errstate(divide="ignore", invalid="ignore"):
-                ok &= np.abs(seen - zj) <= depth_tolerance * zj
+                ratio = _pair_depth_ratio(seen[ok], zj[ok])
+                ok &= np.abs(seen - ratio * zj) <= depth_tolerance * ratio * zj
             ok &= _sample_nearest(keep[j], at)
             if ok.any():
                 candidates[j] = (proj, ok)
