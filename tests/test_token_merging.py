@@ -3,6 +3,8 @@ the layout keeps what FastVGGT keeps, and proportional attention over merged exa
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -166,3 +168,49 @@ def test_infer_cli_merges_and_records_the_ratio(tmp_path):
             "--no-ply", "--no-cameras", "--no-glb", "--no-maps", "--device", "cpu"]
     assert main(argv) == 0
     assert float(np.load(out)["token_merge_ratio"]) == 0.75
+
+
+def test_backbone_merges_in_eval_mode_only_and_training_stays_exact():
+    """``VGGTBackbone(eval_token_merging=...)``: in train mode the forward (with gradients) is the exact one, bit
+    for bit; in eval mode it merges (outputs close to, not equal to, the exact ones); back in train mode, exact
+    again. Refused with a feature cache."""
+    from vggt_ft.backbone import VGGTBackbone
+
+    torch.manual_seed(0)
+    exact = VGGTBackbone("tiny", heads=("camera", "depth"), trainable="full", verbose=False)
+    merging = VGGTBackbone("tiny", heads=("camera", "depth"), trainable="full", verbose=False,
+                           eval_token_merging=TokenMerging(0.75))
+    merging.load_state_dict(exact.state_dict())
+    images = torch.rand(1, 4, 3, 56, 56)
+    for mode in (True, False, True):
+        exact.train(mode), merging.train(mode)
+        with torch.set_grad_enabled(mode):
+            a, b = exact(images)["depth"], merging(images)["depth"]
+        if mode:
+            assert torch.equal(a, b) and b.requires_grad
+        else:
+            assert not torch.equal(a, b) and torch.allclose(a, b, rtol=0.2, atol=0.2)
+    with pytest.raises(ValueError, match="eval_token_merging with backbone.cache"):
+        VGGTBackbone("tiny", verbose=False, eval_token_merging=TokenMerging(0.5), cache=str(Path("unused")))
+
+
+def test_validation_of_a_recipe_merges_and_its_training_does_not(tmp_path, monkeypatch):
+    """`vggt-ft fit geometry --model.init_args.backbone.init_args.eval_token_merging.ratio=0.5`: the aggregator
+    calls of validation (the sanity check and the one after the two steps, both without gradients) merge, and
+    those of the two training steps (with gradients) do not."""
+    from test_recipes import fast_overrides
+    from vggt_ft.backbone.aggregator import Aggregator
+    from vggt_ft.cli import main
+
+    calls = []
+    original = Aggregator.forward_tokens
+
+    def spy(self, *args, **kwargs):
+        calls.append((torch.is_grad_enabled(), self.token_merging is not None))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(Aggregator, "forward_tokens", spy)
+    run = tmp_path / "geometry"
+    assert main(["fit", "geometry", fast_overrides(run, steps=2), f"--trainer.default_root_dir={run}",
+                 "--model.init_args.backbone.init_args.eval_token_merging.ratio=0.5"]) == 0
+    assert calls == [(False, True), (True, False), (True, False), (False, True)], calls

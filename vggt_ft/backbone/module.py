@@ -22,6 +22,7 @@ from .inputs import check_images
 from .config import VGGTConfig
 from .lora import LoRALinear
 from .model import VGGT
+from .token_merging import TokenMerging
 from .trainable import LoRAConfig, Policy, TrainableSummary, frozen_children, set_trainable
 from .weights import config_for_weights, load_into, read_state_dict, resolve_weights
 
@@ -54,6 +55,10 @@ class VGGTBackbone(nn.Module):
         cache: a :class:`~vggt_ft.backbone.cache.FeatureCacheConfig` (``dir``, ``dtype``, ``max_bytes``) or a
             folder: keep the frozen aggregator's outputs on disk, computed once per distinct input (see
             :mod:`vggt_ft.backbone.cache`). Refused unless the aggregator is frozen.
+        eval_token_merging: a :class:`~vggt_ft.backbone.token_merging.TokenMerging` (FastVGGT's training-free
+            merging in global attention, e.g. ``{ratio: 0.5}``) used while the module is in eval mode
+            (validation, test, predict: long sequences); training always attends exactly. ``None``: exact
+            everywhere. Refused with ``cache`` (cached features are the exact ones).
     """
 
     #: init args that name files and folders of the machine it runs on: a checkpoint's kept config never sets
@@ -65,8 +70,12 @@ class VGGTBackbone(nn.Module):
                  last_k: int = 0, patterns: list[str] | None = None, lora: LoRAConfig | None = None,
                  train_heads: bool = True, grad_checkpointing: bool = False,
                  frames_chunk_size: int | None = 8, cache: FeatureCacheConfig | None = None,
-                 verbose: bool = True) -> None:
+                 eval_token_merging: TokenMerging | None = None, verbose: bool = True) -> None:
         super().__init__()
+        if eval_token_merging is not None and cache is not None:
+            raise ValueError("backbone.eval_token_merging with backbone.cache: the cache holds the exact aggregator's "
+                             "features, and merged ones would be stored beside them under the same inputs; drop one")
+        self.eval_token_merging = eval_token_merging
         heads = list(heads)
         unknown = sorted(set(heads) - set(BACKBONE_HEADS))
         if unknown:
@@ -133,6 +142,13 @@ class VGGTBackbone(nn.Module):
             getattr(self.model, name).eval()
         return self
 
+    def _switch_token_merging(self) -> None:
+        """Merging on in eval mode, off in train mode, decided per call: Lightning restores each module's mode
+        after validation by setting ``training`` directly, without calling :meth:`train`. The module's own mode,
+        not the aggregator's: a frozen aggregator is in eval mode while its task trains."""
+        if self.eval_token_merging is not None:
+            self.model.set_token_merging(None if self.training else self.eval_token_merging)
+
     # timm-style contract ----------------------------------------------------------------------------
     def set_grad_checkpointing(self, enable: bool = True) -> None:
         self.model.set_grad_checkpointing(enable)
@@ -154,6 +170,7 @@ class VGGTBackbone(nn.Module):
         :meth:`~vggt_ft.backbone.aggregator.Aggregator.forward_tokens`); ``patch_offset``: added to the patch
         tokens before the first block (the priors' adapters). Tasks that read VGGT's representations
         instead use :meth:`forward_features`. With a feature cache the aggregator's layers come from it."""
+        self._switch_token_merging()
         if self.feature_cache is None:
             return self.model(images, query_points, extra_layers=extra_layers, global_bias=global_bias,
                               patch_offset=patch_offset)
@@ -205,6 +222,7 @@ class VGGTBackbone(nn.Module):
         if dense and self.model.track_head is None:
             raise ValueError("dense features need the backbone built with heads including 'track_features' or "
                              f"'track'; got heads {self.heads}")
+        self._switch_token_merging()
         if self.feature_cache is not None:
             if images is None:
                 raise ValueError("feature cache: forward_features(patch_tokens=...) gets tokens from the task (e.g. "
