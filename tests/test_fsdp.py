@@ -1,6 +1,6 @@
 """FSDP2 (``--trainer.strategy=fsdp2``, :mod:`vggt_ft.sharding`) under 2 CPU processes (gloo): it trains as DDP does,
 each rank holding half of the parameters and optimiser moments, and its checkpoint is one file that exports and
-loads like any other.
+loads like any other, and from which an interrupted run resumes to the uninterrupted run's weights.
 
 Parametrized over ``recipes/*.yaml``: every task trains under it; the geometry recipe is compared with DDP.
 """
@@ -103,6 +103,57 @@ def test_recipe_trains_under_fsdp2(recipe, tmp_path):
     losses = _train_losses(tmp_path / "fsdp" / "run")
     assert len(losses) == 3 and all(torch.isfinite(torch.tensor(losses))), losses
     assert (tmp_path / "fsdp" / "run" / "checkpoints" / "last.ckpt").is_file()
+
+
+def _fsdp_resume_run(tmp_path: Path, name: str, crash_at: int | None = None, resume: bool = False):
+    """The geometry recipe (its frozen aggregator: slim checkpoints) under FSDP2, 9 steps, a checkpoint every 3."""
+    from test_training import SMALL_SCENES
+
+    run = tmp_path / name
+    callbacks = [{"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
+                  "init_args": {"dirpath": str(run / "checkpoints"), "save_last": True, "every_n_train_steps": 3,
+                                "save_top_k": -1}}]
+    if crash_at is not None:
+        callbacks.insert(0, {"class_path": "test_training.CrashAtStep", "init_args": {"step": crash_at}})
+    data = {"class_path": "vggt_ft.data.SceneDataModule", "init_args": {
+        "train": {"class_path": "vggt_ft.data.SyntheticScenes",
+                  "init_args": {"num_scenes": 8, "cfg_template": SMALL_SCENES}},
+        "frames": [2, 3], "max_images": 4}}
+    overrides = fast_overrides(run, steps=9, extra={"trainer.limit_val_batches": 0, "trainer.callbacks": callbacks,
+                                                    "data": data, "trainer.val_check_interval": None})
+    argv = ["fit", "geometry", overrides, f"--trainer.default_root_dir={run}", "--trainer.strategy=fsdp2",
+            "--trainer.devices=2", "--trainer.accelerator=cpu"]
+    if resume:
+        argv.append(f"--ckpt_path={run / 'checkpoints' / 'last.ckpt'}")
+    return _run(argv, cwd=tmp_path)
+
+
+def test_fsdp2_run_interrupted_and_resumed_ends_with_the_same_weights(tmp_path):
+    """`fit --ckpt_path` under FSDP2 restores the gathered checkpoint into the shards, optimiser moments included:
+    a run killed at step 5 and resumed from its step-3 checkpoint ends where the uninterrupted run does. The
+    recipe's checkpoints are slim (the frozen aggregator's tensors left out): Lightning's own FSDP loader refused
+    them ("The model contains a key ... that does not exist in the loaded checkpoint")."""
+    from vggt_ft.checkpointing import SLIM_KEY
+
+    straight = _fsdp_resume_run(tmp_path, "straight")
+    assert straight.returncode == 0, straight.stderr[-3000:]
+    crashed = _fsdp_resume_run(tmp_path, "crashed", crash_at=5)
+    assert crashed.returncode != 0 and "simulated crash" in crashed.stderr, crashed.stderr[-3000:]
+    interrupted = torch.load(tmp_path / "crashed" / "checkpoints" / "last.ckpt", weights_only=False)
+    assert interrupted["global_step"] == 3 and interrupted.get(SLIM_KEY), "expected a slim step-3 checkpoint"
+    resumed = _fsdp_resume_run(tmp_path, "crashed", resume=True)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    a = torch.load(tmp_path / "straight" / "checkpoints" / "last.ckpt", weights_only=False)
+    b = torch.load(tmp_path / "crashed" / "checkpoints" / "last.ckpt", weights_only=False)
+    assert a["global_step"] == b["global_step"] == 9
+    assert a["state_dict"].keys() == b["state_dict"].keys()
+    for key, value in a["state_dict"].items():
+        torch.testing.assert_close(value, b["state_dict"][key], rtol=1e-5, atol=1e-7, msg=key)
+    moments = [(sa, sb) for sa, sb in zip(a["optimizer_states"][0]["state"].values(),
+                                          b["optimizer_states"][0]["state"].values())]
+    assert moments
+    for sa, sb in moments:
+        torch.testing.assert_close(sa["exp_avg"], sb["exp_avg"], rtol=1e-5, atol=1e-8)
 
 
 def test_fsdp2_strategy_refuses_what_it_does_not_do():

@@ -220,11 +220,9 @@ def slim_state_dict(state_dict: dict[str, torch.Tensor], backbone, prefix: str =
     return kept, {**fingerprint, "prefix": prefix, "dropped": dropped}
 
 
-def fill_slim_state_dict(checkpoint: dict, backbone, source: str = "checkpoint") -> None:
-    """Put back the tensors :func:`slim_state_dict` left out, from the backbone as its weights file built it."""
-    record = checkpoint.get(SLIM_KEY)
-    if record is None:
-        return
+def check_slim_record(record: dict, backbone, source: str = "checkpoint") -> None:
+    """The tensors a slim checkpoint left out (``record``, :func:`slim_state_dict`'s) come from the weights file
+    ``backbone`` was built from: the same file (by its SHA-256), else an error naming both."""
     current = backbone.weights_fingerprint()
     if current is None:
         raise ValueError(f"{source} leaves out the frozen backbone tensors, which come from {record['path']}; "
@@ -233,6 +231,14 @@ def fill_slim_state_dict(checkpoint: dict, backbone, source: str = "checkpoint")
         raise ValueError(f"{source} was saved against backbone weights {record['path']} (sha256 "
                          f"{record.get('sha256', '?')[:12]}...), but the backbone now loads {current['path']} (sha256 "
                          f"{current['sha256'][:12]}...): the frozen tensors it leaves out would come from another file")
+
+
+def fill_slim_state_dict(checkpoint: dict, backbone, source: str = "checkpoint") -> None:
+    """Put back the tensors :func:`slim_state_dict` left out, from the backbone as its weights file built it."""
+    record = checkpoint.get(SLIM_KEY)
+    if record is None:
+        return
+    check_slim_record(record, backbone, source)
     prefix = record["prefix"]
     own = backbone.model.state_dict()
     missing = []

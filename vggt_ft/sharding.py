@@ -8,6 +8,10 @@ AdamW moments) on GPUs that cannot hold it whole. It runs on CPUs too (gloo), wh
 Checkpoints are written whole: rank 0 gathers the model and optimiser state on the CPU and writes one ordinary
 ``.ckpt``, so ``vggt-ft export``, ``--ckpt_path`` and the checks on a stranger's checkpoint treat it like any other.
 PyTorch's sharded format (``torch.distributed.checkpoint``) is not offered: reading its metadata unpickles it.
+Resuming (``fit --ckpt_path``) reads the file as every ``--ckpt_path`` is read (``weights_only``, one named error
+per problem) and loads it into the shards (rank 0's tensors broadcast, as Lightning does); the frozen backbone
+tensors a slim checkpoint leaves out stay as the weights file built them, once that file is shown to be the
+checkpoint's own (its SHA-256).
 
 Units (each gathered for its forward and backward, then freed): every transformer block (aggregator frame and
 global blocks, the camera trunk, DINOv2's), the patch embedding, each VGGT head, and the task itself, whose
@@ -16,6 +20,8 @@ aggregator's camera and register tokens, the task's own heads).
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 from lightning.pytorch.strategies import ModelParallelStrategy, StrategyRegistry
 from torch import nn
@@ -68,6 +74,34 @@ class FSDP2Strategy(ModelParallelStrategy):
                                  "tensor parallelism use lightning.pytorch.strategies.ModelParallelStrategy")
         super().__init__(data_parallel_size="auto", tensor_parallel_size=1, save_distributed_checkpoint=False,
                          **kwargs)
+
+    def load_checkpoint(self, checkpoint_path, weights_only: bool | None = None) -> dict:
+        """Restore a whole checkpoint into the sharded task and its optimisers; returns the checkpoint for the
+        task's ``on_load_checkpoint`` (Lightning's own loader reads the file with ``torch.load`` and loads its
+        state strictly, so a slim checkpoint, which leaves the frozen backbone tensors out, failed to resume)."""
+        from lightning.fabric.strategies.model_parallel import _load_raw_module_state, _rekey_optimizer_state_if_needed
+        from torch.distributed.checkpoint.state_dict import StateDictOptions, set_optimizer_state_dict
+
+        from vggt_ft.checkpointing import SLIM_KEY, check_slim_record, check_state_dict_fits, load_checkpoint_file
+
+        path = Path(self.broadcast(str(checkpoint_path)))
+        checkpoint = load_checkpoint_file(path, mmap=True)
+        module = self.lightning_module
+        strict = module.strict_loading
+        state_dict = checkpoint["state_dict"]
+        record = checkpoint.get(SLIM_KEY)
+        if record is not None:
+            check_slim_record(record, module.backbone, str(path))
+        if strict:
+            own = module.state_dict()  # sharded tensors: their global shapes, nothing gathered
+            left_out = {key: own[key] for key in (record or {}).get("dropped", ()) if key in own}
+            check_state_dict_fits({**left_out, **state_dict}, module, str(path))
+        _load_raw_module_state(state_dict, module, world_size=self.world_size, strict=False)
+        options = StateDictOptions(broadcast_from_rank0=True, full_state_dict=True, strict=strict)
+        for optimizer, state in zip(self.optimizers, checkpoint.get("optimizer_states", [])):
+            set_optimizer_state_dict(module, optimizer, optim_state_dict=_rekey_optimizer_state_if_needed(state, module),
+                                     options=options)
+        return checkpoint
 
     def setup_environment(self) -> None:
         # ModelParallelStrategy's "auto" data-parallel size is the number of nodes (processes in a node go to
