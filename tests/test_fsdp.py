@@ -105,8 +105,10 @@ def test_recipe_trains_under_fsdp2(recipe, tmp_path):
     assert (tmp_path / "fsdp" / "run" / "checkpoints" / "last.ckpt").is_file()
 
 
-def _fsdp_resume_run(tmp_path: Path, name: str, crash_at: int | None = None, resume: bool = False):
-    """The geometry recipe (its frozen aggregator: slim checkpoints) under FSDP2, 9 steps, a checkpoint every 3."""
+def _fsdp_resume_run(tmp_path: Path, name: str, crash_at: int | None = None, resume: bool = False,
+                     sharded: bool = False):
+    """The geometry recipe (its frozen aggregator: slim checkpoints) under FSDP2, 9 steps, a checkpoint every 3;
+    ``sharded``: ``FSDP2Strategy(sharded_checkpoints=True)``."""
     from test_training import SMALL_SCENES
 
     run = tmp_path / name
@@ -119,47 +121,82 @@ def _fsdp_resume_run(tmp_path: Path, name: str, crash_at: int | None = None, res
         "train": {"class_path": "vggt_ft.data.SyntheticScenes",
                   "init_args": {"num_scenes": 8, "cfg_template": SMALL_SCENES}},
         "frames": [2, 3], "max_images": 4}}
+    strategy = {"class_path": "vggt_ft.sharding.FSDP2Strategy", "init_args": {"sharded_checkpoints": sharded}}
     overrides = fast_overrides(run, steps=9, extra={"trainer.limit_val_batches": 0, "trainer.callbacks": callbacks,
-                                                    "data": data, "trainer.val_check_interval": None})
-    argv = ["fit", "geometry", overrides, f"--trainer.default_root_dir={run}", "--trainer.strategy=fsdp2",
-            "--trainer.devices=2", "--trainer.accelerator=cpu"]
+                                                    "data": data, "trainer.val_check_interval": None,
+                                                    "trainer.strategy": strategy})
+    argv = ["fit", "geometry", overrides, f"--trainer.default_root_dir={run}", "--trainer.devices=2",
+            "--trainer.accelerator=cpu"]
     if resume:
         argv.append(f"--ckpt_path={run / 'checkpoints' / 'last.ckpt'}")
     return _run(argv, cwd=tmp_path)
 
 
-def test_fsdp2_run_interrupted_and_resumed_ends_with_the_same_weights(tmp_path):
-    """`fit --ckpt_path` under FSDP2 restores the gathered checkpoint into the shards, optimiser moments included:
-    a run killed at step 5 and resumed from its step-3 checkpoint ends where the uninterrupted run does. The
-    recipe's checkpoints are slim (the frozen aggregator's tensors left out): Lightning's own FSDP loader refused
-    them ("The model contains a key ... that does not exist in the loaded checkpoint")."""
-    from vggt_ft.checkpointing import SLIM_KEY
-
-    straight = _fsdp_resume_run(tmp_path, "straight")
-    assert straight.returncode == 0, straight.stderr[-3000:]
-    crashed = _fsdp_resume_run(tmp_path, "crashed", crash_at=5)
-    assert crashed.returncode != 0 and "simulated crash" in crashed.stderr, crashed.stderr[-3000:]
-    interrupted = torch.load(tmp_path / "crashed" / "checkpoints" / "last.ckpt", weights_only=False)
-    assert interrupted["global_step"] == 3 and interrupted.get(SLIM_KEY), "expected a slim step-3 checkpoint"
-    resumed = _fsdp_resume_run(tmp_path, "crashed", resume=True)
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
-    a = torch.load(tmp_path / "straight" / "checkpoints" / "last.ckpt", weights_only=False)
-    b = torch.load(tmp_path / "crashed" / "checkpoints" / "last.ckpt", weights_only=False)
+def _assert_same_state(a: dict, b: dict) -> None:
     assert a["global_step"] == b["global_step"] == 9
     assert a["state_dict"].keys() == b["state_dict"].keys()
     for key, value in a["state_dict"].items():
         torch.testing.assert_close(value, b["state_dict"][key], rtol=1e-5, atol=1e-7, msg=key)
-    moments = [(sa, sb) for sa, sb in zip(a["optimizer_states"][0]["state"].values(),
-                                          b["optimizer_states"][0]["state"].values())]
-    assert moments
+    moments = list(zip(a["optimizer_states"][0]["state"].values(), b["optimizer_states"][0]["state"].values()))
+    assert moments and len(moments) == len(a["optimizer_states"][0]["state"])
     for sa, sb in moments:
         torch.testing.assert_close(sa["exp_avg"], sb["exp_avg"], rtol=1e-5, atol=1e-8)
+        torch.testing.assert_close(sa["exp_avg_sq"], sb["exp_avg_sq"], rtol=1e-5, atol=1e-10)
+
+
+@pytest.mark.parametrize("sharded", [False, True], ids=["gathered", "sharded"])
+def test_fsdp2_run_interrupted_and_resumed_ends_with_the_same_weights(tmp_path, sharded):
+    """`fit --ckpt_path` under FSDP2 restores the checkpoint into the shards, optimiser moments included: a run
+    killed at step 5 and resumed from its step-3 checkpoint ends where the uninterrupted run does. The recipe's
+    checkpoints are slim (the frozen aggregator's tensors left out): Lightning's own FSDP loader refused them ("The
+    model contains a key ... that does not exist in the loaded checkpoint").
+
+    ``sharded``: checkpoints are folders, one safetensors shard per rank (each about half of every sharded tensor)
+    and ``meta.ckpt``; put back together they equal the gathered run's checkpoint, and ``vggt-ft export`` reads
+    them as it reads a file."""
+    from safetensors import safe_open
+
+    from vggt_ft.checkpointing import SLIM_KEY, load_checkpoint_file
+
+    straight = _fsdp_resume_run(tmp_path, "straight", sharded=sharded)
+    assert straight.returncode == 0, straight.stderr[-3000:]
+    crashed = _fsdp_resume_run(tmp_path, "crashed", crash_at=5, sharded=sharded)
+    assert crashed.returncode != 0 and "simulated crash" in crashed.stderr, crashed.stderr[-3000:]
+    last = tmp_path / "crashed" / "checkpoints" / "last.ckpt"
+    interrupted = load_checkpoint_file(last)
+    assert interrupted["global_step"] == 3 and interrupted.get(SLIM_KEY), "expected a slim step-3 checkpoint"
+    resumed = _fsdp_resume_run(tmp_path, "crashed", resume=True, sharded=sharded)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    a = load_checkpoint_file(tmp_path / "straight" / "checkpoints" / "last.ckpt")
+    _assert_same_state(a, load_checkpoint_file(last))
+    if not sharded:
+        return
+    folder = tmp_path / "straight" / "checkpoints" / "last.ckpt"
+    assert folder.is_dir() and sorted(p.name for p in folder.iterdir()) == [
+        "meta.ckpt", "rank-00000-of-00002.safetensors", "rank-00001-of-00002.safetensors"]
+    assert not [p for p in folder.parent.iterdir() if p.name.startswith(".")], "a staging folder was left"
+    meta = torch.load(folder / "meta.ckpt", weights_only=True)
+    layout = meta["vggt_ft_sharded"]["tensors"]
+    total = sum(torch.Size(info["shape"]).numel() for info in layout.values() if info["sharded"])
+    for rank in (0, 1):
+        with safe_open(str(folder / f"rank-0000{rank}-of-00002.safetensors"), framework="pt") as shard:
+            held = sum(shard.get_slice(k).get_shape()[0] * torch.Size(layout[k]["shape"][1:]).numel()
+                       for k in shard.keys() if layout[k]["sharded"])
+        assert 0.45 < held / total < 0.55, (rank, held, total)
+    # The same training, gathered into one file: the sharded checkpoint puts together to it.
+    gathered = _fsdp_resume_run(tmp_path, "gathered", sharded=False)
+    assert gathered.returncode == 0, gathered.stderr[-3000:]
+    _assert_same_state(load_checkpoint_file(tmp_path / "gathered" / "checkpoints" / "last.ckpt"), a)
+    out = tmp_path / "export" / "sharded.safetensors"
+    exported = _run(["export", str(folder), "--out", str(out)], cwd=tmp_path)
+    assert exported.returncode == 0, exported.stderr[-3000:]
+    assert out.is_file()
 
 
 def test_fsdp2_strategy_refuses_what_it_does_not_do():
     from vggt_ft.sharding import FSDP2Strategy
 
-    with pytest.raises(ValueError, match="unpickles"):
+    with pytest.raises(ValueError, match="unpickles.*sharded_checkpoints=True"):
         FSDP2Strategy(save_distributed_checkpoint=True)
     with pytest.raises(ValueError, match="tensor parallelism"):
         FSDP2Strategy(tensor_parallel_size=2)

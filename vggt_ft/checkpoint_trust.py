@@ -256,8 +256,13 @@ def restore_machine_settings(config: Any, settings: dict[tuple, Any]) -> None:
 
 
 def _inside(path: str, folder: str) -> bool:
+    """A checkpoint inside ``folder``: a file, or a sharded checkpoint folder holding only its own files."""
+    from vggt_ft.sharded_checkpoint import only_its_own_files
+
     real, root = os.path.realpath(path), os.path.realpath(folder)
-    return real != root and os.path.commonpath([real, root]) == root and not os.path.isdir(real)
+    if real == root or os.path.commonpath([real, root]) != root:
+        return False
+    return not os.path.isdir(real) or only_its_own_files(real)
 
 
 def rebase_moved_folder(state: dict, folder: str) -> None:

@@ -41,13 +41,27 @@ def _first_line(err: BaseException) -> str:
     return text[0] if text else type(err).__name__
 
 
-def load_checkpoint_file(path: str | Path, map_location: Any = "cpu", mmap: bool = False) -> dict:
+def load_checkpoint_file(path: str | Path, map_location: Any = "cpu", mmap: bool = False,
+                         values: bool = True) -> dict:
     """A Lightning checkpoint as a dict, read with ``weights_only=True``; every failure is one
     :class:`CheckpointError` (or ``FileNotFoundError``) naming the file and what is wrong with it.
 
-    ``mmap=True`` maps tensors instead of reading them (to peek at a large checkpoint's config).
+    ``mmap=True`` maps tensors instead of reading them (to peek at a large checkpoint's config). A sharded
+    checkpoint folder (:mod:`vggt_ft.sharded_checkpoint`) is put together into the same dict; with
+    ``values=False`` its tensors are shapes on the meta device, nothing read.
     """
+    from vggt_ft.sharded_checkpoint import is_sharded_checkpoint, read_sharded
+
     path = Path(path)
+    if is_sharded_checkpoint(path):
+        return read_sharded(path, lambda meta: _load_torch_file(meta, map_location, mmap, require_state_dict=False),
+                            values=values)
+    if path.is_dir():
+        raise CheckpointError(f"{path}: a folder, not a checkpoint (a sharded checkpoint folder holds meta.ckpt)")
+    return _load_torch_file(path, map_location, mmap)
+
+
+def _load_torch_file(path: Path, map_location: Any, mmap: bool, require_state_dict: bool = True) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     size = path.stat().st_size
@@ -66,7 +80,7 @@ def load_checkpoint_file(path: str | Path, map_location: Any = "cpu", mmap: bool
                                   ) from None
         raise CheckpointError(f"{path}: not a readable torch checkpoint ({size} bytes; truncated or corrupt?): "
                               f"{_first_line(err)}") from None
-    if not isinstance(obj, dict) or not isinstance(obj.get("state_dict"), dict):
+    if not isinstance(obj, dict) or (require_state_dict and not isinstance(obj.get("state_dict"), dict)):
         raise CheckpointError(f"{path}: not a Lightning checkpoint (expected a dict with a 'state_dict', got "
                               f"{type(obj).__name__}{' with keys ' + str(sorted(obj)[:8]) if isinstance(obj, dict) else ''})")
     return obj
@@ -191,9 +205,13 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         also confines to the callback's folder)."""
         if "://" in str(path) and not str(path).startswith("file://"):
             return super().remove_checkpoint(path)
+        from vggt_ft.sharded_checkpoint import remove_sharded
+
         local = str(path).removeprefix("file://")
         if os.path.islink(local) or os.path.isfile(local):
             os.unlink(local)
+        elif remove_sharded(local):
+            pass  # a sharded checkpoint folder holding only its own files
         elif os.path.exists(local):
             warnings.warn(f"kept {local}: a superseded checkpoint is a file, and this is not one")
 
