@@ -20,7 +20,8 @@ Resuming (``fit --ckpt_path``) reads the checkpoint as every ``--ckpt_path`` is 
 error per problem) and loads it into the shards (rank 0's tensors broadcast, as Lightning does: only rank 0 puts a
 sharded folder together); the frozen backbone tensors a slim checkpoint leaves out stay as the weights file built
 them, once that file is shown to be the checkpoint's own (its SHA-256). Optimiser state is saved keyed by index, as
-``torch.optim`` keys it, whatever the strategy, so a run can resume under another one.
+``torch.optim`` keys it (Lightning's FSDP path numbers parameters in ``model.parameters()`` order, which is not the
+groups' order once parameters are grouped).
 
 Units (each gathered for its forward and backward, then freed): every transformer block (aggregator frame and
 global blocks, the camera trunk, DINOv2's), the patch embedding, each VGGT head, and the task itself, whose
