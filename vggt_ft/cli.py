@@ -146,8 +146,8 @@ def colmap(args: argparse.Namespace) -> int:
                   f"of {b['points_before']} points ({b['observations_retriangulated']} observations re-triangulated)")
             if b["photos_not_adjusted"]:
                 print(f"vggt-ft colmap: {scene.source.name}: {len(b['photos_not_adjusted'])} photos kept too few "
-                      f"observations to adjust and keep their predicted pose: {', '.join(b['photos_not_adjusted'])}",
-                      file=sys.stderr)
+                      f"observations in every round to be adjusted, and keep their predicted pose: "
+                      f"{', '.join(b['photos_not_adjusted'])}", file=sys.stderr)
         print(f"wrote {report.out}/sparse/0 ({report.num_images} images, {report.num_points} points, "
               f"{report.num_observations} observations) and {report.out}/images/")
     return 0

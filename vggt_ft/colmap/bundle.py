@@ -5,7 +5,7 @@ frame and scale stay the prediction's), iterated as COLMAP's mapper refines a re
 above the round's threshold (``pycolmap.ObservationManager.filter_all_points3D``, which also drops points left
 with fewer than two observations or too small a triangulation angle), then re-triangulate through the adjusted
 cameras and adjust again. Points start from the anchor frame's depth. A photo left with fewer than 30
-observations in a round keeps its predicted pose in that round (the report names those of the last round).
+observations in a round keeps its pose in that round (the report names those no round adjusted).
 
 Re-triangulation is COLMAP's own (``pycolmap.IncrementalTriangulator`` on a correspondence graph of the matched
 tracks): an observation dropped while the cameras were the prediction's comes back when it reprojects within the
@@ -148,11 +148,12 @@ def bundle_adjust(scene: PredictedScene, cameras: list[ColmapCamera], camera_ids
     ``retriangulate`` is false (module doc). A photo with fewer than ``MIN_FRAME_OBSERVATIONS`` observations in a
     round keeps its pose that round. Returns the adjusted cameras, images (with their observations) and points,
     and a report: reprojection error before and after (pixels), observations and points before and after,
-    observations re-triangulated, the photos whose predicted pose was kept in the last round."""
+    observations re-triangulated, the photos no round adjusted (their pose is the predicted one)."""
     pycolmap = _require_pycolmap()
     if not tracks.frames:
-        raise BundleAdjustmentFailed(f"{scene.source}: no point was matched across two photos, so bundle adjustment has nothing "
-                         "to adjust; are the photos of one scene, and the predicted depth confident?")
+        raise BundleAdjustmentFailed(f"{scene.source}: no point was matched across two photos, so bundle adjustment "
+                                     "has nothing to adjust; are the photos of one scene, and the predicted depth "
+                                     "confident?")
     images, points = _as_colmap(scene, camera_ids, tracks)
     # COLMAP logs each adjustment's banner at INFO; the report below says what a user needs.
     pycolmap.logging.minloglevel = max(int(pycolmap.logging.minloglevel), int(pycolmap.logging.WARNING))
@@ -174,13 +175,14 @@ def bundle_adjust(scene: PredictedScene, cameras: list[ColmapCamera], camera_ids
     manager = pycolmap.ObservationManager(rec, graph)
     triangulator = pycolmap.IncrementalTriangulator(graph, rec, manager) if retriangulate else None
     retriangulated = 0
+    adjusted: set[int] = set()
     for round_index, threshold in enumerate(rounds_px):
         if triangulator is not None and round_index > 0:
             retriangulated += _retriangulate(pycolmap, rec, triangulator, threshold)
         manager.filter_all_points3D(threshold * 4, MIN_TRIANGULATION_ANGLE)
         # The gauge (where the world is, its scale) fixed by two cameras, as COLMAP's global adjustment does:
         # without it the normal equations are singular and Ceres' Cholesky fails on some scenes.
-        # A photo left with too few observations to fix its six degrees of freedom keeps its predicted pose
+        # A photo left with too few observations to fix its six degrees of freedom keeps its pose
         # this round: adjusted, its pose would be a free direction of the problem (a singular system, and a
         # pose anywhere). Its observations are dropped too, or a camera known to be off would pull on the
         # points; re-triangulation brings back those that fit the adjusted points.
@@ -190,6 +192,7 @@ def bundle_adjust(scene: PredictedScene, cameras: list[ColmapCamera], camera_ids
             image = rec.images[image_id]
             if image.num_points3D >= MIN_FRAME_OBSERVATIONS:
                 config.add_image(image_id)
+                adjusted.add(image_id)
                 continue
             held.append(image_id)
             for index, point2d in enumerate(image.points2D):
@@ -203,8 +206,8 @@ def bundle_adjust(scene: PredictedScene, cameras: list[ColmapCamera], camera_ids
         config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
         pycolmap.create_default_bundle_adjuster(options, config, rec).solve()
         manager.filter_all_points3D(threshold, MIN_TRIANGULATION_ANGLE)
-    # Held in the last round: the predicted pose is what gets written.
-    report["photos_not_adjusted"] = [rec.images[image_id].name for image_id in held]
+    # Held in every round: the predicted pose is what gets written.
+    report["photos_not_adjusted"] = [rec.images[i].name for i in sorted(rec.reg_image_ids()) if i not in adjusted]
     report.update({"error_after_px": _mean_error(rec), "observations_after": int(rec.compute_num_observations()),
                    "points_after": int(rec.num_points3D()), "rounds_px": list(rounds_px),
                    "observations_retriangulated": retriangulated})
