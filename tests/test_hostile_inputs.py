@@ -346,8 +346,17 @@ def test_stale_temporaries_of_other_hosts_and_live_writers_are_kept(tmp_path):
              "not-ours": ".last.ckpt.tmp"}
     for name in names.values():
         (tmp_path / name).write_bytes(b"")
+    # A killed sharded checkpoint save's staging folder (vggt_ft.sharding): removed when stale and of plain files.
+    folders = {"dead-staging": f".last.ckpt.{_HOST}.{int(dead.stdout)}{_TMP_TAG}e",
+               "live-staging": f".last.ckpt.{_HOST}.{os.getppid()}{_TMP_TAG}f",
+               "dead-with-subfolder": f".last.ckpt.{_HOST}.{int(dead.stdout)}{_TMP_TAG}g"}
+    for name in folders.values():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "rank-00000-of-00002.safetensors").write_bytes(b"x")
+    (tmp_path / folders["dead-with-subfolder"] / "keep").mkdir()
     removed = {p.name for p in remove_stale_temporaries(tmp_path)}
-    assert removed == {names["dead"], names["mine"]}
+    assert removed == {names["dead"], names["mine"], folders["dead-staging"]}
+    assert (tmp_path / folders["live-staging"]).is_dir() and (tmp_path / folders["dead-with-subfolder"]).is_dir()
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")

@@ -49,20 +49,36 @@ def temporary_is_stale(host: str, pid: int) -> bool:
     return host == _HOST and (pid == os.getpid() or not _pid_alive(pid))
 
 
+def temporary_name(target: str, token: str) -> str:
+    """The name of a temporary (file or staging folder) for ``target`` in the same folder, written by this process:
+    what :func:`remove_stale_temporaries` recognises once its writer is gone."""
+    return f".{target}.{_HOST}.{os.getpid()}{_TMP_TAG}{token}"
+
+
 def remove_stale_temporaries(folder: str | Path) -> list[Path]:
     """Remove the temporary files :func:`atomic_write` left in ``folder`` when its process was killed (``kill -9``
     mid-write): those of this host whose pid is gone, or is this process's own (a restarted container often gets
     the same pid; this process has nothing in flight when it calls this). Other hosts' files (a shared
-    filesystem) are never touched. Returns what was removed."""
+    filesystem) are never touched. A staging folder of such a name (a sharded checkpoint being written) goes
+    too, if it holds plain files only. Returns what was removed."""
     folder = Path(folder)
     removed = []
     if not folder.is_dir():
         return removed
     for entry in folder.iterdir():
         temporary = parse_temporary(entry.name)
-        if temporary is not None and entry.is_file() and temporary_is_stale(*temporary[1:]):
+        if temporary is None or entry.is_symlink() or not temporary_is_stale(*temporary[1:]):
+            continue
+        if entry.is_file():
             entry.unlink(missing_ok=True)
             removed.append(entry)
+        elif entry.is_dir():
+            inside = list(entry.iterdir())
+            if all(e.is_file() and not e.is_symlink() for e in inside):
+                for e in inside:
+                    e.unlink(missing_ok=True)
+                entry.rmdir()
+                removed.append(entry)
     return removed
 
 

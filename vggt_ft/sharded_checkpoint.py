@@ -207,7 +207,7 @@ def swap_in(staging: Path, target: Path) -> None:
     :func:`replaceable`) only once the new one is complete: until the last rename the old checkpoint is intact."""
     old = None
     if target.exists() or target.is_symlink():
-        old = target.with_name(f".{target.name}.old-{staging.name.rsplit('-', 1)[-1]}")
+        old = target.with_name(f".{target.name}.old-{staging.name.rsplit('.', 1)[-1]}")
         os.replace(target, old)
     os.replace(staging, target)
     if old is not None:

@@ -104,13 +104,15 @@ class FSDP2Strategy(ModelParallelStrategy):
 
         from vggt_ft.checkpointing import atomic_torch_save
         from vggt_ft.errors import OutputError
+        from vggt_ft.io import temporary_name
         from vggt_ft.sharded_checkpoint import FORMAT, META, replaceable, shard_name, split_checkpoint, swap_in
 
         if storage_options is not None:
             raise TypeError("FSDP2Strategy.save_checkpoint takes no storage_options")
         target = Path(self.broadcast(str(filepath)))
-        token = self.broadcast(uuid.uuid4().hex[:12])
-        staging = target.with_name(f".{target.name}.staging-{token}")
+        # Named as the toolkit's temporaries are (host, rank 0's pid): a killed save's folder is removed at the next
+        # fit's start (vggt_ft.io.remove_stale_temporaries).
+        staging = target.with_name(self.broadcast(temporary_name(target.name, uuid.uuid4().hex[:12])))
         if self.is_global_zero:
             if not replaceable(target):
                 raise OutputError(f"{target}: a folder that is not a sharded checkpoint of this toolkit is there; "
