@@ -73,7 +73,8 @@ def shard_task(task: nn.Module, mesh) -> None:
 
 class FSDP2Strategy(ModelParallelStrategy):
     """Lightning's ``ModelParallelStrategy`` as plain FSDP2: every process one data-parallel rank (no tensor
-    parallelism), checkpoints gathered into one file. :meth:`TaskModule.configure_model` shards the task."""
+    parallelism), checkpoints gathered into one file, or with ``sharded_checkpoints`` one safetensors shard per
+    rank (module doc). :meth:`TaskModule.configure_model` shards the task."""
 
     def __init__(self, sharded_checkpoints: bool = False, save_distributed_checkpoint: bool = False,
                  **kwargs) -> None:
@@ -113,10 +114,11 @@ class FSDP2Strategy(ModelParallelStrategy):
         # Named as the toolkit's temporaries are (host, rank 0's pid): a killed save's folder is removed at the next
         # fit's start (vggt_ft.io.remove_stale_temporaries).
         staging = target.with_name(self.broadcast(temporary_name(target.name, uuid.uuid4().hex[:12])))
+        # Decided on rank 0 and raised on every rank: a rank that raised alone would leave the others waiting.
+        if not self.broadcast(replaceable(target) if self.is_global_zero else None):
+            raise OutputError(f"{target}: a folder that is not a sharded checkpoint of this toolkit is there; the "
+                              "checkpoint is not written over it")
         if self.is_global_zero:
-            if not replaceable(target):
-                raise OutputError(f"{target}: a folder that is not a sharded checkpoint of this toolkit is there; "
-                                  "the checkpoint is not written over it")
             staging.mkdir(parents=True)
         self.barrier("vggt_ft_sharded_staging")
         meta, tensors = split_checkpoint(checkpoint, self.global_rank, self.world_size)
