@@ -193,6 +193,34 @@ def test_fsdp2_run_interrupted_and_resumed_ends_with_the_same_weights(tmp_path, 
     assert out.is_file()
 
 
+class SaveOverForeignFolder(L.Callback):
+    """At the end of training, ``trainer.save_checkpoint`` (every rank) onto a folder holding a file of the
+    user's (``ModelCheckpoint`` itself versions its names around a path it did not write)."""
+
+    def on_train_end(self, trainer, module):
+        folder = Path(trainer.default_root_dir) / "mine.ckpt"
+        if trainer.is_global_zero:
+            folder.mkdir(parents=True)
+            (folder / "notes.txt").write_text("mine")
+        trainer.strategy.barrier()
+        trainer.save_checkpoint(folder)
+
+
+def test_a_sharded_checkpoint_is_never_written_over_a_folder_of_other_files(tmp_path):
+    """A save onto a folder holding a file of the user's: every rank stops with the error naming it (none is left
+    waiting for rank 0), and the folder is as it was."""
+    run = tmp_path / "run"
+    callbacks = [{"class_path": "test_fsdp.SaveOverForeignFolder"}]
+    overrides = fast_overrides(run, steps=2, extra={**PHASES.get(GEOMETRY.stem, {}), "trainer.callbacks": callbacks})
+    done = _run(["fit", str(GEOMETRY), overrides, "--trainer.strategy=vggt_ft.sharding.FSDP2Strategy",
+                 "--trainer.strategy.sharded_checkpoints=true", "--trainer.devices=2", "--trainer.accelerator=cpu"],
+                cwd=tmp_path)
+    assert done.returncode != 0 and "not written over it" in done.stderr, done.stderr[-3000:]
+    foreign = run / "run" / "mine.ckpt"
+    assert f"{foreign}: a folder that is not a sharded checkpoint" in done.stderr, done.stderr[-3000:]
+    assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
+
+
 def test_fsdp2_strategy_refuses_what_it_does_not_do():
     from vggt_ft.sharding import FSDP2Strategy
 

@@ -838,6 +838,21 @@ def test_fit_into_a_folder_of_an_earlier_run_is_refused_unless_resumed_or_told(t
     assert main(["fit", "geometry", fast, "--overwrite"]) == 0  # starting over
     assert torch.load(last, weights_only=True)["global_step"] == 2
     assert not list(last.parent.glob("last-v*.ckpt"))
+    # --overwrite removes checkpoints only: a folder of that name is removed if it is a sharded checkpoint of its
+    # own files (FSDP2Strategy(sharded_checkpoints=True) writes those), refused in one line if it holds anything else.
+    sharded = last.parent / "epoch=9-step=9.ckpt"
+    sharded.mkdir()
+    (sharded / "meta.ckpt").write_bytes(b"")
+    (sharded / "rank-00000-of-00001.safetensors").write_bytes(b"")
+    assert main(["fit", "geometry", fast, "--overwrite"]) == 0
+    assert not sharded.exists()
+    mine = last.parent / "mine.ckpt"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    capsys.readouterr()
+    assert main(["fit", "geometry", fast, "--overwrite"]) == 2
+    assert_one_line_error(capsys.readouterr().err, str(mine), "checkpoints only")
+    assert (mine / "notes.txt").read_text() == "mine" and last.is_file()
 
 
 def test_resuming_a_moved_run_folder_replaces_its_own_checkpoints(tmp_path, capsys, monkeypatch):

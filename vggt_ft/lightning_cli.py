@@ -131,8 +131,8 @@ def check_writable_dir(path: str | os.PathLike, what: str) -> None:
 def check_new_run(trainer: Any, ckpt_path: Any, overwrite: bool = False) -> None:
     """``vggt-ft fit`` into a run folder whose checkpoint folder holds an earlier run's checkpoints, not resuming
     it: refused (Lightning would write ``last-v1.ckpt`` beside the earlier ``last.ckpt``, and every ``--ckpt_path
-    <run>/checkpoints/last.ckpt`` would load the earlier run), or with ``overwrite`` those ``*.ckpt`` files are
-    removed first. Only the first process of a node checks (DDP starts the others once the run is under way)."""
+    <run>/checkpoints/last.ckpt`` would load the earlier run), or with ``overwrite`` those ``*.ckpt`` files (and
+    sharded checkpoint folders) are removed first; any other folder of that name is an error. Only the first process of a node checks (DDP starts the others once the run is under way)."""
     if ckpt_path not in (None, "") or int(os.environ.get("LOCAL_RANK", 0)) or int(os.environ.get("NODE_RANK", 0)):
         return
     folders = {Path(_get(init_args, key)).expanduser().absolute() for _, init_args, key, _ in _output_slots(trainer)
@@ -142,8 +142,17 @@ def check_new_run(trainer: Any, ckpt_path: Any, overwrite: bool = False) -> None
     if not earlier:
         return
     if overwrite:
+        from vggt_ft.sharded_checkpoint import only_its_own_files, remove_sharded
+
+        foreign = [p for p in earlier if p.is_dir() and not p.is_symlink() and not only_its_own_files(p)]
+        if foreign:
+            raise OutputError(f"{foreign[0]}: a folder that is not a checkpoint of this toolkit; --overwrite removes "
+                              "checkpoints only (files, and sharded checkpoint folders of their own files)")
         for path in earlier:
-            path.unlink()
+            if path.is_dir() and not path.is_symlink():
+                remove_sharded(path)
+            else:
+                path.unlink()
         print(f"vggt-ft fit: --overwrite: removed the earlier run's {len(earlier)} checkpoint(s) in "
               f"{earlier[0].parent}", file=sys.stderr)
         return
