@@ -54,8 +54,7 @@ def load_checkpoint_file(path: str | Path, map_location: Any = "cpu", mmap: bool
 
     path = Path(path)
     if is_sharded_checkpoint(path):
-        return read_sharded(path, lambda meta: _load_torch_file(meta, map_location, mmap, require_state_dict=False),
-                            values=values)
+        return read_sharded(path, values=values, map_location=map_location)
     if path.is_dir():
         raise CheckpointError(f"{path}: a folder, not a checkpoint (a sharded checkpoint folder holds meta.ckpt)")
     return _load_torch_file(path, map_location, mmap)

@@ -132,7 +132,8 @@ def check_new_run(trainer: Any, ckpt_path: Any, overwrite: bool = False) -> None
     """``vggt-ft fit`` into a run folder whose checkpoint folder holds an earlier run's checkpoints, not resuming
     it: refused (Lightning would write ``last-v1.ckpt`` beside the earlier ``last.ckpt``, and every ``--ckpt_path
     <run>/checkpoints/last.ckpt`` would load the earlier run), or with ``overwrite`` those ``*.ckpt`` files (and
-    sharded checkpoint folders) are removed first; any other folder of that name is an error. Only the first process of a node checks (DDP starts the others once the run is under way)."""
+    sharded checkpoint folders) are removed first; any other folder of that name is an error. Only the first
+    process of a node checks (DDP starts the others once the run is under way)."""
     if ckpt_path not in (None, "") or int(os.environ.get("LOCAL_RANK", 0)) or int(os.environ.get("NODE_RANK", 0)):
         return
     folders = {Path(_get(init_args, key)).expanduser().absolute() for _, init_args, key, _ in _output_slots(trainer)

@@ -33,7 +33,7 @@ META = "meta.ckpt"
 LAYOUT_KEY = "vggt_ft_sharded"
 _SHARD = re.compile(r"rank-(\d{5})-of-(\d{5})\.safetensors")
 
-__all__ = ["FORMAT", "META", "index_keyed", "is_sharded_checkpoint", "only_its_own_files", "read_sharded", "remove_sharded", "replaceable", "shard_name",
+__all__ = ["FORMAT", "META", "index_keyed", "rekey_optimizer_state", "is_sharded_checkpoint", "only_its_own_files", "read_sharded", "remove_sharded", "replaceable", "shard_name",
            "split_checkpoint", "swap_in"]
 
 
@@ -90,13 +90,18 @@ def split_checkpoint(checkpoint: dict, rank: int, world_size: int) -> tuple[dict
     return meta, tensors
 
 
+def rekey_optimizer_state(state: dict, keys: dict) -> dict:
+    """An optimiser state dict with every parameter key (in ``state`` and in the groups' ``params``) mapped
+    through ``keys``: between names (torch.distributed's state dicts) and indices (torch.optim's)."""
+    return {"state": {keys[k]: value for k, value in state["state"].items()},
+            "param_groups": [{**group, "params": [keys[k] for k in group["params"]]} for group in state["param_groups"]]}
+
+
 def index_keyed(state: dict) -> dict:
-    """An optimiser state keyed by parameter name (torch.distributed's state dicts) -> keyed by index, as
-    ``torch.optim.Optimizer.state_dict`` keys it: the n-th parameter of the groups, in their order."""
+    """An optimiser state keyed by parameter name -> keyed by index, as ``torch.optim.Optimizer.state_dict`` keys
+    it: the n-th parameter of the groups, in their order."""
     order = [name for group in state["param_groups"] for name in group["params"]]
-    ids = {name: i for i, name in enumerate(order)}
-    return {"state": {ids[name]: value for name, value in state["state"].items()},
-            "param_groups": [{**group, "params": [ids[n] for n in group["params"]]} for group in state["param_groups"]]}
+    return rekey_optimizer_state(state, {name: i for i, name in enumerate(order)})
 
 
 def _error(message: str):
@@ -105,14 +110,16 @@ def _error(message: str):
     return CheckpointError(message)
 
 
-def read_sharded(folder: str | Path, load_meta, values: bool = True) -> dict:
-    """The checkpoint in ``folder`` as one Lightning checkpoint dict (module doc). ``load_meta(path)`` reads
-    ``meta.ckpt`` (the toolkit's ``weights_only`` loader). ``values=False``: tensors of the right shapes and dtypes
-    on the meta device, nothing read from the shards (the ranks that receive rank 0's values in a resume)."""
+def read_sharded(folder: str | Path, values: bool = True, map_location: Any = "cpu") -> dict:
+    """The checkpoint in ``folder`` as one Lightning checkpoint dict (module doc), ``meta.ckpt`` read as every
+    checkpoint file is (``weights_only``, onto ``map_location``). ``values=False``: tensors of the right shapes and dtypes on the meta
+    device, nothing read from the shards (the ranks that receive rank 0's values in a resume)."""
     from safetensors import safe_open
 
+    from vggt_ft.checkpointing import _load_torch_file
+
     folder = Path(folder)
-    meta = load_meta(folder / META)
+    meta = _load_torch_file(folder / META, map_location, mmap=False, require_state_dict=False)
     record = meta.pop(LAYOUT_KEY, None)
     if not isinstance(record, dict) or record.get("format") != FORMAT:
         raise _error(f"{folder}: {META} is not a vggt-ft sharded checkpoint's (format {FORMAT!r} expected)")

@@ -41,7 +41,7 @@ from vggt_ft.backbone.heads.camera import CameraHead
 from vggt_ft.backbone.heads.dpt import DPTHead
 from vggt_ft.backbone.layers import Block
 from vggt_ft.backbone.patch_embed import ConvPatchEmbed, DinoV2PatchEmbed
-from vggt_ft.sharded_checkpoint import index_keyed
+from vggt_ft.sharded_checkpoint import index_keyed, rekey_optimizer_state
 
 STEP_METHODS = ("training_step", "validation_step", "test_step", "predict_step")
 
@@ -183,9 +183,7 @@ class FSDP2Strategy(ModelParallelStrategy):
         if saved != len(names):
             raise CheckpointError(f"{source}: its optimiser state is for {saved} parameters, this run's optimiser has "
                                   f"{len(names)}")
-        return {"state": {names[i]: value for i, value in state["state"].items()},
-                "param_groups": [{**group, "params": [names[i] for i in group["params"]]}
-                                 for group in state["param_groups"]]}
+        return rekey_optimizer_state(state, dict(enumerate(names)))
 
     def optimizer_state(self, optimizer) -> dict:
         """Gathered: the whole optimiser state on rank 0 (empty elsewhere), keyed by index as torch.optim saves
