@@ -219,6 +219,13 @@ def test_bundle_adjustment_of_exact_cameras_stays_at_the_matches_floor(tmp_path,
     assert b["error_after_px"] < 0.5, b
 
 
+def _matched(scene):
+    """The export's tracks for ``scene``, every pixel with a depth on the photo allowed to hold a corner."""
+    from vggt_ft.colmap.tracks import match_tracks
+
+    return match_tracks(scene, np.isfinite(scene.depth) & (scene.depth > 0) & scene.inside_photo())
+
+
 def test_depth_maps_out_of_scale_with_each_other_still_match(tmp_path, room8):
     """Each frame's depth 10 % out of scale with the others' (as a feed-forward model's per-frame depth is), with
     2 degrees of rotation noise: the depth test divides each pair's depth ratio out, so no photo loses its matches
@@ -226,12 +233,10 @@ def test_depth_maps_out_of_scale_with_each_other_still_match(tmp_path, room8):
     scale was off by more than its 10 % tolerance: frame 5 of this scene kept none, and rotations got worse,
     3.4 -> 4.8 degrees)."""
     pytest.importorskip("pycolmap")
-    from vggt_ft.colmap.tracks import match_tracks
-
     noise = dict(pose_deg=2.0, shift=0.06, focal=0.05, depth_scale=0.1)
     path, _, _ = predictions_from_truth(room8, tmp_path / "p", photo_scale=2, **noise)
     scene = read_predictions(path)
-    tracks = match_tracks(scene, np.isfinite(scene.depth) & (scene.depth > 0) & scene.inside_photo())
+    tracks = _matched(scene)
     per_frame = np.bincount(np.concatenate(tracks.frames), minlength=8)
     assert per_frame.min() > 100, per_frame
     before, after, b = _adjusted(tmp_path, room8, **noise)
@@ -246,12 +251,11 @@ def test_retriangulation_between_rounds_brings_observations_back(tmp_path, room8
     pycolmap = pytest.importorskip("pycolmap")
     from vggt_ft.colmap import bundle
     from vggt_ft.colmap.export import colmap_cameras
-    from vggt_ft.colmap.tracks import match_tracks
 
     path, _, _ = predictions_from_truth(room8, tmp_path, photo_scale=2, pose_deg=2.0, shift=0.06, focal=0.05,
                                         depth_scale=0.1)
     scene = read_predictions(path)
-    tracks = match_tracks(scene, np.isfinite(scene.depth) & (scene.depth > 0) & scene.inside_photo())
+    tracks = _matched(scene)
     cameras, camera_ids = colmap_cameras(scene, "PINHOLE", True)
     reports = {}
     for retriangulate in (False, True):
@@ -280,11 +284,11 @@ def test_a_photo_with_too_few_observations_keeps_its_predicted_pose(tmp_path, ro
     pytest.importorskip("pycolmap")
     from vggt_ft.colmap import bundle
     from vggt_ft.colmap.export import colmap_cameras
-    from vggt_ft.colmap.tracks import Tracks, match_tracks
+    from vggt_ft.colmap.tracks import Tracks
 
     path, E, _ = predictions_from_truth(room8, tmp_path, photo_scale=2, pose_deg=1.0, shift=0.03, focal=0.03)
     scene = read_predictions(path)
-    tracks = match_tracks(scene, np.isfinite(scene.depth) & (scene.depth > 0) & scene.inside_photo())
+    tracks = _matched(scene)
 
     def without(frames_out: set[int], keep: int = 0) -> Tracks:
         kept = {f: 0 for f in frames_out}

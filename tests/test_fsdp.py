@@ -107,29 +107,13 @@ def test_recipe_trains_under_fsdp2(recipe, tmp_path):
 
 def _fsdp_resume_run(tmp_path: Path, name: str, crash_at: int | None = None, resume: bool = False,
                      sharded: bool = False):
-    """The geometry recipe (its frozen aggregator: slim checkpoints) under FSDP2, 9 steps, a checkpoint every 3;
-    ``sharded``: ``FSDP2Strategy(sharded_checkpoints=True)``."""
-    from test_training import SMALL_SCENES
+    """test_training's resume run (the geometry recipe, its frozen aggregator: slim checkpoints; 9 steps, a
+    checkpoint every 3) under FSDP2 on 2 ranks; ``sharded``: ``FSDP2Strategy(sharded_checkpoints=True)``."""
+    from test_training import resume_run_argv
 
-    run = tmp_path / name
-    callbacks = [{"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
-                  "init_args": {"dirpath": str(run / "checkpoints"), "save_last": True, "every_n_train_steps": 3,
-                                "save_top_k": -1}}]
-    if crash_at is not None:
-        callbacks.insert(0, {"class_path": "test_training.CrashAtStep", "init_args": {"step": crash_at}})
-    data = {"class_path": "vggt_ft.data.SceneDataModule", "init_args": {
-        "train": {"class_path": "vggt_ft.data.SyntheticScenes",
-                  "init_args": {"num_scenes": 8, "cfg_template": SMALL_SCENES}},
-        "frames": [2, 3], "max_images": 4}}
     strategy = {"class_path": "vggt_ft.sharding.FSDP2Strategy", "init_args": {"sharded_checkpoints": sharded}}
-    overrides = fast_overrides(run, steps=9, extra={"trainer.limit_val_batches": 0, "trainer.callbacks": callbacks,
-                                                    "data": data, "trainer.val_check_interval": None,
-                                                    "trainer.strategy": strategy})
-    argv = ["fit", "geometry", overrides, f"--trainer.default_root_dir={run}", "--trainer.devices=2",
-            "--trainer.accelerator=cpu"]
-    if resume:
-        argv.append(f"--ckpt_path={run / 'checkpoints' / 'last.ckpt'}")
-    return _run(argv, cwd=tmp_path)
+    argv = resume_run_argv(tmp_path / name, crash_at, resume, num_scenes=8, extra={"trainer.strategy": strategy})
+    return _run([*argv, "--trainer.devices=2", "--trainer.accelerator=cpu"], cwd=tmp_path)
 
 
 def _assert_same_state(a: dict, b: dict) -> None:

@@ -59,8 +59,10 @@ class CrashAtStep(L.Callback):
             raise RuntimeError("simulated crash")
 
 
-def _resume_run(tmp_path, name: str, crash_at: int | None = None, resume: bool = False):
-    run = tmp_path / name
+def resume_run_argv(run, crash_at: int | None = None, resume: bool = False, num_scenes: int = 6,
+                    extra: dict | None = None) -> list[str]:
+    """`vggt-ft fit geometry` for 9 steps into ``run``, a checkpoint every 3; ``crash_at``: killed after that step;
+    ``resume``: from its ``last.ckpt``; ``extra``: more overrides (e.g. the trainer's strategy)."""
     callbacks = [{"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
                   "init_args": {"dirpath": str(run / "checkpoints"), "save_last": True, "every_n_train_steps": 3,
                                 "save_top_k": -1}}]
@@ -68,14 +70,19 @@ def _resume_run(tmp_path, name: str, crash_at: int | None = None, resume: bool =
         callbacks.insert(0, {"class_path": "test_training.CrashAtStep", "init_args": {"step": crash_at}})
     data = {"class_path": "vggt_ft.data.SceneDataModule", "init_args": {
         "train": {"class_path": "vggt_ft.data.SyntheticScenes",
-                  "init_args": {"num_scenes": 6, "cfg_template": SMALL_SCENES}},
+                  "init_args": {"num_scenes": num_scenes, "cfg_template": SMALL_SCENES}},
         "frames": [2, 3], "max_images": 4}}
     overrides = fast_overrides(run, steps=9, extra={"trainer.limit_val_batches": 0, "trainer.callbacks": callbacks,
-                                                    "data": data, "trainer.val_check_interval": None})
+                                                    "data": data, "trainer.val_check_interval": None, **(extra or {})})
     argv = ["fit", "geometry", overrides, f"--trainer.default_root_dir={run}"]
     if resume:
         argv.append(f"--ckpt_path={run / 'checkpoints' / 'last.ckpt'}")
-    return main(argv), run
+    return argv
+
+
+def _resume_run(tmp_path, name: str, crash_at: int | None = None, resume: bool = False):
+    run = tmp_path / name
+    return main(resume_run_argv(run, crash_at, resume)), run
 
 
 def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path, monkeypatch):
