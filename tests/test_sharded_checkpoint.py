@@ -64,6 +64,8 @@ def test_a_sharded_folder_puts_together_into_one_checkpoint(tmp_path):
     ("stray tensor", "a shard holds state_dict/evil"),
     ("lacking shard", "rank-00001-of-00002.safetensors lacks its shard of optimizer/0/w/exp_avg"),
     ("not ours", "not a vggt-ft sharded checkpoint"),
+    ("huge world", "world_size 10000000000; expected a number of ranks in 1..99999"),
+    ("unlisted name", "lists state_dict/ghost without its layout"),
 ])
 def test_a_broken_sharded_folder_is_one_error_naming_it(tmp_path, damage, needle):
     tamper = {
@@ -78,6 +80,13 @@ def test_a_broken_sharded_folder_is_one_error_naming_it(tmp_path, damage, needle
         (folder / shard_name(2, 2)).write_bytes((folder / shard_name(1, 2)).read_bytes())
     elif damage == "not ours":
         torch.save({"global_step": 1}, folder / META)
+    elif damage in ("huge world", "unlisted name"):
+        meta = torch.load(folder / META, weights_only=True)
+        if damage == "huge world":
+            meta[LAYOUT_KEY]["world_size"] = 10**10
+        else:
+            meta[LAYOUT_KEY]["state_dict"].append("ghost")
+        torch.save(meta, folder / META)
     with pytest.raises(CheckpointError) as error:
         load_checkpoint_file(folder)
     assert str(folder) in str(error.value) and needle in str(error.value), str(error.value)

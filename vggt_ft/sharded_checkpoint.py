@@ -123,14 +123,23 @@ def read_sharded(folder: str | Path, values: bool = True, map_location: Any = "c
     record = meta.pop(LAYOUT_KEY, None)
     if not isinstance(record, dict) or record.get("format") != FORMAT:
         raise _error(f"{folder}: {META} is not a vggt-ft sharded checkpoint's (format {FORMAT!r} expected)")
-    world = record["world_size"]
+    world = record.get("world_size")
+    # Shard names hold five digits: a count outside them (or not a count) names no folder this toolkit writes.
+    if not isinstance(world, int) or isinstance(world, bool) or not 1 <= world <= 99999:
+        raise _error(f"{folder}: {META} gives world_size {world!r}; expected a number of ranks in 1..99999")
+    layout = record.get("tensors")
+    names = record.get("state_dict")
+    if not isinstance(layout, dict) or not isinstance(names, list) or not isinstance(record.get("optimizers"), list):
+        raise _error(f"{folder}: {META} lacks its tensor layout ('tensors', 'state_dict', 'optimizers')")
+    unlisted = [n for n in names if f"state_dict/{n}" not in layout]
+    if unlisted:
+        raise _error(f"{folder}: {META} lists state_dict/{unlisted[0]} without its layout")
     expected = {shard_name(r, world) for r in range(world)}
     present = {p.name for p in folder.iterdir() if _SHARD.fullmatch(p.name)}
     if present != expected:
         missing, extra = sorted(expected - present), sorted(present - expected)
         raise _error(f"{folder}: written by {world} ranks, but " + (f"{missing[0]} is missing" if missing else
                                                                      f"{extra[0]} is not one of them"))
-    layout: dict[str, dict] = record["tensors"]
     dtypes = {str(d): d for d in (torch.float32, torch.float64, torch.float16, torch.bfloat16, torch.int64,
                                   torch.int32, torch.uint8, torch.bool, torch.int8, torch.int16)}
     whole: dict[str, torch.Tensor] = {}
@@ -159,7 +168,7 @@ def read_sharded(folder: str | Path, values: bool = True, map_location: Any = "c
             whole[key] = torch.empty(info["shape"], dtype=dtypes.get(info["dtype"], torch.float32), device="meta")
 
     checkpoint = dict(meta)
-    checkpoint["state_dict"] = {name: whole[f"state_dict/{name}"] for name in record["state_dict"]}
+    checkpoint["state_dict"] = {name: whole[f"state_dict/{name}"] for name in names}
     optimizer_states = []
     for index, optimizer in enumerate(record["optimizers"]):
         grouped = {name for group in optimizer["param_groups"] for name in group["params"]}
