@@ -1,5 +1,6 @@
 """Each recipe's embedded default fine-tuned from the shipped ``tiny-synthetic`` weights against the same recipe
-from random init, same steps, same run: the metric each recipe's best checkpoint is judged by (its first
+from random init (with the recipe's backbone config, which for nvs is not the weights' ``tiny``), same steps,
+same run: the metric each recipe's best checkpoint is judged by (its first
 ``ModelCheckpoint``'s ``monitor``) at the last validation, and wall time.
 
     python benchmarks/stand_in_vs_scratch.py --steps 100                 # every recipe
@@ -57,6 +58,8 @@ def fit(recipe: str, weights: str, steps: int, run: Path, metric: str) -> tuple[
     if recipe == "tracking":  # its feature phase would take every step of a short run
         extra += [f"--model.init_args.feature_warmup_steps={steps // 4}",
                   f"--model.init_args.lr_scheduler.init_args.restarts=[{steps // 4}]"]
+    if weights != "null":  # the weights' own architecture (tiny), whatever the recipe's is (nvs: tiny-p7)
+        extra.append("--model.init_args.backbone.init_args.config=null")
     seconds, values = fit_recipe(recipe, weights, steps, run, metric, extra)
     return seconds, values[-1][1]
 

@@ -348,7 +348,7 @@ def tiny_flags(described: Described) -> dict:
         node = at(described.config, key)
         if node is None:
             continue
-        if node.get("config", "tiny") != "tiny":
+        if node.get("config", "tiny") not in ("tiny", "tiny-p7"):  # the small presets a CPU runs as they are
             flags[f"{key}.config"] = "tiny"
         if str(node.get("weights")).lower() not in ("none", "null", WEIGHTS):
             flags[f"{key}.weights"] = WEIGHTS

@@ -237,3 +237,17 @@ def test_weights_null_on_the_command_line_is_random_init(spelling, tmp_path, mon
     monkeypatch.chdir(tmp_path)
     assert main(["fit", "geometry", fast_overrides(tmp_path, steps=1),
                  f"--model.init_args.backbone.init_args.weights={spelling}"]) == 0
+
+
+@pytest.mark.parametrize("spelling", ["null", "None"])
+def test_config_null_on_the_command_line_is_the_weights_architecture(spelling, tmp_path, monkeypatch):
+    """`--...config=null` (the string "None" by then) takes the architecture the weights came with: the shipped
+    tiny-synthetic's tiny into the nvs recipe, whose own config is tiny-p7."""
+    import torch
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["fit", "nvs", fast_overrides(tmp_path, steps=1),
+                 f"--model.init_args.backbone.init_args.config={spelling}",
+                 "--model.init_args.backbone.init_args.weights=tiny-synthetic"]) == 0
+    state = torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert state["state_dict"]["backbone.model.aggregator.patch_embed.patch_embed.proj.weight"].shape[-1] == 14

@@ -84,6 +84,8 @@ class VGGTBackbone(nn.Module):
         # `--...weights=null` reaches here as the string "None" (jsonargparse, for a `str | None` from the command
         # line): every spelling of "no weights" means random init, never a file of that name.
         self.weights = None if weights is None or str(weights).strip().lower() in NO_WEIGHTS else str(weights)
+        if isinstance(config, str) and config.strip().lower() in NO_WEIGHTS:  # `--...config=null`, the same way
+            config = None
         kwargs = dict(enable_camera="camera" in heads, enable_depth="depth" in heads,
                       enable_point="point" in heads,
                       enable_track="track" in heads or "track_features" in heads,
