@@ -105,6 +105,18 @@ def test_recipe_trains_under_fsdp2(recipe, tmp_path):
     assert (tmp_path / "fsdp" / "run" / "checkpoints" / "last.ckpt").is_file()
 
 
+class RecordRestored(L.Callback):
+    """At the start of training (after a resume has restored everything), writes the task's state dict and its
+    optimiser's state (torch.optim's own layout) to ``out``: plain tensors, a run without FSDP."""
+
+    def __init__(self, out: str) -> None:
+        self.out = out
+
+    def on_train_start(self, trainer, module):
+        torch.save({"global_step": trainer.global_step, "state_dict": module.state_dict(),
+                    "optimizer": trainer.optimizers[0].state_dict()}, self.out)
+
+
 def _fsdp_resume_run(tmp_path: Path, name: str, crash_at: int | None = None, resume: bool = False,
                      sharded: bool = False):
     """test_training's resume run (the geometry recipe, its frozen aggregator: slim checkpoints; 9 steps, a
@@ -175,6 +187,36 @@ def test_fsdp2_run_interrupted_and_resumed_ends_with_the_same_weights(tmp_path, 
     exported = _run(["export", str(folder), "--out", str(out)], cwd=tmp_path)
     assert exported.returncode == 0, exported.stderr[-3000:]
     assert out.is_file()
+
+
+def test_a_two_rank_sharded_checkpoint_resumes_in_one_process_without_fsdp(tmp_path):
+    """A world size other than the one that wrote it: the step-3 sharded folder of a 2-rank FSDP2 run resumes in one
+    process with the default strategy (training moved to one device), every tensor it holds and every AdamW moment
+    restored as the shards hold them put together, and the run goes on to its last step."""
+    from test_training import resume_run_argv
+    from vggt_ft.checkpointing import load_checkpoint_file
+
+    crashed = _fsdp_resume_run(tmp_path, "crashed", crash_at=5, sharded=True)
+    assert crashed.returncode != 0 and "simulated crash" in crashed.stderr, crashed.stderr[-3000:]
+    folder = tmp_path / "crashed" / "checkpoints" / "last.ckpt"
+    assert folder.is_dir()
+    saved = load_checkpoint_file(folder)
+    assert saved["global_step"] == 3
+    record = tmp_path / "restored.pt"
+    argv = resume_run_argv(tmp_path / "crashed", resume=True, num_scenes=8,
+                           callbacks=[{"class_path": "test_fsdp.RecordRestored", "init_args": {"out": str(record)}}])
+    resumed = _run([*argv, "--trainer.devices=1", "--trainer.accelerator=cpu"], cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    restored = torch.load(record, weights_only=True)
+    assert restored["global_step"] == 3
+    for key, value in saved["state_dict"].items():
+        torch.testing.assert_close(restored["state_dict"][key], value, rtol=0, atol=0, msg=key)
+    want, got = saved["optimizer_states"][0]["state"], restored["optimizer"]["state"]
+    assert want and want.keys() == got.keys()
+    for index, moments in want.items():
+        for name in ("exp_avg", "exp_avg_sq"):
+            torch.testing.assert_close(got[index][name], moments[name], rtol=0, atol=0, msg=f"{index} {name}")
+    assert load_checkpoint_file(tmp_path / "crashed" / "checkpoints" / "last.ckpt")["global_step"] == 9
 
 
 class SaveOverForeignFolder(L.Callback):

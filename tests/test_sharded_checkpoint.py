@@ -107,3 +107,21 @@ def test_only_a_folder_of_its_own_files_is_replaced_or_removed(tmp_path):
     plain.mkdir()
     with pytest.raises(CheckpointError, match="a folder, not a checkpoint"):
         load_checkpoint_file(plain)
+
+
+def test_a_file_checkpoint_replaces_a_sharded_folder_of_that_name_and_never_another_folder(tmp_path):
+    """A run resumed from a sharded checkpoint without sharding writes ``last.ckpt`` as a file: it replaces the
+    folder once complete (nothing of either left beside it); a folder of anything else is refused and kept."""
+    from vggt_ft.errors import OutputError
+
+    folder, _, _ = _folder(tmp_path)
+    AtomicCheckpointIO().save_checkpoint({"global_step": 6, "state_dict": {}}, folder)
+    assert folder.is_file() and load_checkpoint_file(folder)["global_step"] == 6
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last.ckpt"]
+    mine = tmp_path / "mine.ckpt"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("mine")
+    with pytest.raises(OutputError, match=r"mine\.ckpt: a folder that is not a sharded checkpoint"):
+        AtomicCheckpointIO().save_checkpoint({"global_step": 6}, mine)
+    assert (mine / "notes.txt").read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["last.ckpt", "mine.ckpt"]

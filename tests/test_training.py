@@ -60,12 +60,13 @@ class CrashAtStep(L.Callback):
 
 
 def resume_run_argv(run, crash_at: int | None = None, resume: bool = False, num_scenes: int = 6,
-                    extra: dict | None = None) -> list[str]:
+                    extra: dict | None = None, callbacks: list[dict] = ()) -> list[str]:
     """`vggt-ft fit geometry` for 9 steps into ``run``, a checkpoint every 3; ``crash_at``: killed after that step;
-    ``resume``: from its ``last.ckpt``; ``extra``: more overrides (e.g. the trainer's strategy)."""
+    ``resume``: from its ``last.ckpt``; ``extra``: more overrides (e.g. the trainer's strategy); ``callbacks``: more
+    callbacks (class_path / init_args)."""
     callbacks = [{"class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
                   "init_args": {"dirpath": str(run / "checkpoints"), "save_last": True, "every_n_train_steps": 3,
-                                "save_top_k": -1}}]
+                                "save_top_k": -1}}, *callbacks]
     if crash_at is not None:
         callbacks.insert(0, {"class_path": "test_training.CrashAtStep", "init_args": {"step": crash_at}})
     data = {"class_path": "vggt_ft.data.SceneDataModule", "init_args": {

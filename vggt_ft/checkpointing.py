@@ -181,6 +181,23 @@ def atomic_torch_save(obj: Any, path: str | Path) -> None:
                           ) from err
 
 
+def _replace_sharded_with_file(checkpoint: dict, folder: Path) -> None:
+    """A run resumed from a sharded checkpoint without sharding (another strategy, one device) writes its next
+    checkpoint under the folder's name: the file replaces the folder once it is complete; never another folder."""
+    import uuid
+
+    from vggt_ft.errors import OutputError
+    from vggt_ft.io import temporary_name
+    from vggt_ft.sharded_checkpoint import only_its_own_files, swap_in
+
+    if not only_its_own_files(folder):
+        raise OutputError(f"{folder}: a folder that is not a sharded checkpoint of this toolkit is there; the "
+                          "checkpoint is not written over it")
+    staging = folder.with_name(temporary_name(folder.name, uuid.uuid4().hex[:12]))
+    atomic_torch_save(checkpoint, staging)
+    swap_in(staging, folder)
+
+
 class AtomicCheckpointIO(TorchCheckpointIO):
     """Lightning's torch checkpoint IO, but a crash mid-save leaves the previous file intact.
 
@@ -196,7 +213,11 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         if "://" in str(path) and not str(path).startswith("file://"):
             return super().save_checkpoint(checkpoint, path, storage_options)
         # A file:// URL is a local path: written as given it would land under a folder named "file:".
-        atomic_torch_save(checkpoint, str(path).removeprefix("file://"))
+        local = Path(str(path).removeprefix("file://"))
+        if local.is_dir() and not local.is_symlink():
+            _replace_sharded_with_file(checkpoint, local)
+        else:
+            atomic_torch_save(checkpoint, local)
 
     def remove_checkpoint(self, path) -> None:
         """Remove a superseded checkpoint file, never a folder: Lightning's removes recursively, and the path may
