@@ -1,12 +1,13 @@
-"""The main job as a user runs it (`vggt-ft fit nvs`), from the shipped weights and from scratch, in one run.
+"""The main job as a user runs it (`vggt-ft fit nvs`), against the same recipe on the `tiny` backbone, from random
+init and from the shipped weights, in one run.
 
-Each is the recipe as shipped but for the backbone's weights (``tiny-synthetic`` against ``null``), run as a
-subprocess of the CLI: wall time, and held-out PSNR on the recipe's 8 validation scenes at each validation. Two
-baselines that need no training frame what the numbers mean on these scenes: each target filled with its
-scene's mean input colour, and each target replaced by the input view whose camera centre is nearest (what a
-model that ignores the target camera could at best do without blending).
+Each is the recipe as shipped but for the backbone (its ``tiny-p7`` from random init; ``tiny`` from random init;
+``tiny`` from ``tiny-synthetic``), run as a subprocess of the CLI: wall time, and held-out PSNR on the recipe's 8
+validation scenes at each validation. Two baselines that need no training frame what the numbers mean on these
+scenes: each target filled with its scene's mean input colour, and each target replaced by the input view whose
+camera centre is nearest (what a model that ignores the target camera could at best do without blending).
 
-    python benchmarks/nvs_main_job.py                  # both runs, about 2 x 4 minutes on 2 idle CPU cores
+    python benchmarks/nvs_main_job.py                  # three runs, about 3 x 3 minutes on 2 idle CPU cores
     python benchmarks/nvs_main_job.py --steps 100      # shorter
 """
 
@@ -21,8 +22,15 @@ import torch
 from stand_in_vs_scratch import fit_recipe  # the same subprocess fit and CSV read (benchmarks/ is on sys.path)
 
 
-def fit(weights: str, steps: int, run: Path, extra: list[str]) -> tuple[float, list[tuple[int, float]]]:
-    return fit_recipe("nvs", weights, steps, run, "val/psnr", extra)
+#: name -> (backbone config, weights); the first is the recipe as shipped
+RUNS = {"recipe (tiny-p7, random init)": ("tiny-p7", "null"),
+        "tiny, random init": ("tiny", "null"),
+        "tiny from tiny-synthetic": ("tiny", "tiny-synthetic")}
+
+
+def fit(config: str, weights: str, steps: int, run: Path, extra: list[str]) -> tuple[float, list[tuple[int, float]]]:
+    return fit_recipe("nvs", weights, steps, run, "val/psnr",
+                      [f"--model.init_args.backbone.init_args.config={config}", *extra])
 
 
 def baselines() -> dict[str, float]:
@@ -49,22 +57,21 @@ def baselines() -> dict[str, float]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--steps", type=int, default=500, help="training steps (the recipe's: 500)")
-    parser.add_argument("extra", nargs="*", help="more overrides for both runs, e.g. --trainer.val_check_interval=50")
+    parser.add_argument("extra", nargs="*", help="more overrides for every run, e.g. --trainer.val_check_interval=50")
     args = parser.parse_args()
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for weights in ("tiny-synthetic", "null"):
-            results[weights] = fit(weights, args.steps, Path(tmp) / weights, args.extra)
-            print(f"{weights}: {results[weights][0]:.0f} s, held-out PSNR by step {results[weights][1]}", flush=True)
+        for i, (name, (config, weights)) in enumerate(RUNS.items()):
+            results[name] = fit(config, weights, args.steps, Path(tmp) / str(i), args.extra)
+            print(f"{name}: {results[name][0]:.0f} s, held-out PSNR by step {results[name][1]}", flush=True)
     base = baselines()
-    (t_ours, ours), (t_scratch, scratch) = results["tiny-synthetic"], results["null"]
     print(f"\nvggt-ft fit nvs, {args.steps} steps, held-out PSNR (dB) on the recipe's 8 validation scenes:")
-    print(f"  from tiny-synthetic  {ours[-1][1]:6.2f}   ({t_ours:.0f} s)")
-    print(f"  from scratch         {scratch[-1][1]:6.2f}   ({t_scratch:.0f} s)")
+    recipe_seconds, recipe_values = results[next(iter(RUNS))]
+    for name, (seconds, values) in results.items():
+        print(f"  {name:30s} {values[-1][1]:6.2f}   ({seconds:.0f} s; recipe - this: "
+              f"{recipe_values[-1][1] - values[-1][1]:+.2f} dB, time ratio recipe / this {recipe_seconds / seconds:.2f})")
     for name, value in base.items():
-        print(f"  {name:20s} {value:6.2f}   (no training)")
-    print(f"shipped - scratch: {ours[-1][1] - scratch[-1][1]:+.2f} dB; time ratio shipped / scratch: "
-          f"{t_ours / t_scratch:.2f}")
+        print(f"  {name:30s} {value:6.2f}   (no training)")
     return 0
 
 

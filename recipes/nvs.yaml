@@ -1,15 +1,21 @@
 # Novel view synthesis: VGGT renders target views from their cameras alone (Plücker-ray tokens), given input
 # images without cameras (the paper's VGGT-NVS, trained as LVSM is).
 #
-# As it is, this runs on a fresh machine in a few minutes on a CPU: synthetic objects on white (no download),
-# the `tiny` backbone from random init, trained fully, MSE loss only (no LPIPS weights needed). Random init, not
-# the shipped `tiny-synthetic` stand-in for VGGT-1B that the geometry, fisheye and dynamic recipes start from:
-# trained for geometry on rooms, 500 steps from it end lower here (held-out PSNR 11.96 dB against 13.32 from
-# random init; the nearest input view, untrained, scores 15.51: python benchmarks/nvs_main_job.py). From random
-# init the renders are grey silhouettes where the objects stand in each target view, colours not yet learned
-# (1000 steps: 15.13 dB, still below the nearest input view). For the paper
-# setup (VGGT-1B weights, 224 px, 4 input views, GSO-style renders, LVSM's optimiser, MSE + 0.5 LPIPS, bf16)
-# add `configs/paper/nvs-gso.yaml` and give its data folders.
+# As it is, this runs on a fresh machine in about 3 minutes on a CPU: synthetic objects on white (no download),
+# the `tiny-p7` backbone from random init, trained fully, MSE loss only (no LPIPS weights needed). `tiny-p7` is
+# `tiny` with 7-px patches (64 tokens a frame at 56 px, not 16) and LayerScale 1.0 (configs/backbone/tiny-p7.yaml).
+# Measured, 500 steps on 2 idle cores (python benchmarks/nvs_main_job.py), held-out PSNR on the 8 val scenes:
+#   this recipe (tiny-p7, random init)      16.96 dB   183 s   (step 100: 14.85)
+#   the same on `tiny`, random init         13.68 dB    93 s   (step 100: 11.76)
+#   the same on `tiny`, from tiny-synthetic 11.96 dB   105 s   (the stand-in the geometry, fisheye and dynamic
+#                                                               recipes start from: trained for geometry on rooms)
+#   nearest input view, no training         15.51 dB           (mean input colour: 9.77)
+# Above the nearest input view, so the model uses the target's camera; the renders are the objects' silhouettes
+# where they stand in each target view, shaded grey. Colours begin to show only after some 3000 steps (1000: 17.9
+# dB, 3000: 18.2). Tried, 500 steps each (one thread, two runs at a time): 7-px patches with LayerScale 0.01 15.46
+# dB; tiny-p7 with 96-d tokens 17.12 (1.5x the time), with 4 heads 16.18, at lr 2e-3 15.97; 4-px patches about 4x
+# the time a step (stopped). For the paper setup (VGGT-1B weights, 224 px, 4 input views, GSO-style renders,
+# LVSM's optimiser, MSE + 0.5 LPIPS, bf16) add `configs/paper/nvs-gso.yaml` and give its data folders.
 #
 #   vggt-ft fit nvs
 #   vggt-ft fit nvs configs/paper/nvs-gso.yaml --data.root /data/objaverse_renders --data.val_root /data/gso
@@ -32,8 +38,8 @@ model:
     backbone:
       class_path: vggt_ft.backbone.VGGTBackbone
       init_args:
-        config: tiny               # a preset (tiny, small, vggt-1b) or a config file
-        weights: null              # random init (below); or tiny-synthetic (shipped), a file, a folder, a Hub id
+        config: tiny-p7            # a preset (tiny, tiny-p7, small, vggt-1b) or a config file; tiny-p7: see above
+        weights: null              # random init (above); or a file, a folder, a Hub id (tiny-synthetic: with config tiny)
         heads: []                  # the aggregator only: the task brings its ray embedding and RGB head
         trainable: full            # frozen | full | last_k | patterns | lora
         grad_checkpointing: false
