@@ -37,8 +37,7 @@ from test_feature_cache import GEOMETRY_HEADS, _cache_overrides, _namespaces, _s
 from test_hostile_inputs import PY, SMALL_SCENES, assert_one_line_error, cli
 from test_recipes import fast_overrides
 from vggt_ft.backbone import VGGTBackbone
-from vggt_ft.backbone.cache import FeatureCache
-from vggt_ft.checkpointing import AtomicCheckpointIO, atomic_torch_save
+from vggt_ft.checkpointing import AtomicCheckpointIO
 from vggt_ft.cli import main
 from vggt_ft.errors import OutputError
 

@@ -26,7 +26,7 @@ from test_hostile_inputs import assert_one_line_error, cli
 from test_recipes import fast_overrides
 from test_scannetpp import SCENE, _write_dataset
 from test_scene_outputs import _scene as _prediction_arrays
-from vggt_ft.backbone import VGGTConfig, load_and_preprocess_images
+from vggt_ft.backbone import VGGTConfig
 from vggt_ft.data.colmap import ColmapScenes, read_cameras, read_images, read_points3d
 from vggt_ft.data.scannetpp import ScanNetPPDslrScenes
 from vggt_ft.data.synthetic import SceneConfig, render_scene

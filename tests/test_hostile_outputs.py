@@ -227,7 +227,7 @@ def test_a_million_queries_stop_at_the_limit_which_max_queries_raises(tmp_path):
     with pytest.raises(InputError, match=r"few.txt:3: more than max_queries = 2"):
         VideoQueries(tmp_path / "frames", queries=str(few), max_queries=2)
     assert len(VideoQueries(tmp_path / "frames", queries=str(few), max_queries=3)[0]["queries"]) == 3
-    with pytest.raises(InputError, match=rf"grid_size 101 makes 10201 queries per video, more than max_queries"):
+    with pytest.raises(InputError, match=r"grid_size 101 makes 10201 queries per video, more than max_queries"):
         VideoQueries(tmp_path / "frames", grid_size=101)
     assert VideoQueries(tmp_path / "frames", grid_size=101, max_queries=101 ** 2).max_queries == 10201
 
