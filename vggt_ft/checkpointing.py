@@ -186,13 +186,11 @@ def _replace_sharded_with_file(checkpoint: dict, folder: Path) -> None:
     checkpoint under the folder's name: the file replaces the folder once it is complete; never another folder."""
     import uuid
 
-    from vggt_ft.errors import OutputError
     from vggt_ft.io import temporary_name
-    from vggt_ft.sharded_checkpoint import only_its_own_files, swap_in
+    from vggt_ft.sharded_checkpoint import not_replaceable, replaceable, swap_in
 
-    if not only_its_own_files(folder):
-        raise OutputError(f"{folder}: a folder that is not a sharded checkpoint of this toolkit is there; the "
-                          "checkpoint is not written over it")
+    if not replaceable(folder):
+        raise not_replaceable(folder)
     staging = folder.with_name(temporary_name(folder.name, uuid.uuid4().hex[:12]))
     atomic_torch_save(checkpoint, staging)
     swap_in(staging, folder)

@@ -33,8 +33,9 @@ META = "meta.ckpt"
 LAYOUT_KEY = "vggt_ft_sharded"
 _SHARD = re.compile(r"rank-(\d{5})-of-(\d{5})\.safetensors")
 
-__all__ = ["FORMAT", "META", "index_keyed", "rekey_optimizer_state", "is_sharded_checkpoint", "only_its_own_files", "read_sharded", "remove_sharded", "replaceable", "shard_name",
-           "split_checkpoint", "swap_in"]
+__all__ = ["FORMAT", "META", "index_keyed", "is_sharded_checkpoint", "not_replaceable", "only_its_own_files",
+           "read_sharded", "rekey_optimizer_state", "remove_sharded", "replaceable", "shard_name", "split_checkpoint",
+           "swap_in"]
 
 
 def shard_name(rank: int, world_size: int) -> str:
@@ -216,6 +217,15 @@ def replaceable(target: Path) -> bool:
     if not target.exists() or target.is_file() or target.is_symlink():
         return True
     return only_its_own_files(target)
+
+
+def not_replaceable(target: Path):
+    """The :class:`~vggt_ft.errors.OutputError` for a ``target`` that :func:`replaceable` refuses (raised by the
+    caller, which in a sharded save must raise it on every rank)."""
+    from vggt_ft.errors import OutputError
+
+    return OutputError(f"{target}: a folder that is not a sharded checkpoint of this toolkit is there; the "
+                       "checkpoint is not written over it")
 
 
 def swap_in(staging: Path, target: Path) -> None:

@@ -104,9 +104,9 @@ class FSDP2Strategy(ModelParallelStrategy):
         from safetensors.torch import save_file
 
         from vggt_ft.checkpointing import atomic_torch_save
-        from vggt_ft.errors import OutputError
         from vggt_ft.io import temporary_name
-        from vggt_ft.sharded_checkpoint import FORMAT, META, replaceable, shard_name, split_checkpoint, swap_in
+        from vggt_ft.sharded_checkpoint import (FORMAT, META, not_replaceable, replaceable, shard_name,
+                                                split_checkpoint, swap_in)
 
         if storage_options is not None:
             raise TypeError("FSDP2Strategy.save_checkpoint takes no storage_options")
@@ -116,8 +116,7 @@ class FSDP2Strategy(ModelParallelStrategy):
         staging = target.with_name(self.broadcast(temporary_name(target.name, uuid.uuid4().hex[:12])))
         # Decided on rank 0 and raised on every rank: a rank that raised alone would leave the others waiting.
         if not self.broadcast(replaceable(target) if self.is_global_zero else None):
-            raise OutputError(f"{target}: a folder that is not a sharded checkpoint of this toolkit is there; the "
-                              "checkpoint is not written over it")
+            raise not_replaceable(target)
         if self.is_global_zero:
             staging.mkdir(parents=True)
         self.barrier("vggt_ft_sharded_staging")
