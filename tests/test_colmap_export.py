@@ -23,8 +23,8 @@ from conftest import need_shared
 from test_hostile_inputs import assert_one_line_error, cli, exit_code
 from vggt_ft.backbone import PixelMap, load_and_preprocess_images
 from vggt_ft.colmap import export_colmap, read_predictions, write_model
-from vggt_ft.colmap.checks import (fisheye_predictions_from_truth, focal_error, predictions_from_truth, relative_rotation_error_deg,
-                                   relative_translation_error_deg)
+from vggt_ft.colmap.checks import (add_head_tracks, fisheye_predictions_from_truth, focal_error, head_tracks_from_truth,
+                                   predictions_from_truth, relative_rotation_error_deg, relative_translation_error_deg)
 from vggt_ft.colmap.writer import Points3D
 from vggt_ft.data.colmap import (ColmapCamera, ColmapImage, ColmapScenes, camera_intrinsics, image_extrinsics,
                                  read_model)
@@ -165,9 +165,12 @@ def room8():
     return render_scene(SceneConfig(num_frames=8, height=H, width=W, motion="static", texture_noise=0.2, seed=0))
 
 
-def _adjusted(tmp_path, scene, **noise):
+def _adjusted(tmp_path, scene, tracks: str = "photos", **noise):
     path, E, K = predictions_from_truth(scene, tmp_path, photo_scale=2, **noise)
-    report = export_colmap(read_predictions(path), tmp_path / "ws", conf_percentile=0, ba=True, shared_camera=True)
+    if tracks == "head":  # a track head right to 0.3 px
+        add_head_tracks(path, head_tracks_from_truth(scene))
+    report = export_colmap(read_predictions(path), tmp_path / "ws", conf_percentile=0, ba=True, shared_camera=True,
+                           tracks=tracks)
     _, Eo, Ko = _read_cameras(tmp_path / "ws")
     truth_E = list(scene["extrinsics"].double().numpy())
     truth_K = [np.diag([2.0, 2.0, 1.0]) @ k for k in scene["intrinsics"].double().numpy()]
@@ -189,6 +192,47 @@ def test_bundle_adjustment_brings_noisy_cameras_back(tmp_path, room8):
     assert after[2] <= before[2], (before, after)
     assert b["error_after_px"] < b["error_before_px"] / 5, b
     assert b["observations_after"] > 0.9 * b["observations_before"], b
+
+
+def test_bundle_adjustment_over_the_track_heads_tracks_brings_noisy_cameras_back(tmp_path, room8):
+    """`--tracks head`: the same noise as above, the observations those of a track head right to 0.3 px (4 query
+    frames, 256 queries each, visible where the truth says so): rotation and translation errors fall 4x, the
+    reprojection error 5x, and nearly every observation is kept."""
+    pytest.importorskip("pycolmap")
+    before, after, b = _adjusted(tmp_path, room8, tracks="head", pose_deg=1.0, shift=0.03, focal=0.03)
+    assert b["tracks"] == "head"
+    assert after[0] < before[0] / 4 and after[1] < before[1] / 4, (before, after)
+    assert after[2] <= before[2], (before, after)
+    assert b["error_after_px"] < b["error_before_px"] / 5, b
+    assert b["observations_after"] > 0.9 * b["observations_before"], b
+
+
+def test_track_head_tracks_from_frame_0_are_vggts_own_and_each_query_stays_pinned(room8):
+    """`predict_head_tracks` tracks from every query frame on the feature maps of one aggregator pass: from frame 0
+    it gives what `VGGT(images, query_points)` gives (tracks and visibility), and from every query frame the
+    query frame's track is the query itself."""
+    from vggt_ft.backbone import VGGT
+    from vggt_ft.colmap.head_tracks import _corners, predict_head_tracks
+
+    torch.manual_seed(0)
+    model = VGGT("tiny").eval()
+    images = room8["images"][:4, :, :112, :112]
+    with torch.no_grad():
+        out = model(images, extra_layers=model.required_layers())
+    conf = out["depth_conf"][0].numpy()
+    first = predict_head_tracks(model, images, out["aggregated_tokens"], conf, query_frames=1, queries_per_frame=32)
+    assert set(first.query_frame) == {0} and len(first.query_frame) > 8
+    with torch.no_grad():
+        own = model(images, query_points=torch.as_tensor(first.xy[:, 0], dtype=torch.float32)[None])
+    assert np.allclose(first.xy, own["track"][0].permute(1, 0, 2).numpy(), atol=1e-4)
+    assert np.allclose(first.vis, own["vis"][0].permute(1, 0).numpy(), atol=1e-5)
+    every = predict_head_tracks(model, images, out["aggregated_tokens"], conf, query_frames=4, queries_per_frame=16)
+    assert set(every.query_frame) == {0, 1, 2, 3}
+    pictures = np.clip(np.rint(images.permute(0, 2, 3, 1).numpy() * 255), 0, 255).astype(np.uint8)
+    for a in range(4):
+        # The query frame's column is the corners queried there (the tracker pins it), to float rounding.
+        corners = _corners(pictures[a], conf[a] >= np.median(conf[a]), 16)
+        assert np.abs(every.xy[every.query_frame == a, a] - corners).max() < 1e-4
 
 
 def test_bundle_adjustment_moves_the_dense_points_onto_the_surface(tmp_path, room8):
@@ -354,6 +398,30 @@ def test_photos_to_colmap_to_training_scene_from_the_command_line(tmp_path):
     assert torch.isfinite(item["extrinsics"]).all()
 
 
+def test_photos_to_colmap_over_the_track_heads_tracks_from_the_command_line(tmp_path):
+    """`vggt-ft infer PHOTOS --colmap DIR --ba --tracks head` with the shipped weights: the track head tracks from
+    the query frames, its tracks are in the npz (and `vggt-ft colmap --tracks head` adjusts over them again),
+    and bundle adjustment lowers the reprojection error over them. (Matching on the photos finds no match here:
+    the stand-in's cameras put the reprojections too far off for Lucas-Kanade; the head needs no camera.)"""
+    pytest.importorskip("pycolmap")
+    photos = need_shared("images") / "kitchen"
+    common = ["--no-ply", "--no-glb", "--no-cameras", "--no-maps"]
+    done = cli(["infer", str(photos), "--out", str(tmp_path / "p.npz"), "--weights", "tiny-synthetic", "--config",
+                "tiny", "--size", "224", "--colmap", str(tmp_path / "ws"), "--ba", "--tracks", "head", *common],
+               cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    found = re.search(r"over tracks of the track head: reprojection error ([\d.]+) -> ([\d.]+) px", done.stdout)
+    assert found and float(found[2]) < float(found[1]) / 2, done.stdout
+    scene = read_predictions(tmp_path / "p.npz")
+    assert scene.head_tracks is not None and len(scene.head_tracks.query_frame) > 100
+    assert set(scene.head_tracks.query_frame) == set(range(min(8, scene.num_frames)))
+    model = read_model(tmp_path / "ws" / "sparse" / "0")
+    assert len(model.images) == scene.num_frames
+    again = cli(["colmap", str(tmp_path / "p.npz"), "--out", str(tmp_path / "ws2"), "--ba", "--tracks", "head"],
+                cwd=tmp_path)
+    assert again.returncode == 0 and "over tracks of the track head" in again.stdout, again.stderr[-3000:]
+
+
 def _fails(capsys, argv: list[str], *needles: str) -> None:
     assert exit_code(argv) == 2
     assert_one_line_error(capsys.readouterr().err, *needles)
@@ -393,6 +461,16 @@ def test_bad_inputs_and_outputs_each_give_one_line(tmp_path, room, capsys):
     np.savez(tmp_path / "stranger.npz", **arrays)
     _fails(capsys, ["colmap", str(tmp_path / "stranger.npz"), "--out", str(tmp_path / "e")], "nocams.npz")
     assert not (tmp_path / "e").exists()
+    # Track-head tracks: half of them, none with --tracks head, --tracks head without --ba
+    arrays = dict(np.load(path))
+    arrays["track_xy"] = np.zeros((5, FRAMES, 2), np.float32)
+    np.savez(tmp_path / "halftracks.npz", **arrays)
+    _fails(capsys, ["colmap", str(tmp_path / "halftracks.npz"), "--out", str(tmp_path / "f")], "halftracks.npz",
+           "'track_query_frame', 'track_vis'")
+    _fails(capsys, ["colmap", str(path), "--out", str(tmp_path / "f"), "--ba", "--tracks", "head"], "pred.npz",
+           "holds no tracks of VGGT's track head")
+    _fails(capsys, ["colmap", str(path), "--out", str(tmp_path / "f"), "--tracks", "head"], "give --ba")
+    assert not (tmp_path / "f").exists()
     # A photo gone since the prediction
     shutil.move(tmp_path / "photos" / "003.png", tmp_path / "003.png")
     _fails(capsys, ["colmap", str(path), "--out", str(tmp_path / "d")], "003.png")

@@ -66,13 +66,20 @@ def infer(args: argparse.Namespace) -> int:
             raise ValueError("--colmap writes one COLMAP workspace: give --out X.npz (one scene), not a folder")
         from vggt_ft.colmap.export import check_out
 
+        check_tracks_flag(args)
         check_out(Path(args.colmap), args.overwrite, first[1])
+    if args.colmap is None and args.tracks == "head":
+        raise ValueError("--tracks head chooses the observations of --colmap's bundle adjustment: give --colmap DIR "
+                         "--ba with it")
+    head_tracks = args.colmap is not None and args.tracks == "head"
+    if head_tracks and scene_priors is not None:
+        raise ValueError("--tracks head is not combined with --intrinsics / --poses / --depth; use --tracks photos")
     if args.weights:
-        model = VGGT.from_pretrained(args.weights, config=args.config, enable_track=False)
+        model = VGGT.from_pretrained(args.weights, config=args.config, enable_track=head_tracks)
     else:
         print("vggt-ft: no --weights given: the model has random weights (a smoke test, not predictions)",
               file=sys.stderr)
-        model = VGGT(args.config, enable_track=False)
+        model = VGGT(args.config, enable_track=head_tracks)
     model = model.to(args.device).eval()
     if args.merge_ratio > 0:
         from vggt_ft.backbone import TokenMerging
@@ -99,12 +106,20 @@ def infer(args: argparse.Namespace) -> int:
         extra = None
         with torch.no_grad(), layer_progress(model, label):
             if encoder is None:
-                out = model(images.to(args.device))
+                # With --tracks head, the track head's layers too: its tracker runs on them below.
+                out = model(images.to(args.device), extra_layers=model.required_layers() if head_tracks else ())
             else:
                 from vggt_ft.tasks.priors.inference import predict_with_priors
 
                 out, extra = predict_with_priors(model, encoder, images.to(args.device), prior_batch)
         check_finite_outputs(out, name, args.weights)
+        if head_tracks:
+            from vggt_ft.colmap.head_tracks import predict_head_tracks
+            from vggt_ft.tasks.priors.inference import unit_arrays
+
+            tracks = predict_head_tracks(model, images.to(args.device), out.pop("aggregated_tokens"),
+                                         out["depth_conf"][0].cpu().numpy())
+            extra = {**unit_arrays(None), **tracks.as_arrays()}
         written = write_inference(folder, name, images, out, outputs, args.points, files=files, maps=maps,
                                   merge_ratio=args.merge_ratio, extra=extra)
         print_written(written)
@@ -128,12 +143,19 @@ def colmap(args: argparse.Namespace) -> int:
         jobs = [(f, Path(args.out) / f.stem) for f in files]
     else:
         jobs = [(source, Path(args.out))]
+    check_tracks_flag(args)
     scenes = [(read_predictions(f), out) for f, out in jobs]  # every file checked before anything is written
+    if args.tracks == "head":
+        lacking = [scene.source.name for scene, _ in scenes if scene.head_tracks is None]
+        if lacking:
+            raise InputError(f"{source}: --tracks head, but {', '.join(lacking)} holds no tracks of VGGT's track "
+                             "head: predict with `vggt-ft infer --colmap DIR --ba --tracks head`, or use --tracks "
+                             "photos")
     for scene, out in scenes:
         report = export_colmap(scene, out, camera_model=args.camera_model, shared_camera=args.shared_camera,
                                conf_percentile=args.colmap_conf_percentile, max_points=args.colmap_max_points,
                                mask_dir=args.mask_dir, ba=args.ba, refine_distortion=args.refine_distortion,
-                               text=args.text, overwrite=args.overwrite)
+                               text=args.text, overwrite=args.overwrite, tracks=args.tracks)
         if report.pixels_past_85_deg:
             print(f"vggt-ft colmap: {scene.source.name}: {report.pixels_past_85_deg} pixels see 85 degrees or more "
                   "from the optical axis (COLMAP's OPENCV_FISHEYE has no pixel past 90, and is ill-conditioned near "
@@ -141,7 +163,8 @@ def colmap(args: argparse.Namespace) -> int:
                   file=sys.stderr)
         if report.bundle:
             b = report.bundle
-            print(f"bundle adjustment: reprojection error {b['error_before_px']:.3f} -> {b['error_after_px']:.3f} px; "
+            print(f"bundle adjustment over tracks {'of the track head' if b['tracks'] == 'head' else 'matched on the photos'}: "
+                  f"reprojection error {b['error_before_px']:.3f} -> {b['error_after_px']:.3f} px; "
                   f"kept {b['observations_after']} of {b['observations_before']} observations, {b['points_after']} "
                   f"of {b['points_before']} points ({b['observations_retriangulated']} observations re-triangulated)")
             if b["photos_not_adjusted"]:
@@ -151,6 +174,11 @@ def colmap(args: argparse.Namespace) -> int:
         print(f"wrote {report.out}/sparse/0 ({report.num_images} images, {report.num_points} points, "
               f"{report.num_observations} observations) and {report.out}/images/")
     return 0
+
+
+def check_tracks_flag(args: argparse.Namespace) -> None:
+    if args.tracks == "head" and not args.ba:
+        raise ValueError("--tracks head chooses bundle adjustment's observations: give --ba with it")
 
 
 def add_colmap_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
@@ -171,6 +199,10 @@ def add_colmap_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
                    help="bundle-adjust poses, focal lengths and points over tracks matched on the photos (pycolmap)")
     p.add_argument("--refine-distortion", action="store_true",
                    help="with --ba: fit the camera model's distortion too (SIMPLE_RADIAL, OPENCV)")
+    p.add_argument("--tracks", default="photos", choices=("photos", "head"),
+                   help="with --ba, where the observations come from: 'photos' (default) matches each photo's "
+                        "corners in the others (Lucas-Kanade from the predicted reprojection); 'head' takes VGGT's "
+                        "track head's (`infer` runs it; the weights need its tracker), for a fine-tuned head")
     p.add_argument("--text", action="store_true", help="write the .txt model beside the .bin one")
 
 
@@ -264,6 +296,7 @@ def write_inference(folder: Path, name: str, images: torch.Tensor, out: dict, ou
     ``world_points [S, H, W, 3]``, ``world_points_conf``, and where given ``image_paths [S]`` (the photos, absolute)
     and ``pixel_maps [S, 6]`` (:meth:`~vggt_ft.backbone.PixelMap.as_array`: each photo's pixels -> the input's),
     and ``token_merge_ratio`` (a scalar) when the predictions come from merged global attention; ``extra``'s arrays
+    (with ``--tracks head`` the track head's tracks: :class:`~vggt_ft.colmap.head_tracks.HeadTracks`)
     (what priors were given, each output's unit: :mod:`vggt_ft.tasks.priors.inference`; without, the units are
     ``normalised`` and the frame ``first camera``); the point cloud from depth and cameras (or the point map),
     frusta, GLB and depth / confidence PNGs beside it."""

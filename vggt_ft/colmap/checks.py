@@ -16,7 +16,8 @@ import numpy as np
 
 from vggt_ft.backbone.images import load_and_preprocess_images
 
-__all__ = ["fisheye_predictions_from_truth", "focal_error", "predictions_from_truth", "relative_rotation_error_deg", "relative_translation_error_deg"]
+__all__ = ["add_head_tracks", "fisheye_predictions_from_truth", "focal_error", "head_tracks_from_truth",
+           "predictions_from_truth", "relative_rotation_error_deg", "relative_translation_error_deg"]
 
 
 def predictions_from_truth(scene: dict, folder: str | Path, photo_scale: int = 1, pose_deg: float = 0.0,
@@ -49,6 +50,53 @@ def predictions_from_truth(scene: dict, folder: str | Path, photo_scale: int = 1
              depth_conf=conf, image_paths=np.array([str(f) for f in files]),
              pixel_maps=np.stack([m.as_array() for m in maps]))
     return path, E, K
+
+
+def head_tracks_from_truth(scene: dict, query_frames: int = 4, queries_per_frame: int = 256, noise_px: float = 0.3,
+                           seed: int = 0):
+    """What a track head that tracked perfectly up to ``noise_px`` (normal, per axis, input pixels) would give for
+    a pinhole :func:`~vggt_ft.data.synthetic.render_scene` dict: queries on a grid of ``query_frames`` frames, each
+    tracked to its true projection in every frame, visible (1) where that frame's true depth there agrees within
+    2 %, else 0."""
+    from .head_tracks import HeadTracks, _query_frames
+
+    rng = np.random.default_rng(seed)
+    world = scene["world_points"].double().numpy()
+    E, K = scene["extrinsics"].double().numpy(), scene["intrinsics"].double().numpy()
+    depth = scene["depth"].double().numpy()
+    S, H, W = depth.shape
+    step = max(1, int(np.sqrt(H * W / queries_per_frame)))
+    ys, xs = np.mgrid[step // 2:H:step, step // 2:W:step]
+    frames, xys, viss = [], [], []
+    for a in _query_frames(S, query_frames):
+        points = world[a, ys.ravel(), xs.ravel()]
+        xy = np.zeros((len(points), S, 2))
+        vis = np.zeros((len(points), S))
+        for s in range(S):
+            camera = points @ E[s, :, :3].T + E[s, :, 3]
+            z = camera[:, 2]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                uv = (camera @ K[s].T)[:, :2] / z[:, None]
+            inside = (z > 0) & np.isfinite(uv).all(1) & (uv[:, 0] >= 0) & (uv[:, 0] <= W - 1) & (uv[:, 1] >= 0) & \
+                (uv[:, 1] <= H - 1)
+            uv = np.where(inside[:, None], uv, 0.0)
+            seen = depth[s, np.rint(uv[:, 1]).astype(int), np.rint(uv[:, 0]).astype(int)]
+            vis[:, s] = inside & (np.abs(seen - z) <= 0.02 * z)
+            xy[:, s] = uv + (rng.normal(size=uv.shape) * noise_px if s != a else 0.0)
+        xy[:, a] = np.stack([xs.ravel(), ys.ravel()], 1)
+        frames.append(np.full(len(points), a, np.int64))
+        xys.append(np.clip(xy, 0, [W - 1, H - 1]))
+        viss.append(vis)
+    return HeadTracks(np.concatenate(frames), np.concatenate(xys), np.concatenate(viss))
+
+
+def add_head_tracks(path: str | Path, tracks) -> None:
+    """Add ``tracks`` (:class:`~vggt_ft.colmap.head_tracks.HeadTracks`) to the predictions ``.npz`` at ``path``,
+    as ``vggt-ft infer --tracks head`` writes them."""
+    with np.load(path, allow_pickle=False) as arrays:
+        merged = dict(arrays)
+    merged.update(tracks.as_arrays())
+    np.savez(path, **merged)
 
 
 def _noisy_cameras(scene: dict, pose_deg: float, shift: float, focal: float, seed: int):

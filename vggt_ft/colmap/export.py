@@ -12,7 +12,8 @@
   ``shared_camera``: one camera for all photos (the mean of the frames' parameters; the photos must share a size).
 - Without bundle adjustment, points are the confident pixels' depth unprojected with the predicted cameras
   (above ``conf_percentile``, at most ``max_points``), each observed in its own frame; colours from the input.
-- With it, points are the tracks of :func:`~vggt_ft.colmap.tracks.match_tracks`, refined with the cameras by
+- With it, points are the tracks of :func:`~vggt_ft.colmap.tracks.match_tracks` (or, asked for, those of VGGT's
+  track head: :mod:`~vggt_ft.colmap.head_tracks`), refined with the cameras by
   :func:`~vggt_ft.colmap.bundle.bundle_adjust`, and the dense points as above through the adjusted cameras
   (distortion, when fitted, inverted with ``cv2.undistortPoints`` / the Kannala-Brandt lens).
 
@@ -41,10 +42,11 @@ from vggt_ft.scene_outputs import check_max_points, check_percentile, confident_
 from .scene import COLMAP_PIXEL_SHIFT, PredictedScene
 from .writer import Points3D, write_model
 
-__all__ = ["CAMERA_MODELS", "ExportReport", "check_out", "colmap_cameras", "export_colmap", "read_masks"]
+__all__ = ["CAMERA_MODELS", "TRACK_SOURCES", "ExportReport", "check_out", "colmap_cameras", "export_colmap", "read_masks"]
 
 CAMERA_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "OPENCV", "OPENCV_FISHEYE")
 PINHOLE_MODELS = CAMERA_MODELS[:4]
+TRACK_SOURCES = ("photos", "head")
 
 
 @dataclass
@@ -259,10 +261,15 @@ def _swap_in(staging: Path, out: Path, parts: tuple[str, ...]) -> None:
 def export_colmap(scene: PredictedScene, out: str | Path, camera_model: str | None = None, shared_camera: bool = False,
                   conf_percentile: float = 50.0, max_points: int | None = 200_000, mask_dir: str | Path | None = None,
                   ba: bool = False, refine_distortion: bool = False, text: bool = False, overwrite: bool = False,
-                  corners_per_frame: int | None = None, retriangulate: bool = True) -> ExportReport:
+                  corners_per_frame: int | None = None, retriangulate: bool = True,
+                  tracks: str = "photos") -> ExportReport:
     """Write ``scene`` as a COLMAP workspace in ``out`` (module doc); ``camera_model`` ``None``: PINHOLE, or
     OPENCV_FISHEYE for fisheye predictions; ``retriangulate``: between bundle adjustment's rounds (on by
-    default; off only to measure what it brings)."""
+    default; off only to measure what it brings). ``tracks`` (with ``ba``): ``photos`` matches them on the photos
+    (:func:`~vggt_ft.colmap.tracks.match_tracks`), ``head`` takes the track head's that the predictions hold
+    (:func:`~vggt_ft.colmap.head_tracks.tracks_from_head`)."""
+    if tracks not in TRACK_SOURCES:
+        raise ValueError(f"tracks must be one of {list(TRACK_SOURCES)}, got {tracks!r}")
     camera_model = camera_model_for(scene, camera_model)
     check_percentile(conf_percentile, "--conf-percentile")
     check_max_points(max_points, "--max-points")
@@ -281,16 +288,23 @@ def export_colmap(scene: PredictedScene, out: str | Path, camera_model: str | No
     bundle: dict = {}
     if ba:
         from .bundle import bundle_adjust
-        from .tracks import match_tracks
 
-        tracks = match_tracks(scene, keep, corners_per_frame=corners_per_frame)
-        cameras, images, points, bundle = bundle_adjust(scene, cameras, camera_ids, tracks,
+        if tracks == "head":
+            from .head_tracks import tracks_from_head
+
+            observed = tracks_from_head(scene, keep)
+        else:
+            from .tracks import match_tracks
+
+            observed = match_tracks(scene, keep, corners_per_frame=corners_per_frame)
+        cameras, images, points, bundle = bundle_adjust(scene, cameras, camera_ids, observed,
                                                         refine_distortion=refine_distortion,
                                                         retriangulate=retriangulate)
         # The dense points too, through the adjusted cameras: what splatting starts from.
         dense, observations = _dense_points(adjusted_scene(scene, cameras, images), keep, max_points)
         points, images = _merge(points, images, dense, observations)
         bundle["dense_points"] = len(dense.ids)
+        bundle["tracks"] = tracks
     else:
         points, observations = _dense_points(scene, keep, max_points)
         images = _images(scene, camera_ids, observations)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -25,6 +26,9 @@ from vggt_ft.cameras import KannalaBrandt, Pinhole
 from vggt_ft.errors import InputError
 from vggt_ft.images import IMAGE_EXTENSIONS, read_rgb
 from vggt_ft.scene_outputs import drop_channel, images_to_uint8
+
+if TYPE_CHECKING:
+    from .head_tracks import HeadTracks
 
 __all__ = ["COLMAP_PIXEL_SHIFT", "PredictedScene", "read_predictions"]
 
@@ -55,6 +59,8 @@ class PredictedScene:
     valid: np.ndarray | None = None
     # OpenCV's k1 k2 p1 p2 of pinhole frames (COLMAP's OPENCV / SIMPLE_RADIAL after --refine-distortion).
     radial: np.ndarray | None = None
+    # VGGT's track head's tracks, where `vggt-ft infer --tracks head` wrote them (vggt_ft.colmap.head_tracks).
+    head_tracks: HeadTracks | None = None
 
     @property
     def fisheye(self) -> bool:
@@ -232,5 +238,8 @@ def read_predictions(path: str | Path) -> PredictedScene:
     else:
         maps = [PixelMap((H, W), 1.0, 1.0, 0.0, 0.0)] * S
         photos, names = None, [f"frame_{s:04d}.png" for s in range(S)]
+    from .head_tracks import HeadTracks
+
+    head_tracks = HeadTracks.from_arrays(arrays, S, source)
     return PredictedScene(source, names, photos, images_to_uint8(images), extrinsics, intrinsics, depth,
-                          conf.astype(np.float32), maps, distortion, valid)
+                          conf.astype(np.float32), maps, distortion, valid, head_tracks=head_tracks)
