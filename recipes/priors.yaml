@@ -111,5 +111,5 @@ trainer:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}
     - class_path: vggt_ft.tasks.geometry.GeometryPredictionWriter   # acts in `predict` only: npz, PLY, GLB, PNGs
-      init_args: {conf_percentile: 50.0}   # (photo folders carry no priors: predict them with eval_priors=[], or
-                                           # give calibration files to `vggt-ft infer`)
+      init_args: {conf_percentile: 50.0}   # (photo folders: ImageFolders' intrinsics=FILE gives their cameras,
+                                           # with eval_priors=[intrinsics]; or eval_priors=[]; or `vggt-ft infer`)

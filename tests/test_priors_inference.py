@@ -18,6 +18,7 @@ from vggt_ft.colmap.writer import Points3D, write_model
 from vggt_ft.data import SyntheticScenes
 from vggt_ft.data.colmap import ColmapCamera, ColmapImage
 from vggt_ft.data.synthetic import SceneConfig
+from vggt_ft.errors import InputError
 from vggt_ft.export import export_task
 from vggt_ft.tasks.priors import PriorsTask
 from vggt_ft.tasks.priors.files import read_depth, read_intrinsics, read_poses
@@ -353,3 +354,39 @@ def test_predict_priors_on_photo_folders_says_what_is_missing_and_where_to_give_
     # Without priors the recipe's writer writes the predictions, as the geometry recipe's does.
     assert exit_code([*argv, "--model.init_args.eval_priors=[]"]) == 0
     assert [p.name for p in (tmp_path / "predict" / "predictions").glob("*.npz")] == [f"{folder.name}.npz"]
+
+
+def test_predict_priors_on_photo_folders_with_their_intrinsics_gives_what_infer_gives(tmp_path):
+    """ImageFolders' ``intrinsics``: the cameras of a folder's photos reach the priors task's predict step as
+    `vggt-ft infer --intrinsics` gives them to the same weights (the same depth and cameras), and change the
+    prediction against none; a file without a camera for every photo is one line naming it, before the model."""
+    from test_hostile_inputs import tiny_fit
+
+    ckpt = tiny_fit(tmp_path, "priors", "fit")
+    scene = _scene(frames=2)
+    folder, files = _photos(tmp_path, scene)
+    cameras = tmp_path / "K.json"
+    cameras.write_text(json.dumps({f.name: k.double().tolist() for f, k in zip(files, scene["intrinsics"])}))
+    base = ["predict", "priors", f"--ckpt_path={ckpt}", "--data.init_args.predict=vggt_ft.data.ImageFolders",
+            f"--data.init_args.predict.init_args.folders=[{folder}]", "--data.init_args.predict.init_args.size=112",
+            "--trainer.enable_progress_bar=false"]
+    runs = {}
+    for name, flags in (("given", [f"--data.init_args.predict.init_args.intrinsics={cameras}",
+                                   "--model.init_args.eval_priors=[intrinsics]"]),
+                        ("none", ["--model.init_args.eval_priors=[]"])):
+        assert exit_code([*base, f"--trainer.default_root_dir={tmp_path / name}", *flags]) == 0
+        runs[name] = np.load(tmp_path / name / "predictions" / f"{folder.name}.npz")
+    exported = tmp_path / "priors.safetensors"
+    assert exit_code(["export", str(ckpt), "--out", str(exported)]) == 0
+    assert exit_code(["infer", str(folder), "--weights", str(exported), "--size", "112", "--intrinsics", str(cameras),
+                      "--out", str(tmp_path / "infer.npz"), "--no-ply", "--no-glb", "--no-maps", "--no-cameras"]) == 0
+    inferred = np.load(tmp_path / "infer.npz")
+    np.testing.assert_allclose(runs["given"]["depth"], inferred["depth"], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(runs["given"]["extrinsics"], inferred["extrinsics"], atol=1e-4)
+    assert not np.array_equal(runs["given"]["depth"], runs["none"]["depth"])
+    # One photo without a camera: refused when the dataset is built, naming the file and the photo.
+    cameras.write_text(json.dumps({files[0].name: scene["intrinsics"][0].double().tolist()}))
+    from vggt_ft.data import ImageFolders
+
+    with pytest.raises(InputError, match=rf"K\.json: no camera for 1 of the 2 images .*{files[1].name}"):
+        ImageFolders(folders=[str(folder)], size=112, intrinsics=str(cameras))

@@ -62,13 +62,19 @@ class ImageFolders(Dataset):
         mode, size: preprocessing as :func:`~vggt_ft.backbone.images.load_and_preprocess_images` (``crop``: width
             ``size``; ``pad``: longest side ``size``), multiples of 14.
         video_stride, max_frames: for videos, every ``video_stride``-th frame, at most ``max_frames`` of them.
+        intrinsics: known cameras of every image, for the priors task (``eval_priors: [intrinsics]``), in the
+            formats of ``vggt-ft infer --intrinsics`` (:mod:`vggt_ft.tasks.priors.files`: a COLMAP model folder,
+            a JSON / txt of 3x3 matrices by image name or in order, or one camera for all); ``{scene}`` in it is
+            each scene's folder (``{scene}/intrinsics.json``). Items then hold ``intrinsics [S, 3, 3]`` (the
+            model's input pixels, through the resize and crop), ``camera_model [S]`` and ``distortion [S, 4]``.
+            Read and checked for every scene when the dataset is built; image folders only.
     """
 
     data_roots = {"root": "root"}  # filled by vggt-ft (vggt_ft.data.roots) unless folders lists the scenes
     own_folders = ("folders",)
 
     def __init__(self, folders: list[str] | None = None, mode: str = "crop", size: int = 518, video_stride: int = 1,
-                 max_frames: int | None = None, root: str | None = None) -> None:
+                 max_frames: int | None = None, root: str | None = None, intrinsics: str | None = None) -> None:
         if folders is not None and root is not None:
             raise InputError(f"ImageFolders: give folders (the scenes) or root (a folder of them), not both (root is "
                              f"{root})")
@@ -88,6 +94,25 @@ class ImageFolders(Dataset):
         self.video_stride, self.max_frames = int(video_stride), max_frames
         self.names = scene_names(self.folders)
         OutputNames(SCENE_STEMS).claim(self.names)  # refused now, not after the first scenes are written
+        self.lenses = [self._read_lenses(folder, intrinsics) for folder in self.folders] if intrinsics else None
+
+    @staticmethod
+    def _read_lenses(folder: Path, intrinsics: str) -> list:
+        """Every image's :class:`~vggt_ft.tasks.priors.files.Lens` of ``folder``, in file order."""
+        from vggt_ft.backbone.images import _resolve_paths
+        from vggt_ft.tasks.priors.files import read_intrinsics
+
+        if folder.is_file():
+            raise InputError(f"ImageFolders: intrinsics are read by image name, and {folder} is a video: extract its "
+                             "frames into a folder (or leave intrinsics out)")
+        source = Path(intrinsics.replace("{scene}", str(folder)))
+        files = _resolve_paths(folder)
+        lenses = read_intrinsics(source, files)
+        missing = [f.name for i, f in enumerate(files) if i not in lenses]
+        if missing:
+            raise InputError(f"{source}: no camera for {len(missing)} of the {len(files)} images of {folder} (first "
+                             f"{missing[0]}); the intrinsics prior is given to every frame or to none")
+        return [lenses[i] for i in range(len(files))]
 
     def __len__(self) -> int:
         return len(self.folders)
@@ -99,5 +124,14 @@ class ImageFolders(Dataset):
                       for f in read_video_frames(path, self.video_stride, self.max_frames)]
             images = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).clamp_(0.0, 1.0).contiguous()
             return {"images": images, "name": self.names[index]}
-        images = load_and_preprocess_images(path, mode=self.mode, target_size=self.size)
-        return {"images": images, "name": self.names[index]}
+        if self.lenses is None:
+            images = load_and_preprocess_images(path, mode=self.mode, target_size=self.size)
+            return {"images": images, "name": self.names[index]}
+        from vggt_ft.tasks.priors.inference import priors_batch
+
+        images, files, maps = load_and_preprocess_images(path, mode=self.mode, target_size=self.size,
+                                                         return_maps=True)
+        lenses = dict(enumerate(self.lenses[index]))
+        batch = priors_batch(files, maps, tuple(images.shape[-2:]), lenses=lenses)
+        return {"images": images, "name": self.names[index], "intrinsics": batch["intrinsics"][0],
+                "camera_model": batch["camera_model"][0], "distortion": batch["distortion"][0]}

@@ -42,7 +42,8 @@ def batch_priors(batch: dict, given: Sequence[str], drop: bool, drop_probability
             raise InputError(f"the {prior} prior is read from the batch's {SOURCES[prior]!r}, which this dataset does "
                              f"not give (it gives {sorted(k for k in batch if isinstance(k, str))}): leave {prior} out "
                              "of priors / eval_priors (--model.init_args.eval_priors=[] predicts without any); for "
-                             "photos with calibration files use `vggt-ft infer --intrinsics / --poses / --depth`")
+                             "photos with calibration files give ImageFolders' intrinsics (--data.init_args.predict."
+                             "init_args.intrinsics=FILE) or use `vggt-ft infer --intrinsics / --poses / --depth`")
         flag = torch.ones(B, S, dtype=torch.bool, device=images.device)
         if drop:
             keep = torch.rand(B, S, generator=generator, device="cpu") >= drop_probability
