@@ -17,7 +17,7 @@ from pathlib import Path
 
 from jsonargparse import ArgumentError
 
-from vggt_ft.backbone.module import NO_WEIGHTS
+from vggt_ft.backbone.module import NULL_VALUES
 from vggt_ft.backbone.weights import WEIGHT_FILES, config_path_beside, read_state_dict, shipped_weights
 from vggt_ft.checkpoint_trust import checkpoint_model_config, refuse_new_imports, restore_machine_settings
 from vggt_ft.checkpointing import (SLIM_KEY, CheckpointError, check_state_dict_fits, load_checkpoint_file,
@@ -62,7 +62,7 @@ def load_task(checkpoint: str | Path, map_location: str = "cpu", weights: str | 
         if isinstance(where, dict) and isinstance(where.get("weights"), str):
             recorded = where["weights"]
             break
-    if weights is None and isinstance(recorded, str) and recorded.strip().lower() not in NO_WEIGHTS:
+    if weights is None and isinstance(recorded, str) and recorded.strip().lower() not in NULL_VALUES:
         if not Path(recorded).exists() and recorded not in shipped_weights():
             raise CheckpointError(f"{checkpoint} was trained from the backbone weights {recorded!r}, which is not a "
                                   "file or folder here: give them with --weights (a file, a folder, or a Hub id)")

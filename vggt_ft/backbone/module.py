@@ -27,7 +27,9 @@ from .trainable import LoRAConfig, Policy, TrainableSummary, frozen_children, se
 from .weights import config_for_weights, load_into, read_state_dict, resolve_weights
 
 BACKBONE_HEADS = ("camera", "depth", "point", "track", "track_features")
-NO_WEIGHTS = ("", "none", "null", "~")  # weights values that mean random init
+# What a command line or recipe writes for null (jsonargparse passes them on as strings): weights -> random init,
+# config -> the weights' own architecture, tracker_weights -> none.
+NULL_VALUES = ("", "none", "null", "~")
 _HEAD_PREFIXES = ("camera_head.", "depth_head.", "point_head.", "track_head.")
 
 
@@ -83,8 +85,8 @@ class VGGTBackbone(nn.Module):
         self.heads = heads
         # `--...weights=null` reaches here as the string "None" (jsonargparse, for a `str | None` from the command
         # line): every spelling of "no weights" means random init, never a file of that name.
-        self.weights = None if weights is None or str(weights).strip().lower() in NO_WEIGHTS else str(weights)
-        if isinstance(config, str) and config.strip().lower() in NO_WEIGHTS:  # `--...config=null`, the same way
+        self.weights = None if weights is None or str(weights).strip().lower() in NULL_VALUES else str(weights)
+        if isinstance(config, str) and config.strip().lower() in NULL_VALUES:  # `--...config=null`, the same way
             config = None
         kwargs = dict(enable_camera="camera" in heads, enable_depth="depth" in heads,
                       enable_point="point" in heads,

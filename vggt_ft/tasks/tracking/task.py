@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from vggt_ft.backbone.module import NO_WEIGHTS, VGGTBackbone
+from vggt_ft.backbone.module import NULL_VALUES, VGGTBackbone
 from vggt_ft.loggers import log_images
 from vggt_ft.tasks.base import TaskModule
 
@@ -117,7 +117,7 @@ class TrackingTask(TaskModule):
             raise ValueError(f"train_iters and eval_iters must be >= 1, got {train_iters}, {eval_iters}")
         self.tracker_config = config
         self.tracker = CoTracker2Tracker(config)
-        no_weights = tracker_weights is None or str(tracker_weights).strip().lower() in NO_WEIGHTS
+        no_weights = tracker_weights is None or str(tracker_weights).strip().lower() in NULL_VALUES
         self.tracker_weights = None if no_weights else tracker_weights
         if self.tracker_weights:
             load_cotracker2_weights(self.tracker, self.tracker_weights)
