@@ -1,9 +1,10 @@
 # Dynamic point tracking: CoTracker2 on VGGT's tracking features (the paper's Table 8), trained end to end.
 #
-# As it is, this runs on a fresh machine on a CPU (about 40 minutes on one thread, 4000 steps; 47 measured beside
-# another training): videos with exact tracks from two generators that share no code, SyntheticTracks (3D rooms
-# and objects) and SpriteTracks (2D sprites over a panning background), plus still clips (no download), the `tiny`
-# backbone from random init, a small CoTracker2 (one time and one space block), trained fully. For the paper
+# As it is, this runs on a fresh machine on a CPU (4000 steps: 77 minutes on 2 cores, measured beside other work):
+# videos with exact tracks from two generators that share no code, SyntheticTracks (3D rooms and objects) and
+# SpriteTracks (2D sprites over a panning background), plus still clips (no download), the `tiny-p7` backbone
+# (`tiny` with 7-px patches and LayerScale 1.0, as the nvs recipe) from random init, a small CoTracker2 (one time
+# and one space block), trained fully. For the paper
 # setup (VGGT-1B weights, CoTracker2 initialisation, Kubric MOVi-F training, TAP-Vid evaluation, CoTracker2's
 # optimiser, bf16) add `configs/paper/tracking-kubric.yaml`, give its data folders (--data.root: Kubric,
 # --data.val_root: TAP-Vid) and set its CoTracker2 checkpoint.
@@ -12,7 +13,7 @@
 #   vggt-ft fit tracking configs/paper/tracking-kubric.yaml --data.root data/kubric_movi_f --data.val_root data/tapvid \
 #     --trainer.devices 8
 #   vggt-ft test tracking configs/paper/tracking-kubric.yaml --data.root data/kubric_movi_f --data.val_root data/tapvid \
-#     --ckpt_path runs/tracking/checkpoints/last.ckpt
+#     --ckpt_path runs/tracking-kubric/checkpoints/last.ckpt
 #   vggt-ft predict tracking --ckpt_path runs/tracking/checkpoints/last.ckpt   # tracks (.npz) + MP4s
 #   vggt-ft predict tracking --ckpt_path runs/tracking/checkpoints/last.ckpt \
 #       --data.init_args.predict.class_path=vggt_ft.tasks.tracking.VideoQueries \
@@ -26,6 +27,10 @@
 # Random init, not the shipped `tiny-synthetic` stand-in: its track head learned little in its 1000 steps (held-out
 # track error 2.63 -> 2.53 px), 100 steps from it track no better (AJ 0.103 against 0.106:
 # benchmarks/stand_in_vs_scratch.py), and the numbers below are from random init.
+#
+# 7-px patches (`tiny-p7`), not `tiny`'s 14: at 112 px, 16 x 16 tokens a frame instead of 8 x 8. The coarser grid
+# was the limit on every held-out set: with `tiny` (the same recipe otherwise) delta_avg was lower on each of
+# them (the history below), at 2.4x less time a step.
 #
 # From scratch (this default), CoTracker2 trains on VGGT features that do not yet tell points apart: untrained,
 # tiny's tracking features are mostly a function of position (75 % of their spatial variance is the same in
@@ -47,9 +52,9 @@
 # 0.9, for its fully trained model; the paper preset sets 0.9 back.
 #
 # Four updates per window in evaluation, as in training (CoTracker2 evaluates with 6): this small tracker's update
-# is no contraction. On identical frames each update moves a track further (median drift 0.24 / 0.43 / 0.71 / 1.39
-# px after 1 / 2 / 4 / 8 updates), and 6 scored below 4 on every held-out set (delta_avg on 8 videos each: own
-# generator 0.282 vs 0.286, sprites 0.369 vs 0.395, photos 0.272 vs 0.278).
+# is no contraction. On identical frames each update moves a track further (median drift 0.29 / 0.41 / 0.62 / 1.38
+# px after 1 / 2 / 4 / 8 updates), and 6 scored below 4 on every held-out set (measured on `tiny`; delta_avg on 8
+# videos each: own generator 0.282 vs 0.286, sprites 0.369 vs 0.395, photos 0.272 vs 0.278).
 #
 # Measured (issues 13 and 30): `vggt-ft fit tracking` as shipped, then `vggt-ft test` on videos it never trained
 # on, against "points do not move" (which calls every point visible): issue 13's 16 rigid / 16 deforming scenes of
@@ -58,16 +63,16 @@
 # constant shift (1.5, 0.5) px a frame, and PhotoWarpTracks, a third generator it never saw (real photos under a
 # moving virtual camera with a sliding occluder, 24 frames):
 #                              delta_avg ours / static   AJ ours / static   OA ours / static
-#   own generator, rigid       0.299 / 0.206             0.171 / 0.109      0.749 / 0.735
-#   own generator, deforming   0.275 / 0.191             0.147 / 0.094      0.694 / 0.673
-#   sprites                    0.409 / 0.490             0.266 / 0.302      0.857 / 0.855
-#   identical frames           0.754 / 1.000             0.676 / 1.000      0.996 / 1.000
-#   constant shift             0.469 / 0.071             0.350 / 0.034      0.888 / 0.843
-#   photos (never trained on)  0.283 / 0.095             0.172 / 0.048      0.822 / 0.797
-# On identical frames tracks move 0.71 px from their queries (median; 95th percentile 2.31 px). Still short of
+#   own generator, rigid       0.345 / 0.206             0.204 / 0.109      0.755 / 0.735
+#   own generator, deforming   0.323 / 0.191             0.179 / 0.094      0.701 / 0.673
+#   sprites                    0.469 / 0.490             0.318 / 0.302      0.870 / 0.855
+#   identical frames           0.787 / 1.000             0.714 / 1.000      0.999 / 1.000
+#   constant shift             0.522 / 0.071             0.393 / 0.034      0.891 / 0.843
+#   photos (never trained on)  0.344 / 0.095             0.217 / 0.048      0.823 / 0.797
+# On identical frames tracks move 0.62 px from their queries (median; 95th percentile 1.97 px). Still short of
 # issue 30's target (tests/test_tracking_task.py, long): +0.05 delta_avg and AJ over "points do not move" on every
-# generator (sprites falls short: half its points stand still, and a still point tracked to within 1-2 px loses to
-# one copied exactly) and every track on identical frames within 0.5 px of its query.
+# generator (sprites falls short: half its points stand still, and a still point tracked to within 1-2 px, here
+# 1.15 px median, loses to one copied exactly) and every track on identical frames within 0.5 px of its query.
 #
 # How the data got here (same held-out sets, delta_avg ours / static):
 #   its own generator alone, camera always moving, 6 updates, threshold 0.25 (issue 13's recipe): rigid 0.271 /
@@ -76,7 +81,12 @@
 #     points drifted (8.1 px median on sprites), and 5 % of its training observations were of still points.
 #   + SpriteTracks (256 scenes): sprites 0.293, identical 0.549 (1.55 px), shift 0.356, photos 0.240, own
 #     generator 0.256 / 0.205 (16 mixed videos): a second generator is what lifts the third.
-#   + a still camera in half of SyntheticTracks' scenes and 32 still clips (this file), 4 updates: the table.
+#   + a still camera in half of SyntheticTracks' scenes and 32 still clips (this file), 4 updates, on `tiny`:
+#     rigid 0.299 / 0.206, deforming 0.275 / 0.191, sprites 0.409 / 0.490 (AJ 0.266 / 0.302), identical 0.754
+#     (0.71 px median drift, 2.31 px 95th percentile), shift 0.469, photos 0.283 (AJ 0.172).
+#   + `tiny-p7` (7-px patches, LayerScale 1.0): the table; every set up by 0.03 to 0.06. LayerScale 1.0 alone on
+#     `tiny` (14-px patches) did not lift them: sprites 0.389, identical 0.805 (0.55 px), shift 0.376, photos
+#     0.228, own generator 0.243 (16 mixed videos). The variants below are of the recipe on `tiny`.
 #   Alone, the still camera (no SpriteTracks) lifted little: sprites 0.221, identical 0.459, shift 0.177.
 #   The table's data in 12-frame clips (two tracker windows: the hand-over trains; 90 min instead of 47 beside
 #   another training): sprites 0.406, identical 0.725 (0.83 px), shift 0.477, photos 0.292: no better.
@@ -104,7 +114,7 @@ model:
     backbone:
       class_path: vggt_ft.backbone.VGGTBackbone
       init_args:
-        config: tiny               # a preset (tiny, small, vggt-1b) or a config file
+        config: tiny-p7            # a preset (tiny, tiny-p7, small, vggt-1b) or a config file (header)
         weights: null              # random init (header); or tiny-synthetic (shipped), a file, a folder, a Hub id
         heads: [track_features]    # the track head's DPT feature extractor alone: CoTracker's fnet
         trainable: full            # frozen | full | last_k | patterns | lora (the paper fine-tunes everything)
@@ -193,7 +203,7 @@ data:
     num_workers: 0
 
 trainer:
-  max_steps: 4000                  # 1000 feature steps + 3000 tracker steps (~0.5 s each on one thread)
+  max_steps: 4000                  # 1000 feature steps + 3000 tracker steps (~1.2 s each on 2 busy cores)
   val_check_interval: 500
   check_val_every_n_epoch: null    # validate by steps: an epoch is 128 steps
   precision: 32-true               # bf16-mixed on GPUs (the paper preset)

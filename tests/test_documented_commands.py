@@ -278,6 +278,8 @@ SUBSTITUTIONS = {
     "CKPT": lambda word, ctx: ctx.checkpoint,  # a checkpoint: that of the documented fit that makes it
     "--ckpt_path": lambda value, ctx: ctx.checkpoint or value,  # CKPT, ... likewise; last, runs/...: linked there
     "--trainer.devices": lambda value, ctx: "1",  # GPUs: the CPU
+    # VGGT-1B's architecture named on the command line: that of the weights the package ships
+    "--model.init_args.backbone.init_args.config": lambda value, ctx: "tiny" if value == "vggt-1b" else value,
     **{f"--data.{root}": lambda value, ctx, root=root: str(ctx.data_roots[root]) for root in ROOTS},  # fixtures
 }
 # Every Lightning command runs on the CPU in float32 (the paper presets ask for GPUs and bf16).

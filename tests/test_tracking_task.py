@@ -647,7 +647,7 @@ def test_held_out_check_runs_the_recipe_and_scores_unseen_scenes(tmp_path, monke
 
 @pytest.fixture(scope="module")
 def shipped_recipe(tmp_path_factory):
-    """``vggt-ft fit tracking`` exactly as shipped (its 4000 steps, ~40 minutes on one CPU thread), scored on 16
+    """``vggt-ft fit tracking`` exactly as shipped (its 4000 steps, ~77 minutes on 2 CPU cores), scored on 16
     videos of each held-out set: (its folder, the results), shared by the long checks."""
     tmp_path = tmp_path_factory.mktemp("shipped-tracking")
     with pytest.MonkeyPatch.context() as mp:
@@ -663,8 +663,9 @@ def shipped_recipe(tmp_path_factory):
 def test_recipe_as_shipped_tracks_held_out_scenes(shipped_recipe):
     """Issue 13's check: on 16 rigid and 16 deforming scenes of its own generator it never trained on, its
     delta_avg beats "points do not move" by :data:`HELD_OUT_MARGIN`, and its AJ and OA beat that baseline's.
-    Measured (the recipe's two generators and still clips, issue 30): delta_avg +0.093 / +0.084 (rigid / deforming),
-    AJ 0.171 / 0.147 against 0.109 / 0.094, OA 0.749 / 0.694 against 0.735 / 0.673; OA's margin is the thinnest.
+    Measured (the recipe's two generators and still clips on `tiny-p7`, issue 30): delta_avg +0.139 / +0.132 (rigid /
+    deforming), AJ 0.204 / 0.179 against 0.109 / 0.094, OA 0.755 / 0.701 against 0.735 / 0.673; OA's margin is the
+    thinnest. On `tiny`: +0.093 / +0.084.
     Issue 13's one-generator recipe: +0.065 / +0.063 (3000 steps fell short: +0.046 rigid)."""
     _, results, report = shipped_recipe
     for motion in ("rigid", "deform"):  # both scored before either is judged
@@ -680,8 +681,8 @@ def test_recipe_as_shipped_tracks_videos_of_another_generator(shipped_recipe):
     variant and PhotoWarpTracks videos (a third, never trained on; where ../shared/images is there), delta_avg and
     AJ beat "points do not move" by :data:`HELD_OUT_MARGIN`; on identical frames no track moves more than
     :data:`IDENTICAL_DRIFT_PX` from its query. Not met yet (benchmarks/tracking_generalisation.py, measured on the
-    recipe as shipped): shift (+0.399 delta_avg, +0.316 AJ) and photos (+0.188, +0.124) pass; sprites does not
-    (delta_avg 0.409 against 0.490, AJ 0.266 against 0.302), nor identical frames (0.71 px median drift, 2.31 px
+    recipe as shipped): shift (+0.451 delta_avg, +0.359 AJ) and photos (+0.249, +0.169) pass; sprites does not
+    (delta_avg 0.469 against 0.490, AJ 0.318 against 0.302), nor identical frames (0.62 px median drift, 1.97 px
     95th percentile); the tracking recipe's header has the experiments."""
     folder, results, report = shipped_recipe
     drift = drift_on_identical_frames(folder / "run" / "checkpoints" / "last.ckpt", 16)

@@ -4,7 +4,8 @@
 # Layer it on the tracking recipe:
 #
 #   vggt-ft fit tracking configs/cache/tracking-frozen.yaml
-#   vggt-ft fit tracking configs/cache/tracking-frozen.yaml --model.init_args.backbone.init_args.weights facebook/VGGT-1B
+#   vggt-ft fit tracking configs/cache/tracking-frozen.yaml --model.init_args.backbone.init_args.config vggt-1b \
+#     --model.init_args.backbone.init_args.weights facebook/VGGT-1B
 #
 # `vggt-ft cache warm` with the same arguments fills the cache first (the first epoch then reads from disk too);
 # `vggt-ft cache info runs/tracking-frozen/feature-cache` lists it, `vggt-ft cache clean ... --keep-newest 1`
