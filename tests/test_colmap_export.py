@@ -213,6 +213,7 @@ def test_track_head_tracks_from_frame_0_are_vggts_own_and_each_query_stays_pinne
     query frame's track is the query itself."""
     from vggt_ft.backbone import VGGT
     from vggt_ft.colmap.head_tracks import _corners, predict_head_tracks
+    from vggt_ft.scene_outputs import images_to_uint8
 
     torch.manual_seed(0)
     model = VGGT("tiny").eval()
@@ -228,7 +229,7 @@ def test_track_head_tracks_from_frame_0_are_vggts_own_and_each_query_stays_pinne
     assert np.allclose(first.vis, own["vis"][0].permute(1, 0).numpy(), atol=1e-5)
     every = predict_head_tracks(model, images, out["aggregated_tokens"], conf, query_frames=4, queries_per_frame=16)
     assert set(every.query_frame) == {0, 1, 2, 3}
-    pictures = np.clip(np.rint(images.permute(0, 2, 3, 1).numpy() * 255), 0, 255).astype(np.uint8)
+    pictures = images_to_uint8(images)
     for a in range(4):
         # The query frame's column is the corners queried there (the tracker pins it), to float rounding.
         corners = _corners(pictures[a], conf[a] >= np.median(conf[a]), 16)

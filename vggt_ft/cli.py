@@ -146,11 +146,10 @@ def colmap(args: argparse.Namespace) -> int:
     check_tracks_flag(args)
     scenes = [(read_predictions(f), out) for f, out in jobs]  # every file checked before anything is written
     if args.tracks == "head":
-        lacking = [scene.source.name for scene, _ in scenes if scene.head_tracks is None]
-        if lacking:
-            raise InputError(f"{source}: --tracks head, but {', '.join(lacking)} holds no tracks of VGGT's track "
-                             "head: predict with `vggt-ft infer --colmap DIR --ba --tracks head`, or use --tracks "
-                             "photos")
+        from vggt_ft.colmap.head_tracks import require_head_tracks
+
+        for scene, _ in scenes:
+            require_head_tracks(scene)
     for scene, out in scenes:
         report = export_colmap(scene, out, camera_model=args.camera_model, shared_camera=args.shared_camera,
                                conf_percentile=args.colmap_conf_percentile, max_points=args.colmap_max_points,
@@ -184,6 +183,7 @@ def check_tracks_flag(args: argparse.Namespace) -> None:
 def add_colmap_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
     """The export's options, shared by ``vggt-ft colmap`` and ``vggt-ft infer --colmap``."""
     from vggt_ft.colmap import CAMERA_MODELS
+    from vggt_ft.colmap.export import TRACK_SOURCES
 
     p.add_argument("--camera-model", default=None, choices=CAMERA_MODELS,
                    help="COLMAP camera model (default PINHOLE, OPENCV_FISHEYE for `predict fisheye` outputs; "
@@ -199,7 +199,7 @@ def add_colmap_arguments(p: argparse.ArgumentParser, prefix: str = "") -> None:
                    help="bundle-adjust poses, focal lengths and points over tracks matched on the photos (pycolmap)")
     p.add_argument("--refine-distortion", action="store_true",
                    help="with --ba: fit the camera model's distortion too (SIMPLE_RADIAL, OPENCV)")
-    p.add_argument("--tracks", default="photos", choices=("photos", "head"),
+    p.add_argument("--tracks", default="photos", choices=TRACK_SOURCES,
                    help="with --ba, where the observations come from: 'photos' (default) matches each photo's "
                         "corners in the others (Lucas-Kanade from the predicted reprojection); 'head' takes VGGT's "
                         "track head's (`infer` runs it; the weights need its tracker), for a fine-tuned head")
@@ -296,9 +296,9 @@ def write_inference(folder: Path, name: str, images: torch.Tensor, out: dict, ou
     ``world_points [S, H, W, 3]``, ``world_points_conf``, and where given ``image_paths [S]`` (the photos, absolute)
     and ``pixel_maps [S, 6]`` (:meth:`~vggt_ft.backbone.PixelMap.as_array`: each photo's pixels -> the input's),
     and ``token_merge_ratio`` (a scalar) when the predictions come from merged global attention; ``extra``'s arrays
-    (with ``--tracks head`` the track head's tracks: :class:`~vggt_ft.colmap.head_tracks.HeadTracks`)
     (what priors were given, each output's unit: :mod:`vggt_ft.tasks.priors.inference`; without, the units are
-    ``normalised`` and the frame ``first camera``); the point cloud from depth and cameras (or the point map),
+    ``normalised`` and the frame ``first camera``; with ``--tracks head`` also the track head's tracks,
+    :class:`~vggt_ft.colmap.head_tracks.HeadTracks`); the point cloud from depth and cameras (or the point map),
     frusta, GLB and depth / confidence PNGs beside it."""
     from vggt_ft.tasks.priors.inference import unit_arrays
     from vggt_ft.backbone import pose_encoding_to_extri_intri

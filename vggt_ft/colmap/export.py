@@ -42,7 +42,8 @@ from vggt_ft.scene_outputs import check_max_points, check_percentile, confident_
 from .scene import COLMAP_PIXEL_SHIFT, PredictedScene
 from .writer import Points3D, write_model
 
-__all__ = ["CAMERA_MODELS", "TRACK_SOURCES", "ExportReport", "check_out", "colmap_cameras", "export_colmap", "read_masks"]
+__all__ = ["CAMERA_MODELS", "TRACK_SOURCES", "ExportReport", "check_out", "colmap_cameras", "export_colmap",
+           "read_masks"]
 
 CAMERA_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "OPENCV", "OPENCV_FISHEYE")
 PINHOLE_MODELS = CAMERA_MODELS[:4]

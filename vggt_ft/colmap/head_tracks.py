@@ -28,13 +28,14 @@ import torch
 from typing import TYPE_CHECKING
 
 from vggt_ft.errors import InputError
+from vggt_ft.scene_outputs import images_to_uint8
 
-from .tracks import Tracks
+from .tracks import Tracks, _sample_nearest
 
 if TYPE_CHECKING:
     from .scene import PredictedScene
 
-__all__ = ["HeadTracks", "predict_head_tracks", "tracks_from_head"]
+__all__ = ["HeadTracks", "predict_head_tracks", "require_head_tracks", "tracks_from_head"]
 
 ARRAY_KEYS = ("track_query_frame", "track_xy", "track_vis")
 
@@ -109,7 +110,7 @@ def predict_head_tracks(model, images: torch.Tensor, aggregated_tokens: dict[int
     device = images.device
     layers = {k: v.float() for k, v in aggregated_tokens.items()}
     fmaps = head.feature_extractor(layers, (H, W), model.aggregator.patch_start_idx)  # [1, S, C, h, w]
-    pictures = np.clip(np.rint(images.permute(0, 2, 3, 1).cpu().numpy() * 255), 0, 255).astype(np.uint8)
+    pictures = images_to_uint8(images.cpu())  # as the predictions' npz keeps them
     frames, xys, viss = [], [], []
     for a in _query_frames(S, query_frames):
         conf = depth_conf[a]
@@ -119,9 +120,10 @@ def predict_head_tracks(model, images: torch.Tensor, aggregated_tokens: dict[int
             continue
         order = [a] + [s for s in range(S) if s != a]
         back = np.argsort(order)
+        reordered = fmaps[:, order]
         for start in range(0, len(queries), chunk):
             q = torch.as_tensor(queries[start:start + chunk], dtype=torch.float32, device=device)[None]
-            track_list, vis, _ = head.tracker(q, fmaps[:, order], head.iters)
+            track_list, vis, _ = head.tracker(q, reordered, head.iters)
             xys.append(track_list[-1][0].permute(1, 0, 2).cpu().numpy()[:, back])  # [N, S, 2] in scene order
             viss.append(vis[0].permute(1, 0).cpu().numpy()[:, back])
             frames.append(np.full(len(q[0]), a, np.int64))
@@ -131,22 +133,20 @@ def predict_head_tracks(model, images: torch.Tensor, aggregated_tokens: dict[int
                       np.concatenate(viss).astype(np.float64))
 
 
-def _sample_nearest(values: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    H, W = values.shape[:2]
-    x = np.clip(np.rint(xy[:, 0]).astype(int), 0, W - 1)
-    y = np.clip(np.rint(xy[:, 1]).astype(int), 0, H - 1)
-    return values[y, x]
+def require_head_tracks(scene: "PredictedScene") -> HeadTracks:
+    """``scene.head_tracks``, or an :class:`~vggt_ft.errors.InputError` naming the predictions that hold none."""
+    if scene.head_tracks is None:
+        raise InputError(f"{scene.source}: holds no tracks of VGGT's track head (track_xy, track_vis, "
+                         "track_query_frame): run `vggt-ft infer --colmap DIR --ba --tracks head`, or use --tracks "
+                         "photos")
+    return scene.head_tracks
 
 
 def tracks_from_head(scene: "PredictedScene", keep: np.ndarray, vis_threshold: float = 0.2) -> Tracks:
     """The export's :class:`~vggt_ft.colmap.tracks.Tracks` from ``scene.head_tracks`` (module doc): ``keep
     [S, H, W]`` bool (input pixels) where an observation may be; tracks with fewer than two observations left
     out. Positions go to the photos' pixels through each frame's pixel map."""
-    head = scene.head_tracks
-    if head is None:
-        raise InputError(f"{scene.source}: holds no tracks of VGGT's track head (track_xy, track_vis, "
-                         "track_query_frame): run `vggt-ft infer --colmap DIR --ba --tracks head`, or use --tracks "
-                         "photos")
+    head = require_head_tracks(scene)
     S, H, W = scene.depth.shape
     inside = (head.xy[..., 0] >= 0) & (head.xy[..., 0] <= W - 1) & (head.xy[..., 1] >= 0) & (head.xy[..., 1] <= H - 1)
     seen = (head.vis > vis_threshold) & inside
@@ -155,6 +155,8 @@ def tracks_from_head(scene: "PredictedScene", keep: np.ndarray, vis_threshold: f
     for s in range(S):
         rows = np.flatnonzero(seen[:, s])
         seen[rows, s] = _sample_nearest(keep[s], head.xy[rows, s])
+    # Every position in its photo's pixels, once: [P, S, 2].
+    photo_xy = np.stack([scene.to_photo_pixels(s, head.xy[:, s]) for s in range(S)], axis=1)
     xyz, rgb, frames, xys = [], [], [], []
     for a in np.unique(head.query_frame):
         rows = np.flatnonzero((head.query_frame == a) & seen[:, a])
@@ -163,14 +165,13 @@ def tracks_from_head(scene: "PredictedScene", keep: np.ndarray, vis_threshold: f
         rows, z = rows[good], z[good]
         if not len(rows):
             continue
-        photo_xy = scene.to_photo_pixels(int(a), head.xy[rows, a])
-        points = scene.world_points(int(a), photo_xy, z)
-        colours = _sample_nearest(scene.photo(int(a)), photo_xy)
+        points = scene.world_points(int(a), photo_xy[rows, a], z)
+        colours = _sample_nearest(scene.photo(int(a)), photo_xy[rows, a])
         for n, row in enumerate(rows):
-            observed = [int(a)] + [s for s in np.flatnonzero(seen[row]) if s != a]
+            observed = np.array([a] + [s for s in np.flatnonzero(seen[row]) if s != a], dtype=np.int64)
             xyz.append(points[n])
             rgb.append(colours[n])
-            frames.append(np.array(observed, dtype=np.int64))
-            xys.append(np.stack([scene.to_photo_pixels(s, head.xy[row, s][None])[0] for s in observed]))
+            frames.append(observed)
+            xys.append(photo_xy[row, observed])
     return Tracks(np.array(xyz, dtype=np.float64).reshape(-1, 3), np.array(rgb, dtype=np.uint8).reshape(-1, 3),
                   frames, xys)

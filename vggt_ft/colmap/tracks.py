@@ -1,6 +1,7 @@
 """2D observations of 3D points across a scene's photos, for bundle adjustment, matched on the photos (``--tracks
-photos``, the default; :mod:`~vggt_ft.colmap.head_tracks` takes VGGT's track head's instead): each frame's corners are lifted with its predicted depth, reprojected with the predicted
-cameras into the ``max_views`` other frames that see most of them, and the reprojection is refined on the photos by pyramidal Lucas-Kanade
+photos``, the default; :mod:`~vggt_ft.colmap.head_tracks` takes VGGT's track head's instead): each frame's
+corners are lifted with its predicted depth, reprojected with the predicted cameras into the ``max_views`` other
+frames that see most of them, and the reprojection is refined on the photos by pyramidal Lucas-Kanade
 (``cv2.calcOpticalFlowPyrLK``, started at the reprojection). An observation is kept where
 
 - the reprojection is in front of the camera and inside the photo,
