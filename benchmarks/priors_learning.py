@@ -12,7 +12,7 @@ Stated before the run (printed PASS / FAIL per row, on the same checkpoint, "non
 - all given: AbsRel below and AUC@30 above the geometry recipe's;
 - metric scale (the outputs moved to the priors' unit as ``vggt-ft infer`` moves them, scenes given in metres x 2.5):
   with depth given, the median of output / true depth over every valid pixel within 5 % of 1; with poses alone
-  (the scale from the camera centres), within 10 %.
+  (the scale from the parallax of the given poses between the predicted depth maps), within 10 %.
 
 Scores are the last validation of each run (8 scenes of 4 frames, 112 px), through ``vggt-ft validate``; the scale
 errors are the median over the same scenes, in this process.
@@ -83,11 +83,11 @@ def scale_errors(checkpoint: Path, metres: float = 2.5) -> dict[str, float]:
             priors = task.batch_priors(batch, given, drop=False)
             with torch.no_grad():
                 out = task(batch["images"], None, priors)
-            extrinsics, _ = pose_encoding_to_extri_intri(out["pose_enc"], batch["images"].shape[-2:])
-            similarity = fit_similarity(extrinsics[0], out["depth"][0, ..., 0], priors)
+            extrinsics, intrinsics = pose_encoding_to_extri_intri(out["pose_enc"], batch["images"].shape[-2:])
+            similarity = fit_similarity(extrinsics[0], intrinsics[0], out["depth"][0, ..., 0], priors)
             if similarity.unit != ("metre" if name == "depth" else "poses"):
-                # No scale from the poses: the predicted centres do not line up with the given ones (a negative
-                # least-squares scale). Counted as a failure of that scene.
+                # No scale from the poses: their parallax leaves it unseen (parallax_scale). Counted as a failure
+                # of that scene.
                 errors[name].append(float("inf"))
                 continue
             _, depth, _ = apply_similarity(similarity, extrinsics[0].double(), out["depth"][0, ..., 0].double(),

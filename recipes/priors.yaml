@@ -26,7 +26,9 @@
 # AUC@30 at 300 steps swings with small changes (the geometry recipe, unchanged, gave 0.082 in an earlier
 # session's run); one with depth encoded without the patch mean gave pose 0.281 against 0.061. Metric scale
 # (300 steps, scenes in metres x 2.5, the outputs moved as `vggt-ft infer` moves them): depth given, median
-# scale error 0.0007: PASS (< 5 %); poses alone, 5 of 8 scenes give no scale: FAIL (< 10 %). With the aggregator frozen
+# scale error 0.0007: PASS (< 5 %); poses alone (the parallax the given poses put between the predicted depth
+# maps: vggt_ft/tasks/priors/inference.py), 0.133: FAIL (< 10 %; fitting the predicted centres, as before, gave
+# 5 of 8 scenes no scale). With the aggregator frozen
 # (trainable: frozen, adapters and heads only) no prior helped in 300 steps (pose: AUC@30 0.044 against 0.086;
 # measured before the patch mean).
 # `vggt-ft infer --intrinsics / --poses / --depth` takes this recipe's export and answers in the priors' unit

@@ -59,17 +59,45 @@ def test_fit_similarity_puts_exact_predictions_back_in_the_priors_frame_and_unit
     if "depth" in given:
         batch.update(prior_depth=(depth * metres).float()[None], prior_depth_valid=valid[None],
                      has_depth=torch.ones(1, 4, dtype=torch.bool))
-    similarity = fit_similarity(torch.from_numpy(E_model), depth * units, batch)
+    similarity = fit_similarity(torch.from_numpy(E_model), scene["intrinsics"], depth * units, batch)
     expected_unit = "metre" if "depth" in given else "poses" if "pose" in given else "normalised"
     assert similarity.unit == expected_unit
     assert similarity.frame == ("poses" if "pose" in given else "first camera")
     out_E, out_depth, _ = apply_similarity(similarity, torch.from_numpy(E_model), depth * units, torch.zeros(1, 3))
+    # From poses alone the scale is the parallax search's (parallax_scale): exact depth maps, looked up bilinearly
+    # where each one's points land in the others, give it to 1e-4.
+    rtol = 1e-5 if "depth" in given else 2e-4
     if given:
-        np.testing.assert_allclose(out_depth[valid].numpy(), (depth * metres)[valid].numpy(), rtol=1e-5)
+        np.testing.assert_allclose(out_depth[valid].numpy(), (depth * metres)[valid].numpy(), rtol=rtol)
     if "pose" in given:
-        np.testing.assert_allclose(out_E.numpy(), E_user, atol=1e-4)
+        np.testing.assert_allclose(out_E.numpy(), E_user, atol=1e-4 if "depth" in given else 1e-3)
     else:
         assert np.allclose(similarity.rotation, np.eye(3)) and np.allclose(similarity.translation, 0)
+
+
+def test_the_scale_from_poses_comes_from_the_depth_maps_parallax_not_the_predicted_centres():
+    """Poses alone, the predicted cameras all at one centre (a barely trained model's collapsed baselines: no fit of
+    the centres can give a scale): from where the given poses put each frame's depth in the others, exact depth
+    gives the scale to 1e-3, and each frame's depth off by its own factor (up to 5 %) moves it by 18 % (short
+    baselines amplify depth errors; asserted: within 25 %). Given centres that do not stand apart (a camera
+    turning on the spot: no parallax) give no scale, and the outputs stay normalised."""
+    from vggt_ft.tasks.priors.inference import parallax_scale
+
+    scene = _scene(frames=4)
+    E, K, depth = scene["extrinsics"].double().numpy(), scene["intrinsics"], scene["depth"].double()
+    units, metres = 0.7, 2.5
+    E_user = torch.from_numpy(_in_world(E, _rotation(1), np.array([0.3, -1.0, 2.0]), metres))
+    E_model = torch.from_numpy(E).clone()
+    E_model[:, :, 3] = 0  # every predicted centre at the origin
+    batch = {"extrinsics": E_user.float()[None], "has_pose": torch.ones(1, 4, dtype=torch.bool)}
+    similarity = fit_similarity(E_model, K, depth * units, batch)
+    assert similarity.unit == "poses" and similarity.scale == pytest.approx(units / metres, rel=1e-3)
+    off = torch.tensor([1.0, 1.05, 0.96, 1.03], dtype=torch.float64)[:, None, None]
+    assert parallax_scale(depth * units * off, K, E_user) == pytest.approx(units / metres, rel=0.25)
+    spun = E_user.clone()
+    spun[:, :, 3] = -(spun[:, :, :3] @ torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64))  # one centre for all
+    assert parallax_scale(depth * units, K, spun) is None
+    assert fit_similarity(E_model, K, depth * units, {**batch, "extrinsics": spun.float()[None]}).unit == "normalised"
 
 
 def test_points_and_cameras_move_together():
@@ -79,7 +107,7 @@ def test_points_and_cameras_move_together():
     camera = (E[:, None, :, :3] @ points[..., None])[..., 0] + E[:, None, :, 3]
     batch = {"extrinsics": torch.from_numpy(_in_world(E.numpy(), _rotation(3), np.array([1.0, 2, 3]), 4.0)).float()[None],
              "has_pose": torch.ones(1, 3, dtype=torch.bool)}
-    similarity = fit_similarity(E, torch.ones(3, 4, 4), batch)
+    similarity = fit_similarity(E, scene["intrinsics"], torch.ones(3, 4, 4), batch)
     out_E, _, out_points = apply_similarity(similarity, E, torch.ones(3), points)
     moved = (out_E[:, None, :, :3] @ out_points[..., None])[..., 0] + out_E[:, None, :, 3]
     torch.testing.assert_close(moved * similarity.scale, camera)

@@ -7,8 +7,9 @@ priors: the encodings carry no metric scale (:mod:`~vggt_ft.tasks.priors.encoder
 outputs are then moved to by one similarity ``X_model = s R X_out + t``:
 
 - scale ``s``: from depth when given (the median ratio of predicted to given depth at the given pixels: outputs in
-  the depth's unit, metres), else from the poses when two or more posed frames stand apart (least squares of the
-  camera centres: outputs in the poses' unit), else 1 (normalised);
+  the depth's unit, metres), else from the poses when two or more posed frames stand apart (the scale at which the
+  given poses' parallax makes the predicted depth maps agree, :func:`parallax_scale`: outputs in the poses'
+  unit), else 1 (normalised);
 - frame ``R, t``: the given poses' world when any is given (``R`` the chordal mean of the posed frames' rotation
   offsets, ``t`` the least-squares fit of their centres at that scale), else VGGT's (frame 0's camera).
 
@@ -165,9 +166,87 @@ class Similarity:
         return m
 
 
-def fit_similarity(extrinsics: Tensor, depth: Tensor, priors: dict[str, Tensor]) -> Similarity:
+# The parallax search: candidate scales on a log grid around a first guess, then finer grids around the best.
+_SEARCH_DECADES, _SEARCH_STEPS, _REFINE_STEPS, _REFINE_ROUNDS = 3.0, 241, 21, 4
+_POINTS_PER_FRAME = 1024
+_PARTNERS = 3  # each frame is compared with the frames whose given centres are nearest: the most overlap
+_CANDIDATES_PER_CHUNK = 16  # bounds memory: [pairs, chunk, points, 3] float64
+_OUTSIDE_COST = 1.0  # a point that lands behind or outside the other frame costs as a factor e off in depth
+_MIN_GAIN = 0.2  # the best scale must cost at least 20 % less than no baseline at all, or the scale is unseen
+
+
+def parallax_scale(depth: Tensor, intrinsics: Tensor, given: Tensor) -> float | None:
+    """Model units per pose unit, from the parallax the given poses put between the predicted depth maps.
+
+    ``depth [N, H, W]`` and ``intrinsics [N, 3, 3]`` (pixels, vggt-ft's convention) predicted, in model units;
+    ``given [N, 3, 4]`` OpenCV camera-from-world in the poses' unit, for the same ``N >= 2`` frames. The scale
+    ``s`` is the one at which each frame's depth, unprojected, moved by the given relative pose with its
+    translation times ``s`` and projected into its nearest frames, agrees best with their depth (the median of
+    ``|log(z / depth)|``, a point landing outside counting as :data:`_OUTSIDE_COST`): a search over ``s``, since
+    where a point lands moves with ``s``. ``None`` where the baselines leave the scale unseen (the best ``s`` costs
+    less than 20 % below no translation at all: camera centres that do not stand apart, or depth that does not fit).
+
+    Why not the predicted camera centres: a barely trained model's carry no scale. On the priors recipe's held-out
+    scenes at 300 steps (``benchmarks/priors_learning.py``) a least-squares fit of them gave a negative scale, so
+    none, on 5 of 8 scenes, and the ratios of the distances between them were 66x off (median); this search gives
+    every scene a scale, 13 % off (median). Its error grows with the depth maps' disagreement over the baseline:
+    each frame's depth off by its own few percent moves the scale by several times that on short baselines."""
+    N, H, W = depth.shape
+    if N < 2:
+        return None
+    depth, K, E = depth.double(), intrinsics.double(), given.double()
+    stride = max(1, round(math.sqrt(H * W / _POINTS_PER_FRAME)))
+    ys, xs = torch.meshgrid(torch.arange(stride // 2, H, stride, dtype=torch.float64),
+                            torch.arange(stride // 2, W, stride, dtype=torch.float64), indexing="ij")
+    pixels = torch.stack([xs.flatten(), ys.flatten(), torch.ones(xs.numel(), dtype=torch.float64)], 1)  # [P, 3]
+    rays = pixels @ torch.linalg.inv(K).transpose(1, 2)  # [N, P, 3]
+    points = rays * depth[:, ys.flatten().long(), xs.flatten().long()][..., None]  # camera coordinates, model units
+    centres = -(E[:, :, :3].transpose(1, 2) @ E[:, :, 3:])[..., 0]
+    apart = torch.cdist(centres, centres) + torch.diag(torch.full((N,), torch.inf, dtype=torch.float64))
+    nearest = apart.argsort(dim=1)[:, :min(_PARTNERS, N - 1)]
+    pairs = [(i, int(j)) for i in range(N) for j in nearest[i]]
+    R = torch.stack([E[j, :, :3] @ E[i, :, :3].T for i, j in pairs])  # i's camera -> j's
+    t = torch.stack([E[j, :, 3] - R[n] @ E[i, :, 3] for n, (i, j) in enumerate(pairs)])  # pose units
+    turned = torch.stack([points[i] for i, _ in pairs]) @ R.transpose(1, 2)  # [pairs, P, 3]
+    targets = torch.stack([depth[j] for _, j in pairs])[:, None]  # [pairs, 1, H, W]
+    Kj = torch.stack([K[j] for _, j in pairs])[:, None]  # [pairs, 1, 3, 3]
+
+    def cost(scales: Tensor) -> Tensor:  # [C] -> [C]
+        out = []
+        for chunk in scales.split(_CANDIDATES_PER_CHUNK):
+            moved = turned[:, None] + chunk[None, :, None, None] * t[:, None, None, :]  # [pairs, C, P, 3]
+            z = moved[..., 2]
+            uv = (moved @ Kj.transpose(-1, -2))[..., :2] / z.clamp_min(1e-12)[..., None]
+            inside = (z > 0) & (uv[..., 0] >= 0) & (uv[..., 0] <= W - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= H - 1)
+            grid = torch.stack([uv[..., 0] / max(W - 1, 1), uv[..., 1] / max(H - 1, 1)], -1) * 2 - 1
+            seen = torch.nn.functional.grid_sample(targets, grid.clamp(-2, 2).flatten(1, 2)[:, None],
+                                                   align_corners=True)[:, 0, 0].reshape(z.shape)
+            ok = inside & (seen > 0)
+            residual = torch.where(ok, (z.clamp_min(1e-12) / seen.clamp_min(1e-12)).log().abs(),
+                                   torch.full_like(z, _OUTSIDE_COST))
+            out.append(residual.transpose(0, 1).flatten(1).median(dim=1).values)
+        return torch.cat(out)
+
+    baseline = t.norm(dim=1).median()
+    if not bool(baseline > 0):
+        return None
+    scales = float(depth.median() / baseline) * torch.logspace(-_SEARCH_DECADES, _SEARCH_DECADES, _SEARCH_STEPS,
+                                                                 dtype=torch.float64)
+    for _ in range(_REFINE_ROUNDS + 1):
+        costs = cost(scales)
+        best = int(costs.argmin())
+        scale, best_cost = float(scales[best]), float(costs[best])
+        scales = torch.linspace(float(scales[max(best - 1, 0)]), float(scales[min(best + 1, len(scales) - 1)]),
+                                _REFINE_STEPS, dtype=torch.float64)
+    if best_cost > (1 - _MIN_GAIN) * float(cost(torch.zeros(1, dtype=torch.float64))[0]):
+        return None
+    return scale if math.isfinite(scale) and scale > 0 else None
+
+
+def fit_similarity(extrinsics: Tensor, intrinsics: Tensor, depth: Tensor, priors: dict[str, Tensor]) -> Similarity:
     """The similarity from the given priors (module docstring) for one scene's predictions: ``extrinsics [S, 3, 4]``
-    OpenCV camera-from-world and ``depth [S, H, W]`` in VGGT's frame; ``priors`` as :func:`priors_batch` gives."""
+    OpenCV camera-from-world, ``intrinsics [S, 3, 3]`` (pixels of the input) and ``depth [S, H, W]`` in VGGT's
+    frame; ``priors`` as :func:`priors_batch` gives."""
     E = extrinsics.double()
     scale, unit = 1.0, "normalised"
     if "has_depth" in priors:
@@ -184,11 +263,9 @@ def fit_similarity(extrinsics: Tensor, depth: Tensor, priors: dict[str, Tensor])
     R = u @ torch.diag(torch.tensor([1.0, 1.0, float(torch.det(u @ vt).sign())], dtype=u.dtype)) @ vt
     Cp = -(Rp.transpose(1, 2) @ Ep[:, :, 3:])[..., 0]
     Cu = (R @ -(Ru.transpose(1, 2) @ Eu[:, :, 3:]))[..., 0]  # the given centres, turned into the model's axes
-    if unit == "normalised" and len(Cu) >= 2:
-        cu, cp = Cu - Cu.mean(0), Cp - Cp.mean(0)
-        spread = float((cu * cu).sum())
-        fitted = float((cp * cu).sum()) / spread if spread > 0 else 0.0
-        if spread > 1e-12 * max(1.0, float((Cu * Cu).sum())) and fitted > 0 and math.isfinite(fitted):
+    if unit == "normalised":
+        fitted = parallax_scale(depth[posed], intrinsics[posed], Eu)
+        if fitted is not None:
             scale, unit = fitted, "poses"
     t = (Cp - scale * Cu).mean(0)
     return Similarity(scale, R.numpy(), t.numpy(), unit, "poses")
@@ -266,7 +343,7 @@ def predict_with_priors(model, encoder: PriorEncoder, images: Tensor, batch: dic
         out = vggt_with_priors(model, encoder, images[None], on_device)
     hw = tuple(images.shape[-2:])
     extrinsics, intrinsics = pose_encoding_to_extri_intri(out["pose_enc"].float(), hw)
-    similarity = fit_similarity(extrinsics[0].cpu(), out["depth"][0, ..., 0].float().cpu(), batch)
+    similarity = fit_similarity(extrinsics[0].cpu(), intrinsics[0].cpu(), out["depth"][0, ..., 0].float().cpu(), batch)
     extrinsics, depth, points = apply_similarity(similarity, extrinsics.cpu().double(),
                                                  out["depth"].cpu().double(), out["world_points"].cpu().double())
     out = {**out, "pose_enc": extri_intri_to_pose_encoding(extrinsics, intrinsics.cpu().double(), hw),
