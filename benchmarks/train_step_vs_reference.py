@@ -30,6 +30,8 @@ The parent prints ours / reference (below 1 is better) and each side's trainable
     python benchmarks/train_step_vs_reference.py --reference /tmp/vggt-ref                  # 224 px, S = 2 4 8
     python benchmarks/train_step_vs_reference.py --reference /tmp/vggt-ref --size 336 --frames 4 --rounds 2
     python benchmarks/train_step_vs_reference.py --reference /tmp/vggt-ref --settings last4 --frames 2
+    python benchmarks/train_step_vs_reference.py --reference /tmp/vggt-ref --settings frozen last4 --frames 4 12 \
+        --budget-gib 22      # the largest S each side trains within 22 GiB (extrapolated; then check with --only)
 
 Nothing else may run on the machine meanwhile (on 2 cores a busy neighbour moves times by 10-50 %).
 """
@@ -286,8 +288,22 @@ def measure(args, setting: str, size: int, S: int, tmp: Path) -> dict:
     return {"setting": setting, "size": size, "S": S,
             "time_s": {side: statistics.median(r[side]["time_s"] for r in rounds) for side in sides},
             "above_gib": {side: rounds[0][side]["above"] / 2 ** 30 for side in sides},
+            "total_gib": {side: (rounds[0][side]["base"] + rounds[0][side]["above"]) / 2 ** 30 for side in sides},
             "trainable": {side: rounds[0][side]["trainable"] for side in sides},
             "phases": {side: rounds[0][side]["phases"] for side in sides}}
+
+
+def largest_S(rows: list[dict], side: str, budget_gib: float) -> str:
+    """The largest S whose whole peak stays within ``budget_gib``, on the least-squares line of the whole peak against
+    S through ``rows`` (``measure``'s), with the GiB per frame; the peak grows about linearly in S (activations per
+    frame; attention is CPU flash attention, not a materialised S^2 matrix)."""
+    S = torch.tensor([float(r["S"]) for r in rows], dtype=torch.float64)
+    peak = torch.tensor([r["total_gib"][side] for r in rows], dtype=torch.float64)
+    slope = float(((S - S.mean()) * (peak - peak.mean())).sum() / ((S - S.mean()) ** 2).sum())
+    offset = float(peak.mean()) - slope * float(S.mean())
+    if slope <= 0:
+        return "unbounded by this line (the peak did not grow with S)"
+    return f"{int((budget_gib - offset) // slope)} ({slope:.3f} GiB a frame above {offset:.2f})"
 
 
 def main() -> None:
@@ -308,6 +324,10 @@ def main() -> None:
                    help="also print each side's peak as of the end of the forward (loss included) and the backward")
     p.add_argument("--ours-flag", action="append", default=[],
                    help="one more vggt-ft command-line flag for ours (e.g. a lever under test); repeatable")
+    p.add_argument("--budget-gib", type=float, default=None,
+                   help="also print, per side, the largest S whose whole peak (weights, moments, the step) stays "
+                        "within this many GiB: the line through the measured S values, extrapolated (run that S "
+                        "with --only to measure it)")
     p.add_argument("--child", dest="side", help=argparse.SUPPRESS)
     p.add_argument("--setting", help=argparse.SUPPRESS)
     p.add_argument("--S", type=int, help=argparse.SUPPRESS)
@@ -340,9 +360,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for setting in args.settings:
             for size in args.size:
+                rows = []
                 for S in args.frames:
                     row = measure(args, setting, size, S, Path(tmp))
+                    rows.append(row)
                     t, m, n = row["time_s"], row["above_gib"], row["trainable"]
+                    print("#   whole peak, GiB: " + ", ".join(f"{side} {v:.2f}" for side, v in row["total_gib"].items()))
                     if args.phases:
                         print("#   peak so far, GiB: " + "; ".join(
                             f"{side} " + ", ".join(f"{k} {v:.2f}" for k, v in phases.items())
@@ -355,6 +378,9 @@ def main() -> None:
                     print(f"{setting:>7} {size:>4} {S:>3} | {t['reference']:7.2f} {t['ours']:7.2f} "
                           f"{t['ours'] / t['reference']:6.3f} | {m['reference']:7.2f} {m['ours']:8.2f} "
                           f"{m['ours'] / m['reference']:6.3f} | {n['reference']:,} / {n['ours']:,}", flush=True)
+                if args.budget_gib is not None and len(rows) >= 2:
+                    print(f"# largest S within {args.budget_gib:g} GiB ({setting}, {size} px), extrapolated: " +
+                          ", ".join(f"{side} {largest_S(rows, side, args.budget_gib)}" for side in rows[0]["total_gib"]))
 
 if __name__ == "__main__":
     main()
