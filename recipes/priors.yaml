@@ -28,7 +28,7 @@
 # (300 steps, scenes in metres x 2.5, the outputs moved as `vggt-ft infer` moves them): depth given, median
 # scale error 0.0007: PASS (< 5 %); poses alone (the parallax the given poses put between the predicted depth
 # maps: vggt_ft/tasks/priors/inference.py), 0.133: FAIL (< 10 %; fitting the predicted centres, as before, gave
-# 5 of 8 scenes no scale). With the aggregator frozen
+# 5 of 8 scenes no scale); at 1000 steps 0.089: PASS (the fit: 0.090). With the aggregator frozen
 # (trainable: frozen, adapters and heads only) no prior helped in 300 steps (pose: AUC@30 0.044 against 0.086;
 # measured before the patch mean).
 # `vggt-ft infer --intrinsics / --poses / --depth` takes this recipe's export and answers in the priors' unit

@@ -189,7 +189,8 @@ def parallax_scale(depth: Tensor, intrinsics: Tensor, given: Tensor) -> float | 
     Why not the predicted camera centres: a barely trained model's carry no scale. On the priors recipe's held-out
     scenes at 300 steps (``benchmarks/priors_learning.py``) a least-squares fit of them gave a negative scale, so
     none, on 5 of 8 scenes, and the ratios of the distances between them were 66x off (median); this search gives
-    every scene a scale, 13 % off (median). Its error grows with the depth maps' disagreement over the baseline:
+    every scene a scale, 13 % off (median). At 1000 steps, where the predicted centres do line up, both are 9 % off
+    (0.089 against the fit's 0.090). Its error grows with the depth maps' disagreement over the baseline:
     each frame's depth off by its own few percent moves the scale by several times that on short baselines."""
     N, H, W = depth.shape
     if N < 2:
