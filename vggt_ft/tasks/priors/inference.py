@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from vggt_ft.cameras import camera_to_world, closed_form_inverse_se3, depth_to_camera_points, project_points
 from vggt_ft.errors import InputError
 
 from .encoder import PRIORS, PriorEncoder, check_priors
@@ -197,30 +198,27 @@ def parallax_scale(depth: Tensor, intrinsics: Tensor, given: Tensor) -> float | 
         return None
     depth, K, E = depth.double(), intrinsics.double(), given.double()
     stride = max(1, round(math.sqrt(H * W / _POINTS_PER_FRAME)))
-    ys, xs = torch.meshgrid(torch.arange(stride // 2, H, stride, dtype=torch.float64),
-                            torch.arange(stride // 2, W, stride, dtype=torch.float64), indexing="ij")
-    pixels = torch.stack([xs.flatten(), ys.flatten(), torch.ones(xs.numel(), dtype=torch.float64)], 1)  # [P, 3]
-    rays = pixels @ torch.linalg.inv(K).transpose(1, 2)  # [N, P, 3]
-    points = rays * depth[:, ys.flatten().long(), xs.flatten().long()][..., None]  # camera coordinates, model units
-    centres = -(E[:, :, :3].transpose(1, 2) @ E[:, :, 3:])[..., 0]
+    points = depth_to_camera_points(depth, K)[:, stride // 2::stride, stride // 2::stride].flatten(1, 2)  # [N, P, 3]
+    centres = closed_form_inverse_se3(E)[:, :, 3]
     apart = torch.cdist(centres, centres) + torch.diag(torch.full((N,), torch.inf, dtype=torch.float64))
     nearest = apart.argsort(dim=1)[:, :min(_PARTNERS, N - 1)]
-    pairs = [(i, int(j)) for i in range(N) for j in nearest[i]]
-    R = torch.stack([E[j, :, :3] @ E[i, :, :3].T for i, j in pairs])  # i's camera -> j's
-    t = torch.stack([E[j, :, 3] - R[n] @ E[i, :, 3] for n, (i, j) in enumerate(pairs)])  # pose units
-    turned = torch.stack([points[i] for i, _ in pairs]) @ R.transpose(1, 2)  # [pairs, P, 3]
-    targets = torch.stack([depth[j] for _, j in pairs])[:, None]  # [pairs, 1, H, W]
-    Kj = torch.stack([K[j] for _, j in pairs])[:, None]  # [pairs, 1, 3, 3]
+    source = torch.arange(N).repeat_interleave(nearest.shape[1])  # pairs (source[n], target[n])
+    target = nearest.flatten()
+    targets = depth[target][:, None]  # [pairs, 1, H, W]
+    # World points at scale s are R^T p + s C: the rotated part once, the centres scaled per candidate.
+    turned = camera_to_world(points, torch.cat([E[:, :, :3], torch.zeros_like(E[:, :, 3:])], dim=-1))[source]
 
     def cost(scales: Tensor) -> Tensor:  # [C] -> [C]
         out = []
         for chunk in scales.split(_CANDIDATES_PER_CHUNK):
-            moved = turned[:, None] + chunk[None, :, None, None] * t[:, None, None, :]  # [pairs, C, P, 3]
-            z = moved[..., 2]
-            uv = (moved @ Kj.transpose(-1, -2))[..., :2] / z.clamp_min(1e-12)[..., None]
+            # The given world in model units: every given translation (so every centre) times the candidate scale.
+            world = turned[:, None] + chunk[None, :, None, None] * centres[source][:, None, None]  # [pairs, C, P, 3]
+            scaled = torch.cat([E[target, None, :, :3].expand(-1, len(chunk), 3, 3),
+                                E[target, None, :, 3:] * chunk[None, :, None, None]], dim=-1)  # [pairs, C, 3, 4]
+            uv, z = project_points(world, scaled, K[target][:, None].expand(-1, len(chunk), 3, 3))
             inside = (z > 0) & (uv[..., 0] >= 0) & (uv[..., 0] <= W - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= H - 1)
             grid = torch.stack([uv[..., 0] / max(W - 1, 1), uv[..., 1] / max(H - 1, 1)], -1) * 2 - 1
-            seen = torch.nn.functional.grid_sample(targets, grid.clamp(-2, 2).flatten(1, 2)[:, None],
+            seen = torch.nn.functional.grid_sample(targets, grid.nan_to_num(0).clamp(-2, 2).flatten(1, 2)[:, None],
                                                    align_corners=True)[:, 0, 0].reshape(z.shape)
             ok = inside & (seen > 0)
             residual = torch.where(ok, (z.clamp_min(1e-12) / seen.clamp_min(1e-12)).log().abs(),
@@ -228,7 +226,7 @@ def parallax_scale(depth: Tensor, intrinsics: Tensor, given: Tensor) -> float | 
             out.append(residual.transpose(0, 1).flatten(1).median(dim=1).values)
         return torch.cat(out)
 
-    baseline = t.norm(dim=1).median()
+    baseline = apart[source, target].median()  # pose units: the first guess's
     if not bool(baseline > 0):
         return None
     scales = float(depth.median() / baseline) * torch.logspace(-_SEARCH_DECADES, _SEARCH_DECADES, _SEARCH_STEPS,
