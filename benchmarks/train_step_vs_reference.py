@@ -49,6 +49,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 HERE = Path(__file__).resolve().parent
@@ -297,10 +298,7 @@ def largest_S(rows: list[dict], side: str, budget_gib: float) -> str:
     """The largest S whose whole peak stays within ``budget_gib``, on the least-squares line of the whole peak against
     S through ``rows`` (``measure``'s), with the GiB per frame; the peak grows about linearly in S (activations per
     frame; attention is CPU flash attention, not a materialised S^2 matrix)."""
-    S = torch.tensor([float(r["S"]) for r in rows], dtype=torch.float64)
-    peak = torch.tensor([r["total_gib"][side] for r in rows], dtype=torch.float64)
-    slope = float(((S - S.mean()) * (peak - peak.mean())).sum() / ((S - S.mean()) ** 2).sum())
-    offset = float(peak.mean()) - slope * float(S.mean())
+    slope, offset = np.polyfit([r["S"] for r in rows], [r["total_gib"][side] for r in rows], 1)
     if slope <= 0:
         return "unbounded by this line (the peak did not grow with S)"
     return f"{int((budget_gib - offset) // slope)} ({slope:.3f} GiB a frame above {offset:.2f})"
