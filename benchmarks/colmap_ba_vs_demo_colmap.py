@@ -112,17 +112,20 @@ def with_outliers(tracks, fraction: float, width: int, height: int, seed: int):
 def demo_inputs(scene_npz: Path, tracks, shared: bool) -> dict:
     """What ``demo_fn`` hands ``batch_np_matrix_to_pycolmap``, built from our predictions and tracks, in COLMAP's
     pixel convention (pixel centres at +0.5: vggt-ft's integer-centre positions and principal points shifted)."""
+    import torch
+
+    from vggt_ft.cameras import depth_to_world_points
+
     with np.load(scene_npz) as f:
         E, K, depth = f["extrinsics"].astype(np.float64), f["intrinsics"].astype(np.float64), f["depth"][..., 0]
     S, H, W = depth.shape
-    # Its points: the query frame's point map (depth unprojected through the predicted camera) at the query pixel.
+    # Its points: the query frame's point map (depth unprojected through the predicted camera) at the query's
+    # nearest pixel, as its predict_tracks samples it.
+    point_maps = depth_to_world_points(torch.from_numpy(depth).double(), torch.from_numpy(E),
+                                       torch.from_numpy(K)).numpy()  # [S, H, W, 3]
     a = tracks.query_frame
     query = tracks.xy[np.arange(len(a)), a]
-    col, row = np.rint(query[:, 0]).astype(int), np.rint(query[:, 1]).astype(int)
-    z = depth[a, row, col].astype(np.float64)
-    rays = np.einsum("pij,pj->pi", np.linalg.inv(K[a]), np.concatenate([query, np.ones((len(a), 1))], 1))
-    camera = rays * z[:, None]
-    world = np.einsum("pji,pj->pi", E[a, :, :3], camera - E[a, :, 3])  # R^T (x - t)
+    world = point_maps[a, np.rint(query[:, 1]).astype(int), np.rint(query[:, 0]).astype(int)]
     shift = np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
     return {"points3d": world, "extrinsics": E, "intrinsics": K + shift, "tracks": tracks.xy.transpose(1, 0, 2) + 0.5,
             "vis": tracks.vis.T, "image_size": np.array([W, H]), "shared": np.array(shared)}
